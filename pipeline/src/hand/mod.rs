@@ -1,0 +1,1 @@
+//! MANO hand model (placeholder while formats compile).
