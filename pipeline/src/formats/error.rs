@@ -7,8 +7,8 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The file could not be read at all.
-    #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error("{}: {error}", path.display())]
+    Io { path: PathBuf, error: std::io::Error },
 
     /// The bytes are not a valid instance of the container format.
     #[error("{format}: {message}")]
@@ -30,8 +30,8 @@ pub enum Error {
     Missing { path: String, key: String, available: String },
 
     /// Any of the above, inside a named file.
-    #[error("{}: {source}", file.display())]
-    InFile { file: PathBuf, source: Box<Error> },
+    #[error("{}: {inner}", file.display())]
+    InFile { file: PathBuf, inner: Box<Error> },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
@@ -46,7 +46,7 @@ impl Error {
     pub fn in_file(self, file: impl Into<PathBuf>) -> Self {
         match self {
             e @ (Error::InFile { .. } | Error::Io { .. }) => e,
-            e => Error::InFile { file: file.into(), source: Box::new(e) },
+            e => Error::InFile { file: file.into(), inner: Box::new(e) },
         }
     }
 }

@@ -5,6 +5,7 @@ use super::access::At;
 use super::array::{ArrayData, NdArray, shape_str};
 use super::error::{Error, Result};
 use super::value::Value;
+use super::pickle::is_allowed;
 use super::{Container, PickleOptions, mesh};
 use std::fmt::Write;
 use std::path::Path;
@@ -34,13 +35,25 @@ pub fn inspect_file(path: &Path, select: Option<&str>, options: &InspectOptions)
         return Ok(format!("{}: {} mesh, {} vertices, {} triangles\n", path.display(), ext.unwrap_or_default(), m.vertices.len(), m.faces.len()));
     }
     let bytes = super::read_file(path)?;
-    let (container, value) = super::read(&bytes, &PickleOptions::default()).map_err(|e| e.in_file(path))?;
+    // Permissive: unknown classes are shown (as data) rather than refused; nothing runs.
+    let permissive = PickleOptions { permissive: true, ..PickleOptions::default() };
+    let (container, value) = super::read(&bytes, &permissive).map_err(|e| e.in_file(path))?;
     let mut out = String::new();
     let extra = match (container, bytes.get(1)) {
         (Container::Pickle, Some(p)) => format!(", protocol {p}"),
         _ => String::new(),
     };
     writeln!(out, "{}: {}{extra}, {} bytes", path.display(), container.name(), bytes.len()).expect("string");
+    let mut unknown = Vec::new();
+    collect_unknown_classes(&value, &mut unknown);
+    if !unknown.is_empty() {
+        writeln!(
+            out,
+            "note: globals outside the allow-list, shown as data here, refused by the readers: {}",
+            unknown.join(", ")
+        )
+        .expect("string");
+    }
     let at = select_path(&value, select.unwrap_or("")).map_err(|e| e.in_file(path))?;
     describe(at.value(), at.path(), 0, options, &mut out);
     Ok(out)
@@ -59,6 +72,36 @@ pub fn select_path<'a>(value: &'a Value, path: &str) -> Result<At<'a>> {
         };
     }
     Ok(at)
+}
+
+fn collect_unknown_classes(v: &Value, out: &mut Vec<String>) {
+    let mut note = |class: &str| {
+        if !is_allowed(class, &PickleOptions::default()) && !out.iter().any(|c| c == class) {
+            out.push(class.to_owned());
+        }
+    };
+    match v {
+        Value::Class(c) => note(c),
+        Value::Object(o) => {
+            note(&o.class);
+            o.args.iter().chain(&o.list_items).chain(o.state.iter()).for_each(|x| collect_unknown_classes(x, out));
+            o.dict_items.iter().for_each(|(k, x)| {
+                collect_unknown_classes(k, out);
+                collect_unknown_classes(x, out);
+            });
+        }
+        Value::Tuple(items) | Value::List(items) | Value::Set(items) => {
+            items.iter().for_each(|x| collect_unknown_classes(x, out))
+        }
+        Value::Dict(items) => items.iter().for_each(|(k, x)| {
+            collect_unknown_classes(k, out);
+            collect_unknown_classes(x, out);
+        }),
+        Value::Array(NdArray { data: ArrayData::Object(items), .. }) => {
+            items.iter().for_each(|x| collect_unknown_classes(x, out))
+        }
+        _ => {}
+    }
 }
 
 fn bad_step(at: &At<'_>, step: &str) -> Error {
@@ -89,7 +132,7 @@ fn scalar_text(v: &Value) -> Option<String> {
         Value::Float(f) => format!("{f}"),
         Value::Str(s) if s.chars().count() <= 80 => format!("{s:?}"),
         Value::Str(s) => format!("str of {} characters: {:?}…", s.chars().count(), s.chars().take(40).collect::<String>()),
-        Value::Bytes(b) => format!("bytes ({}): {:?}", b.len(), String::from_utf8_lossy(&b[..b.len().min(24)])),
+        Value::Bytes(b) => format!("bytes ({}): b\"{}\"", b.len(), b[..b.len().min(24)].escape_ascii()),
         Value::Class(c) => format!("class {c}"),
         Value::Dtype(d) => format!("dtype {}", d.name()),
         _ => return None,

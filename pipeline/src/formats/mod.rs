@@ -92,5 +92,5 @@ pub fn load_with(path: &Path, options: &PickleOptions) -> Result<(Container, Val
 
 /// `std::fs::read` with the path in the error.
 pub fn read_file(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| Error::Io { path: path.to_owned(), source })
+    std::fs::read(path).map_err(|error| Error::Io { path: path.to_owned(), error })
 }

@@ -36,11 +36,14 @@ pub struct PickleOptions {
     pub extra_classes: Vec<String>,
     /// Deepest nesting accepted in the resulting tree.
     pub max_depth: usize,
+    /// Keep *every* global as a data object instead of refusing unknown ones. Still
+    /// executes nothing; meant for `manidext inspect`, never for the dataset readers.
+    pub permissive: bool,
 }
 
 impl Default for PickleOptions {
     fn default() -> Self {
-        PickleOptions { extra_classes: Vec::new(), max_depth: 200 }
+        PickleOptions { extra_classes: Vec::new(), max_depth: 200, permissive: false }
     }
 }
 
@@ -106,6 +109,12 @@ fn lookup_global(module: &str, name: &str, options: &PickleOptions) -> Option<Bu
             }
         }
     })
+}
+
+/// True when `module.name` is on the default allow-list (or in `options.extra_classes`).
+pub fn is_allowed(class: &str, options: &PickleOptions) -> bool {
+    let (module, name) = class.rsplit_once('.').unwrap_or(("", class));
+    lookup_global(module, name, options).is_some()
 }
 
 /// The element dtype of a torch storage class (`FloatStorage` → float32).
@@ -240,7 +249,8 @@ impl<'a> Machine<'a> {
     }
 
     fn global(&mut self, module: String, name: String) -> Result<()> {
-        match lookup_global(&module, &name, self.options) {
+        let found = lookup_global(&module, &name, self.options).or(self.options.permissive.then_some(Builtin::Class));
+        match found {
             Some(builtin) => {
                 self.push_node(Node::Global { module, name, builtin });
                 Ok(())
