@@ -189,6 +189,21 @@ pub fn rodrigues(r: [f64; 3]) -> Matrix3<f64> {
     Matrix3::identity() + axis * angle.sin() + axis * axis * (1.0 - angle.cos())
 }
 
+/// Dot product with independent accumulators, so that the compiler can vectorise it
+/// (a plain `sum()` of products is a serial chain in IEEE order). The hot loop of LBS.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    const LANES: usize = 8;
+    let mut acc = [0.0; LANES];
+    let (a_chunks, b_chunks) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f64 = a_chunks.remainder().iter().zip(b_chunks.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in a_chunks.zip(b_chunks) {
+        for k in 0..LANES {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 fn bad_model(at: &At<'_>, what: impl Into<String>, found: impl Into<String>) -> Error {
     Error::Unexpected { path: at.path().to_owned(), expected: what.into(), found: found.into() }
 }
@@ -436,7 +451,7 @@ impl ManoModel {
             let mut posed = Vector3::from(*shaped);
             for c in 0..3 {
                 let dirs = &self.posedirs[(vertex * 3 + c) * POSE_BASIS..(vertex * 3 + c + 1) * POSE_BASIS];
-                posed[c] += dirs.iter().zip(&pose_feature).map(|(d, f)| d * f).sum::<f64>();
+                posed[c] += dot(dirs, &pose_feature);
             }
             let mut rot = Matrix3::zeros();
             let mut t = Vector3::zeros();
