@@ -26,17 +26,18 @@ Two files are written with stand-ins, said here plainly:
 """
 
 import collections
-import io
 import json
 import os
 import pickle
 import struct
 import sys
-import types
 import zipfile
 
 import numpy as np
 import scipy.sparse
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from writers import Storage, Tensor, fake_module, py2_dump, stand_in_class, torch_save  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "pipeline", "tests", "fixtures")
@@ -47,29 +48,6 @@ def path(*parts):
     p = os.path.join(OUT, *parts)
     os.makedirs(os.path.dirname(p), exist_ok=True)
     return p
-
-
-def fake_module(name):
-    if name in sys.modules and isinstance(sys.modules[name], types.ModuleType) and getattr(sys.modules[name], "_fake", False):
-        return sys.modules[name]
-    m = types.ModuleType(name)
-    m._fake = True
-    m.__path__ = []
-    sys.modules[name] = m
-    if "." in name:
-        parent, child = name.rsplit(".", 1)
-        if parent not in sys.modules:
-            fake_module(parent)
-        setattr(sys.modules[parent], child, m)
-    return m
-
-
-def stand_in_class(module, name, base=object):
-    cls = type(name, (base,), {})
-    cls.__module__ = module
-    cls.__qualname__ = name
-    setattr(fake_module(module), name, cls)
-    return cls
 
 
 def listify(a):
@@ -290,68 +268,12 @@ py2_model = {"v_template": ch(v_template), "f": faces, "shapedirs": select(buffe
              "bs_style": "lbs", "bs_type": "lrotmin"}
 
 
-class Py2Pickler(pickle._Pickler):
-    """Writes str and bytes the way Python 2's cPickle wrote str (latin1 BINSTRING)."""
-
-    dispatch = pickle._Pickler.dispatch.copy()
-
-    def save_py2_str(self, obj):
-        raw = obj.encode("latin1") if isinstance(obj, str) else bytes(obj)
-        if len(raw) < 256:
-            self.write(pickle.SHORT_BINSTRING + bytes([len(raw)]) + raw)
-        else:
-            self.write(pickle.BINSTRING + struct.pack("<i", len(raw)) + raw)
-        self.memoize(obj)
-
-    dispatch[str] = save_py2_str
-    dispatch[bytes] = save_py2_str
-
-
-with open(path("mano/mano_py2.pkl"), "wb") as f:
-    Py2Pickler(f, protocol=2, fix_imports=True).dump(py2_model)
-with open(path("pickle/py2_strings.pkl"), "wb") as f:
-    Py2Pickler(f, protocol=2, fix_imports=True).dump({"name": "caf\xe9", "data": np.arange(4, dtype="<f4")})
+py2_dump(py2_model, path("mano/mano_py2.pkl"))
+py2_dump({"name": "caf\xe9", "data": np.arange(4, dtype="<f4")}, path("pickle/py2_strings.pkl"))
 expected["py2_strings"] = {"name": "caf\xe9", "data": [0.0, 1.0, 2.0, 3.0]}
 
 
 # --- torch.save layout ----------------------------------------------------------------------
-torch_mod = fake_module("torch")
-utils_mod = fake_module("torch._utils")
-storage_types = {np.float32: "FloatStorage", np.float64: "DoubleStorage", np.int64: "LongStorage"}
-for cls_name in storage_types.values():
-    stand_in_class("torch", cls_name)
-
-
-def _rebuild_tensor_v2(*args):
-    raise RuntimeError("never called: only its name is pickled")
-
-
-_rebuild_tensor_v2.__module__ = "torch._utils"
-_rebuild_tensor_v2.__qualname__ = "_rebuild_tensor_v2"
-utils_mod._rebuild_tensor_v2 = _rebuild_tensor_v2
-
-
-class Storage:
-    def __init__(self, key, array):
-        self.key, self.array = key, np.ascontiguousarray(array).ravel()
-
-
-class Tensor:
-    def __init__(self, storage, offset, size, stride):
-        self.storage, self.offset, self.size, self.stride = storage, offset, size, stride
-
-    def __reduce_ex__(self, protocol):
-        return (_rebuild_tensor_v2, (self.storage, self.offset, self.size, self.stride, False, collections.OrderedDict()))
-
-
-class TorchPickler(pickle.Pickler):
-    def persistent_id(self, obj):
-        if isinstance(obj, Storage):
-            cls = getattr(torch_mod, storage_types[obj.array.dtype.type])
-            return ("storage", cls, obj.key, "cpu", obj.array.size)
-        return None
-
-
 s0 = Storage("0", np.arange(12, dtype=np.float32) * 0.5)
 s1 = Storage("1", np.arange(5, dtype=np.int64) - 2)
 s2 = Storage("2", np.linspace(0, 1, 6))
@@ -361,14 +283,7 @@ obj_meta = {"ZY2021_C11_N08_T4": {"data": {"length": 3, "hand_theta": Tensor(s0,
                                            "ints": Tensor(s1, 0, (5,), (1,)),
                                            "doubles": Tensor(s2, 1, (5,), (1,)),
                                            "name": "pliers", "global_rot": None}}}
-buf = io.BytesIO()
-TorchPickler(buf, protocol=2).dump(obj_meta)
-with zipfile.ZipFile(path("torch/torch_layout.pt"), "w", compression=zipfile.ZIP_STORED) as z:
-    z.writestr("archive/data.pkl", buf.getvalue())
-    z.writestr("archive/byteorder", "little")
-    for s in (s0, s1, s2):
-        z.writestr(f"archive/data/{s.key}", s.array.astype(s.array.dtype.newbyteorder("<")).tobytes())
-    z.writestr("archive/version", "3\n")
+torch_save(obj_meta, path("torch/torch_layout.pt"), [s0, s1, s2])
 full = s0.array
 expected["torch"] = {"hand_theta": listify(full.reshape(3, 4).ravel()),
                      "transposed": listify(full[:12].reshape(3, 4).T.ravel()),
