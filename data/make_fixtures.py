@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from writers import Storage, Tensor, fake_module, py2_dump, stand_in_class, torch_save  # noqa: E402
+from writers import Storage, Tensor, mano_py2_layout, py2_dump, stand_in_class, torch_save  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "pipeline", "tests", "fixtures")
@@ -233,41 +233,7 @@ npz_model["J_regressor"] = j_dense
 np.savez(path("mano/mano.npz"), **npz_model)
 
 # py2-style: chumpy Ch/Select, scipy.sparse.csc path, BINSTRING strings, copy_reg/__builtin__.
-Ch = stand_in_class("chumpy.ch", "Ch")
-Select = stand_in_class("chumpy.reordering", "Select")
-OldCsc = stand_in_class("scipy.sparse.csc", "csc_matrix")
-
-
-def ch(x):
-    c = Ch.__new__(Ch)
-    c.__dict__.update({"x": x, "_dirty_vars": set(), "_itr": None, "_parents": {}})
-    return c
-
-
-def select(a, idxs, shape):
-    s = Select.__new__(Select)
-    s.__dict__.update({"a": ch(a), "idxs": idxs, "preferred_shape": shape, "_dirty_vars": set(["a"]), "_parents": {}})
-    return s
-
-
-def old_csc(m):
-    c = OldCsc.__new__(OldCsc)
-    c.__dict__.update({"data": m.data, "indices": m.indices, "indptr": m.indptr, "_shape": m.shape,
-                       "maxprint": 50, "format": "csc"})
-    return c
-
-
-# shapedirs as a Select over a permuted flat buffer, as chumpy stores it
-perm = rng.permutation(shapedirs.size)
-buffer = np.empty(shapedirs.size)
-buffer[perm] = shapedirs.ravel()
-py2_model = {"v_template": ch(v_template), "f": faces, "shapedirs": select(buffer, perm.astype(np.int64), (V, 3, NB)),
-             "posedirs": ch(posedirs), "J_regressor": old_csc(J_regressor), "J_regressor_prior": old_csc(J_regressor),
-             "weights": ch(weights), "weights_prior": weights, "kintree_table": kintree, "J": ch(j_dense @ v_template),
-             "hands_components": hands_components, "hands_coeffs": np.zeros((10, 45)), "hands_mean": hands_mean,
-             "bs_style": "lbs", "bs_type": "lrotmin"}
-
-
+py2_model = mano_py2_layout(plain, rng)
 py2_dump(py2_model, path("mano/mano_py2.pkl"))
 py2_dump({"name": "caf\xe9", "data": np.arange(4, dtype="<f4")}, path("pickle/py2_strings.pkl"))
 expected["py2_strings"] = {"name": "caf\xe9", "data": [0.0, 1.0, 2.0, 3.0]}

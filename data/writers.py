@@ -68,6 +68,57 @@ def py2_dump(obj, path):
         Py2Pickler(f, protocol=2, fix_imports=True).dump(obj)
 
 
+# --- the original MANO pickle layout -------------------------------------------------
+_CHUMPY = []
+
+
+def _chumpy_classes():
+    if not _CHUMPY:
+        _CHUMPY.extend([stand_in_class("chumpy.ch", "Ch"), stand_in_class("chumpy.reordering", "Select"),
+                        stand_in_class("scipy.sparse.csc", "csc_matrix")])
+    return _CHUMPY
+
+
+def chumpy_ch(x):
+    Ch, _, _ = _chumpy_classes()
+    c = Ch.__new__(Ch)
+    c.__dict__.update({"x": x, "_dirty_vars": set(), "_itr": None, "_parents": {}})
+    return c
+
+
+def chumpy_select(a, idxs, shape):
+    _, Select, _ = _chumpy_classes()
+    s = Select.__new__(Select)
+    s.__dict__.update({"a": chumpy_ch(a), "idxs": idxs, "preferred_shape": shape, "_dirty_vars": set(["a"]), "_parents": {}})
+    return s
+
+
+def old_csc(m):
+    _, _, OldCsc = _chumpy_classes()
+    c = OldCsc.__new__(OldCsc)
+    c.__dict__.update({"data": m.data, "indices": m.indices, "indptr": m.indptr, "_shape": m.shape,
+                       "maxprint": 50, "format": "csc"})
+    return c
+
+
+def mano_py2_layout(model, rng):
+    """The dict of the released MANO_*.pkl: chumpy values (shapedirs a Select over a
+    permuted flat buffer, as chumpy stores it), the old scipy csc path, extra keys."""
+    shapedirs = model["shapedirs"]
+    perm = rng.permutation(shapedirs.size)
+    buffer = np.empty(shapedirs.size)
+    buffer[perm] = shapedirs.ravel()
+    j_regressor = model["J_regressor"]
+    return {"v_template": chumpy_ch(model["v_template"]), "f": model["f"],
+            "shapedirs": chumpy_select(buffer, perm.astype(np.int64), shapedirs.shape),
+            "posedirs": chumpy_ch(model["posedirs"]), "J_regressor": old_csc(j_regressor),
+            "J_regressor_prior": old_csc(j_regressor), "weights": chumpy_ch(model["weights"]),
+            "weights_prior": model["weights"], "kintree_table": model["kintree_table"],
+            "J": chumpy_ch(j_regressor @ model["v_template"]), "hands_components": model["hands_components"],
+            "hands_coeffs": np.zeros((10, 45)), "hands_mean": model["hands_mean"],
+            "bs_style": "lbs", "bs_type": "lrotmin"}
+
+
 # --- torch.save layout ---------------------------------------------------------------
 _torch = None
 STORAGE_TYPES = {np.dtype(np.float32): "FloatStorage", np.dtype(np.float64): "DoubleStorage",
