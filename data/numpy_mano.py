@@ -18,13 +18,9 @@ def rodrigues(r):
 
 
 def axis_angle(R):
-    """Inverse of rodrigues for angles below pi."""
-    cos = np.clip((np.trace(R) - 1) / 2, -1, 1)
-    angle = np.arccos(cos)
-    if angle < 1e-12:
-        return np.zeros(3)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle))
-    return w * angle
+    """Inverse of rodrigues (scipy's, robust up to and at pi)."""
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
 
 
 class Mano:

@@ -4,7 +4,7 @@
 mod common;
 
 use common::{bytes, fixture};
-use pipeline::formats::{self, Error, PickleOptions, mesh, npy, npz, pickle, torch};
+use pipeline::formats::{self, Error, PickleOptions, Value, mesh, npy, npz, pickle, torch};
 
 /// Every strict prefix of each small fixture must fail cleanly (and not panic).
 #[test]
@@ -101,6 +101,9 @@ fn npy_lies_and_wrong_magic() {
     ] {
         assert!(npy::read(&npy_with_header(header, &[0; 16])).is_err(), "{header}");
     }
+    // found by the fuzzer: a zero-width dtype with a huge shape needs no payload bytes
+    let err = npy::read(&bytes("fuzz/npy-zero-width-huge-shape.npy")).unwrap_err().to_string();
+    assert!(err.contains("zero-width elements; refusing"), "{err}");
     // invalid UTF-32 (a surrogate) in a <U array
     let bad_unicode = npy_with_header("{'descr': '<U1', 'fortran_order': False, 'shape': (1,), }", &0xD800u32.to_le_bytes());
     assert!(npy::read(&bad_unicode).unwrap_err().to_string().contains("not valid UTF-32"));
@@ -133,8 +136,9 @@ fn pickle_attacks() {
     }
     bomb.push(b'.');
     assert!(pickle_err(&bomb).contains("expands far beyond its size"));
-    // a list that contains itself
-    assert!(pickle_err(b"\x80\x02]q\x00h\x00a.").contains("contains itself"));
+    // a list that contains itself: the cycle is cut with a marker, the tree stays finite
+    let cyclic = pickle::parse(b"\x80\x02]q\x00h\x00a.").unwrap();
+    assert_eq!(cyclic, Value::List(vec![Value::Recursive("list".into())]));
     // lengths beyond the input: BINBYTES8 of 1 TiB, BINUNICODE of 4 GiB
     assert!(pickle_err(b"\x80\x04\x8e\x00\x00\x00\x00\x00\x01\x00\x00").contains("truncated"));
     assert!(pickle_err(b"\x80\x03X\xff\xff\xff\xffabc").contains("truncated"));

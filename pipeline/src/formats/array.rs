@@ -227,6 +227,9 @@ pub struct NdArray {
     pub subclass: Option<String>,
 }
 
+/// Most elements accepted for a zero-width dtype (nothing in the file bounds them).
+pub const MAX_ZERO_WIDTH_ELEMENTS: usize = 1 << 16;
+
 /// Number of elements of `shape`, or an error when the product overflows.
 pub fn element_count(shape: &[usize]) -> Result<usize> {
     shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(|| {
@@ -274,6 +277,14 @@ impl NdArray {
         let expected = count.checked_mul(dtype.itemsize).ok_or_else(|| {
             Error::malformed("array", format!("{} × {} bytes overflows", shape_str(&shape), dtype.itemsize))
         })?;
+        // Zero-width elements (`S0`, `U0`) take no bytes, so the payload cannot bound
+        // their number: cap it instead of materialising trillions of empty strings.
+        if dtype.itemsize == 0 && count > MAX_ZERO_WIDTH_ELEMENTS {
+            return Err(Error::malformed(
+                "array",
+                format!("{} array of shape {} has {count} zero-width elements; refusing", dtype.name(), shape_str(&shape)),
+            ));
+        }
         if raw.len() != expected {
             return Err(Error::malformed(
                 "array",

@@ -135,6 +135,7 @@ fn scalar_text(v: &Value) -> Option<String> {
         Value::Bytes(b) => format!("bytes ({}): b\"{}\"", b.len(), b[..b.len().min(24)].escape_ascii()),
         Value::Class(c) => format!("class {c}"),
         Value::Dtype(d) => format!("dtype {}", d.name()),
+        Value::Recursive(c) => format!("<reference back to the enclosing {c}>"),
         _ => return None,
     })
 }

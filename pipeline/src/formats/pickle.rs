@@ -664,7 +664,8 @@ impl Builder<'_> {
             return Err(malformed(format!("nesting deeper than {} levels", self.max_depth)));
         }
         if self.visiting[id] {
-            return Err(malformed("a container contains itself (recursive structure); not representable"));
+            // A cycle (trimesh's helpers point back at their mesh): cut it with a marker.
+            return Ok(Value::Recursive(self.node_label(id)));
         }
         self.visiting[id] = true;
         let result = self.build_node(id, depth);
@@ -672,6 +673,21 @@ impl Builder<'_> {
         let value = result?;
         self.spend(&value)?;
         Ok(value)
+    }
+
+    /// What a node is, for the marker that cuts a cycle.
+    fn node_label(&self, id: Id) -> String {
+        match &self.nodes[id] {
+            Node::Call { func, .. } => match &self.nodes[*func] {
+                Node::Global { module, name, .. } => class_name(module, name),
+                _ => "object".into(),
+            },
+            Node::List(_) => "list".into(),
+            Node::Dict(_) => "dict".into(),
+            Node::Set(_) => "set".into(),
+            Node::Tuple(_) => "tuple".into(),
+            _ => "value".into(),
+        }
     }
 
     fn build_all(&mut self, ids: &[Id], depth: usize) -> Result<Vec<Value>> {

@@ -25,6 +25,9 @@ pub enum Value {
     Dtype(Dtype),
     /// A reference to an allowed class (`numpy.ndarray`, `torch.FloatStorage`).
     Class(String),
+    /// A reference back to an enclosing container or object (named here): pickles may be
+    /// cyclic, trees are not, so the cycle is cut at this point.
+    Recursive(String),
     /// An instance of an allowed class that is kept as data: `class(*args)` then
     /// `__setstate__(state)`, plus items appended or set on it.
     Object(Box<Object>),
@@ -156,6 +159,7 @@ impl Value {
             Value::Array(a) => a.describe(),
             Value::Dtype(d) => format!("dtype {}", d.name()),
             Value::Class(c) => format!("class {c}"),
+            Value::Recursive(c) => format!("reference back to an enclosing {c}"),
             Value::Object(o) => format!("{} object", o.class),
         }
     }
