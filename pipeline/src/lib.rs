@@ -11,3 +11,4 @@
 
 pub mod formats;
 pub mod hand;
+pub mod posing;

@@ -21,6 +21,7 @@ pub mod npy;
 pub mod npz;
 pub mod pickle;
 pub mod torch;
+pub mod trimesh;
 pub mod value;
 
 pub use access::{At, Csc, Tensor};
