@@ -8,7 +8,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "manidext", version, about = "Hand-object interaction captures to sharded Parquet, and ManiDext training")]
+#[command(
+    name = "manidext",
+    version,
+    about = "Hand-object interaction captures to sharded Parquet, and ManiDext training"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -32,12 +32,14 @@ fn unbuilt_subcommands_say_so_and_fail() {
 
 #[test]
 fn inspect_prints_structure_and_selects_paths() {
-    let out = manidext().arg("inspect").arg(fixture("npy/object_dict.npy")).args(["--path", "right.pose"]).output().unwrap();
+    let out =
+        manidext().arg("inspect").arg(fixture("npy/object_dict.npy")).args(["--path", "right.pose"]).output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("right.pose: ndarray float32 (4, 45) [0.25, 0.25"), "{text}");
 
-    let out = manidext().arg("inspect").arg(fixture("npy/object_dict.npy")).args(["--path", "right.nope"]).output().unwrap();
+    let out =
+        manidext().arg("inspect").arg(fixture("npy/object_dict.npy")).args(["--path", "right.nope"]).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8(out.stderr).unwrap();
     assert!(err.contains("right: no key \"nope\" (has rot, pose, trans, shape, fitting_err)"), "{err}");

@@ -4,7 +4,7 @@
 //! The model is synthetic (random arrays of MANO's shapes and sparsity): throughput
 //! depends only on the sizes, and the real MANO is not shipped.
 
-use pipeline::hand::{ForwardOptions, HandParams, ManoModel, MANO_PARENTS, Orient, Pose, Side};
+use pipeline::hand::{ForwardOptions, HandParams, MANO_PARENTS, ManoModel, Orient, Pose, Side};
 use std::time::Instant;
 
 /// Deterministic pseudo-random numbers in [-1, 1) (SplitMix64).

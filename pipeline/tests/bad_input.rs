@@ -83,7 +83,10 @@ fn npy_lies_and_wrong_magic() {
     let err = npy::read(&tera).unwrap_err().to_string();
     assert!(err.contains("but the payload has 64 bytes"), "{err}");
     // overflowing shapes
-    let huge = npy_with_header("{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296, 4294967296), }", &[]);
+    let huge = npy_with_header(
+        "{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296, 4294967296), }",
+        &[],
+    );
     assert!(npy::read(&huge).unwrap_err().to_string().contains("more elements than can exist"));
     // header length beyond the file, unknown dtypes, structured dtypes, junk headers
     let mut short = good.clone();
@@ -105,7 +108,8 @@ fn npy_lies_and_wrong_magic() {
     let err = npy::read(&bytes("fuzz/npy-zero-width-huge-shape.npy")).unwrap_err().to_string();
     assert!(err.contains("zero-width elements; refusing"), "{err}");
     // invalid UTF-32 (a surrogate) in a <U array
-    let bad_unicode = npy_with_header("{'descr': '<U1', 'fortran_order': False, 'shape': (1,), }", &0xD800u32.to_le_bytes());
+    let bad_unicode =
+        npy_with_header("{'descr': '<U1', 'fortran_order': False, 'shape': (1,), }", &0xD800u32.to_le_bytes());
     assert!(npy::read(&bad_unicode).unwrap_err().to_string().contains("not valid UTF-32"));
     // object payload whose pickle is an int, or whose shape disagrees
     let not_array = npy_with_header("{'descr': '|O', 'fortran_order': False, 'shape': (), }", b"\x80\x02K\x05.");
@@ -119,7 +123,10 @@ fn pickle_err(bytes: &[u8]) -> String {
 #[test]
 fn pickle_attacks() {
     // unknown globals, in both opcodes
-    assert_eq!(pickle_err(b"\x80\x02cos\nsystem\nq\x00."), "pickle: global `os.system` is not on the allow-list (nothing was executed; allow it explicitly only if it is plain data)");
+    assert_eq!(
+        pickle_err(b"\x80\x02cos\nsystem\nq\x00."),
+        "pickle: global `os.system` is not on the allow-list (nothing was executed; allow it explicitly only if it is plain data)"
+    );
     assert!(pickle_err(b"\x80\x04\x8c\x08builtins\x8c\x04eval\x93.").contains("builtins.eval"));
     assert!(pickle_err(b"\x80\x02c__builtin__\ngetattr\n.").contains("__builtin__.getattr"));
     // 10 000-deep nesting: ']' × N then 'a' × (N − 1)
@@ -190,7 +197,11 @@ fn patch_sizes(zip: &[u8], size: impl Fn(u32) -> u32) -> Vec<u8> {
 fn zip_members_with_wrong_sizes() {
     for file in ["npz/stored.npz", "npz/deflated.npz", "torch/torch_layout.pt"] {
         let good = bytes(file);
-        for (label, change) in [("bomb", Box::new(|_: u32| 0x7fff_ffffu32) as Box<dyn Fn(u32) -> u32>), ("short", Box::new(|s| s - 1)), ("long", Box::new(|s| s + 1))] {
+        for (label, change) in [
+            ("bomb", Box::new(|_: u32| 0x7fff_ffffu32) as Box<dyn Fn(u32) -> u32>),
+            ("short", Box::new(|s| s - 1)),
+            ("long", Box::new(|s| s + 1)),
+        ] {
             let bad = patch_sizes(&good, change);
             let err = formats::read(&bad, &PickleOptions::default());
             assert!(err.is_err(), "{file} {label} accepted");

@@ -27,7 +27,8 @@ fn every_plain_dtype_in_both_orders() {
         assert_eq!(array.dtype.itemsize, descr[2..].parse::<usize>().unwrap(), "{file}");
         assert_eq!(array.dtype.big_endian, descr.starts_with('>'), "{file}");
         assert_eq!(array.fortran_order, case["fortran"].as_bool().unwrap(), "{file}");
-        let shape: Vec<usize> = case["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+        let shape: Vec<usize> =
+            case["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
         assert_eq!(array.shape, shape, "{file}");
         let values: Vec<f64> = (0..array.len()).map(|i| array.data.get_f64(i).unwrap()).collect();
         assert_close(&values, &f64s(&case["values"]), 0.0, file);
@@ -120,7 +121,10 @@ fn pickle_protocols_2_to_5() {
         let raw = bytes(&file);
         assert_eq!(raw[1], protocol, "{file} protocol byte");
         let err = formats::pickle::parse(&raw).unwrap_err();
-        assert!(matches!(&err, Error::UnknownGlobal { module, name } if module == "fixtures" && name == "Thing"), "{err}");
+        assert!(
+            matches!(&err, Error::UnknownGlobal { module, name } if module == "fixtures" && name == "Thing"),
+            "{err}"
+        );
 
         let value = formats::pickle::parse_with(&raw, &with_thing(), None).unwrap_or_else(|e| panic!("{file}: {e}"));
         let at = value.at();
@@ -129,10 +133,13 @@ fn pickle_protocols_2_to_5() {
         assert_eq!(at.get("flags").unwrap().value(), &Value::Tuple(vec![Value::Bool(true), Value::Bool(false)]));
         assert_eq!(at.get("int").unwrap().as_i64().unwrap(), tree["int"].as_i64().unwrap());
         let big: Vec<String> = match at.get("big").unwrap().value() {
-            Value::List(items) => items.iter().map(|b| match b {
-                Value::BigInt(b) => b.to_string(),
-                other => panic!("{other:?}"),
-            }).collect(),
+            Value::List(items) => items
+                .iter()
+                .map(|b| match b {
+                    Value::BigInt(b) => b.to_string(),
+                    other => panic!("{other:?}"),
+                })
+                .collect(),
             other => panic!("{other:?}"),
         };
         assert_eq!(big, [tree["big"][0].as_str().unwrap(), tree["big"][1].as_str().unwrap()]);
@@ -196,15 +203,25 @@ fn meshes_keep_vertex_order() {
     let facts = expected();
     let obj = mesh::load(&fixture("mesh/quad.obj")).unwrap();
     assert_eq!(obj.vertices, common::rows3(&facts["obj"]["vertices"]));
-    let faces: Vec<[u32; 3]> = facts["obj"]["faces"].as_array().unwrap().iter().map(|f| {
-        let f = f64s(f);
-        [f[0] as u32, f[1] as u32, f[2] as u32]
-    }).collect();
+    let faces: Vec<[u32; 3]> = facts["obj"]["faces"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            let f = f64s(f);
+            [f[0] as u32, f[1] as u32, f[2] as u32]
+        })
+        .collect();
     assert_eq!(obj.faces, faces);
-    let ply_faces: Vec<[u32; 3]> = facts["ply"]["faces"].as_array().unwrap().iter().map(|f| {
-        let f = f64s(f);
-        [f[0] as u32, f[1] as u32, f[2] as u32]
-    }).collect();
+    let ply_faces: Vec<[u32; 3]> = facts["ply"]["faces"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            let f = f64s(f);
+            [f[0] as u32, f[1] as u32, f[2] as u32]
+        })
+        .collect();
     for file in ["mesh/tet_ascii.ply", "mesh/tet_le.ply", "mesh/tet_be.ply"] {
         let ply = mesh::load(&fixture(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
         assert_eq!(ply.vertices, common::rows3(&facts["ply"]["vertices"]), "{file}");

@@ -13,7 +13,8 @@ fn load(file: &str) -> ManoModel {
 }
 
 fn tips() -> ForwardOptions {
-    let tips: Vec<usize> = expected()["mano"]["tips"].as_array().unwrap().iter().map(|t| t.as_u64().unwrap() as usize).collect();
+    let tips: Vec<usize> =
+        expected()["mano"]["tips"].as_array().unwrap().iter().map(|t| t.as_u64().unwrap() as usize).collect();
     ForwardOptions { flat_hand_mean: false, fingertip_vertices: tips.try_into().unwrap() }
 }
 
@@ -56,7 +57,12 @@ fn matches_numpy_smplx_lbs() {
             };
             let options = ForwardOptions { flat_hand_mean: case["flat_hand_mean"].as_bool().unwrap(), ..tips() };
             let out = model.forward(&params, &options).unwrap();
-            assert_close(&flat(&out.vertices), &flat(&rows3(&case["vertices"])), 1e-12, &format!("{file} case {k} vertices"));
+            assert_close(
+                &flat(&out.vertices),
+                &flat(&rows3(&case["vertices"])),
+                1e-12,
+                &format!("{file} case {k} vertices"),
+            );
             assert_close(&flat(&out.joints), &flat(&rows3(&case["joints"])), 1e-12, &format!("{file} case {k} joints"));
         }
     }
@@ -108,25 +114,38 @@ fn pca_and_hands_mean() {
     let base = HandParams { betas: vec![0.5, -0.2], ..HandParams::zero() };
     for flat_mean in [false, true] {
         let options = ForwardOptions { flat_hand_mean: flat_mean, ..tips() };
-        let pca = model.forward(&HandParams { hand_pose: Pose::Pca(coeffs.clone()), ..base.clone() }, &options).unwrap();
-        let full = model.forward(&HandParams { hand_pose: Pose::AxisAngle(by_hand.clone()), ..base.clone() }, &options).unwrap();
+        let pca =
+            model.forward(&HandParams { hand_pose: Pose::Pca(coeffs.clone()), ..base.clone() }, &options).unwrap();
+        let full = model
+            .forward(&HandParams { hand_pose: Pose::AxisAngle(by_hand.clone()), ..base.clone() }, &options)
+            .unwrap();
         assert_close(&flat(&pca.vertices), &flat(&full.vertices), 1e-14, "PCA vs decoded axis-angle");
     }
     // flat_hand_mean = false adds hands_mean
     let pose: Vec<f64> = (0..45).map(|i| (f64::from(i) * 0.11).cos() * 0.3).collect();
     let with_mean: Vec<f64> = pose.iter().zip(&model.hands_mean).map(|(p, m)| p + m).collect();
     let relative = model
-        .forward(&HandParams { hand_pose: Pose::AxisAngle(pose), ..base.clone() }, &ForwardOptions { flat_hand_mean: false, ..tips() })
+        .forward(
+            &HandParams { hand_pose: Pose::AxisAngle(pose), ..base.clone() },
+            &ForwardOptions { flat_hand_mean: false, ..tips() },
+        )
         .unwrap();
     let absolute = model
-        .forward(&HandParams { hand_pose: Pose::AxisAngle(with_mean.clone()), ..base.clone() }, &ForwardOptions { flat_hand_mean: true, ..tips() })
+        .forward(
+            &HandParams { hand_pose: Pose::AxisAngle(with_mean.clone()), ..base.clone() },
+            &ForwardOptions { flat_hand_mean: true, ..tips() },
+        )
         .unwrap();
     assert_close(&flat(&relative.vertices), &flat(&absolute.vertices), 1e-14, "hands_mean added");
     // rotation matrices give the same hand as their axis-angle
     let matrices: Vec<Matrix3<f64>> = with_mean.chunks(3).map(|r| rodrigues([r[0], r[1], r[2]])).collect();
     let as_matrices = model
         .forward(
-            &HandParams { hand_pose: Pose::Matrices(matrices), global_orient: Orient::Matrix(Matrix3::identity()), ..base },
+            &HandParams {
+                hand_pose: Pose::Matrices(matrices),
+                global_orient: Orient::Matrix(Matrix3::identity()),
+                ..base
+            },
             &ForwardOptions { flat_hand_mean: false, ..tips() },
         )
         .unwrap();
@@ -139,11 +158,18 @@ fn joints_follow_forward_kinematics() {
     let betas = vec![1.0, -0.5, 0.25];
     let pose: Vec<f64> = (0..45).map(|i| ((f64::from(i) * 1.7).sin()) * 0.6).collect();
     let root = [0.4, 0.2, -0.9];
-    let params = HandParams { betas: betas.clone(), global_orient: Orient::AxisAngle(root), hand_pose: Pose::AxisAngle(pose.clone()), transl: [0.1, 0.2, 0.3] };
+    let params = HandParams {
+        betas: betas.clone(),
+        global_orient: Orient::AxisAngle(root),
+        hand_pose: Pose::AxisAngle(pose.clone()),
+        transl: [0.1, 0.2, 0.3],
+    };
     let options = ForwardOptions { flat_hand_mean: true, ..tips() };
     let out = model.forward(&params, &options).unwrap();
     let rest = model.rest_joints(&betas).unwrap();
-    let local = |j: usize| if j == 0 { rodrigues(root) } else { rodrigues([pose[3 * j - 3], pose[3 * j - 2], pose[3 * j - 1]]) };
+    let local = |j: usize| {
+        if j == 0 { rodrigues(root) } else { rodrigues([pose[3 * j - 3], pose[3 * j - 2], pose[3 * j - 1]]) }
+    };
     let mut world = vec![Matrix3::identity(); 16];
     for j in 0..16 {
         world[j] = match MANO_PARENTS[j] {
@@ -170,9 +196,14 @@ fn joints_follow_forward_kinematics() {
 
 #[test]
 fn left_shapedirs_fix_is_an_option() {
-    let left = |fix| ManoModel::load(&fixture("mano/mano.npz"), &LoadOptions { side: Some(Side::Left), fix_left_shapedirs: fix }).unwrap();
+    let left = |fix| {
+        ManoModel::load(&fixture("mano/mano.npz"), &LoadOptions { side: Some(Side::Left), fix_left_shapedirs: fix })
+            .unwrap()
+    };
     let (plain, fixed) = (left(false), left(true));
-    let right = ManoModel::load(&fixture("mano/mano.npz"), &LoadOptions { side: Some(Side::Right), fix_left_shapedirs: true }).unwrap();
+    let right =
+        ManoModel::load(&fixture("mano/mano.npz"), &LoadOptions { side: Some(Side::Right), fix_left_shapedirs: true })
+            .unwrap();
     assert_eq!(plain.shapedirs, right.shapedirs, "fix off by default / never on the right hand");
     let b = plain.num_betas;
     for v in 0..plain.num_vertices() {
@@ -190,12 +221,27 @@ fn left_shapedirs_fix_is_an_option() {
 fn bad_models_and_parameters() {
     let err = ManoModel::load(&fixture("mano/mano.npz"), &LoadOptions::default()).unwrap_err().to_string();
     assert!(err.contains("cannot tell the hand side"), "{err}");
-    let err = ManoModel::load(&fixture("npy/object_dict.npy"), &LoadOptions { side: Some(Side::Left), ..LoadOptions::default() }).unwrap_err().to_string();
+    let err = ManoModel::load(
+        &fixture("npy/object_dict.npy"),
+        &LoadOptions { side: Some(Side::Left), ..LoadOptions::default() },
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("object_dict.npy") && err.contains("no key \"v_template\""), "{err}");
     let model = load("mano/mano.npz");
     assert!(model.forward(&HandParams { betas: vec![0.0; 11], ..HandParams::zero() }, &tips()).is_err());
-    assert!(model.forward(&HandParams { hand_pose: Pose::AxisAngle(vec![0.0; 44]), ..HandParams::zero() }, &tips()).is_err());
-    assert!(model.forward(&HandParams::zero(), &ForwardOptions::default()).unwrap_err().to_string().contains("fingertip vertex 744"));
+    assert!(
+        model
+            .forward(&HandParams { hand_pose: Pose::AxisAngle(vec![0.0; 44]), ..HandParams::zero() }, &tips())
+            .is_err()
+    );
+    assert!(
+        model
+            .forward(&HandParams::zero(), &ForwardOptions::default())
+            .unwrap_err()
+            .to_string()
+            .contains("fingertip vertex 744")
+    );
     assert_eq!(Side::from_file_name(std::path::Path::new("/m/MANO_LEFT.pkl")), Some(Side::Left));
     assert_eq!(Side::from_file_name(std::path::Path::new("MANO_RIGHT.npz")), Some(Side::Right));
 }

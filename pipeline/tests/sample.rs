@@ -52,11 +52,16 @@ fn stand_in_hand_is_a_closed_oriented_surface_open_at_the_wrist() {
         let mut directed = HashSet::new();
         for f in &model.faces {
             for k in 0..3 {
-                assert!(directed.insert((f[k], f[(k + 1) % 3])), "edge used twice in one direction: inconsistent orientation");
+                assert!(
+                    directed.insert((f[k], f[(k + 1) % 3])),
+                    "edge used twice in one direction: inconsistent orientation"
+                );
             }
         }
-        let boundary: Vec<(u32, u32)> = directed.iter().copied().filter(|&(a, b)| !directed.contains(&(b, a))).collect();
-        let rim: HashSet<u32> = facts["hand_model"]["wrist_ring"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+        let boundary: Vec<(u32, u32)> =
+            directed.iter().copied().filter(|&(a, b)| !directed.contains(&(b, a))).collect();
+        let rim: HashSet<u32> =
+            facts["hand_model"]["wrist_ring"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
         let on_boundary: HashSet<u32> = boundary.iter().map(|e| e.0).collect();
         assert_eq!(on_boundary, rim, "the only open edges are the wrist opening");
         assert_eq!(boundary.len(), rim.len(), "the wrist opening is one simple loop");
@@ -93,7 +98,8 @@ fn stand_in_hand_is_a_closed_oriented_surface_open_at_the_wrist() {
         // PCA rows orthonormal, non-trivial shape and pose blend shapes
         for i in 0..45 {
             for j in 0..45 {
-                let d: f64 = (0..45).map(|k| model.hands_components[i * 45 + k] * model.hands_components[j * 45 + k]).sum();
+                let d: f64 =
+                    (0..45).map(|k| model.hands_components[i * 45 + k] * model.hands_components[j * 45 + k]).sum();
                 assert!((d - f64::from(u8::from(i == j))).abs() < 1e-9);
             }
         }
@@ -106,8 +112,18 @@ fn stand_in_hand_is_a_closed_oriented_surface_open_at_the_wrist() {
 fn flexing_every_finger_joint_60_degrees_closes_the_hand() {
     let hands = hands();
     let facts = facts();
-    let palm_ids: Vec<usize> = facts["hand_model"]["palm_front_vertices"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
-    let chain_of = |j: usize| ["index", "index", "index", "middle", "middle", "middle", "pinky", "pinky", "pinky", "ring", "ring", "ring", "thumb", "thumb", "thumb"][j];
+    let palm_ids: Vec<usize> = facts["hand_model"]["palm_front_vertices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    let chain_of = |j: usize| {
+        [
+            "index", "index", "index", "middle", "middle", "middle", "pinky", "pinky", "pinky", "ring", "ring", "ring",
+            "thumb", "thumb", "thumb",
+        ][j]
+    };
     for side in ["left", "right"] {
         let model = model_for(&hands, side);
         let axes = &facts["hand_model"]["flexion_axes"][side];
@@ -118,8 +134,10 @@ fn flexing_every_finger_joint_60_degrees_closes_the_hand() {
         }
         let options = ForwardOptions { flat_hand_mean: true, ..ForwardOptions::default() };
         let rest = model.forward(&HandParams::zero(), &options).unwrap();
-        let flexed = model.forward(&HandParams { hand_pose: Pose::AxisAngle(pose), ..HandParams::zero() }, &options).unwrap();
-        let palm = palm_ids.iter().fold(Vector3::zeros(), |acc, &i| acc + Vector3::from(rest.vertices[i])) / palm_ids.len() as f64;
+        let flexed =
+            model.forward(&HandParams { hand_pose: Pose::AxisAngle(pose), ..HandParams::zero() }, &options).unwrap();
+        let palm = palm_ids.iter().fold(Vector3::zeros(), |acc, &i| acc + Vector3::from(rest.vertices[i]))
+            / palm_ids.len() as f64;
         for tip in 16..21 {
             let before = (Vector3::from(rest.joints[tip]) - palm).norm();
             let after = (Vector3::from(flexed.joints[tip]) - palm).norm();
@@ -222,11 +240,16 @@ fn grab_sample_matches_the_recorded_positions() {
                     hand_pose: Pose::AxisAngle(fullpose.row(k).to_vec()),
                     transl: v3(tr.row(k)),
                 };
-                let out = model.forward(&hp, &ForwardOptions { flat_hand_mean: true, ..ForwardOptions::default() }).unwrap();
+                let out =
+                    model.forward(&hp, &ForwardOptions { flat_hand_mean: true, ..ForwardOptions::default() }).unwrap();
                 check_vertices(&out.vertices, &want[side]["vertices"], &format!("{file} frame {k} {side}"));
             }
             let pose = posing::grab_object(v3(orient.row(k)), v3(transl.row(k)));
-            check_vertices(&pose.apply_all(&object_mesh.vertices), &want["object"], &format!("{file} frame {k} object"));
+            check_vertices(
+                &pose.apply_all(&object_mesh.vertices),
+                &want["object"],
+                &format!("{file} frame {k} object"),
+            );
         }
     }
 }
@@ -240,7 +263,11 @@ fn hoi4d_sample_matches_the_recorded_positions() {
     // trimesh objects are refused unless asked for
     assert!(torch::read(&bytes).unwrap_err().to_string().contains("trimesh.base.Trimesh"));
     let value = torch::read_with(&bytes, &trimesh::pickle_options()).unwrap();
-    let tests: Vec<String> = std::fs::read_to_string(data("sample/hoi4d/list/pliers_list_test.txt")).unwrap().lines().map(str::to_owned).collect();
+    let tests: Vec<String> = std::fs::read_to_string(data("sample/hoi4d/list/pliers_list_test.txt"))
+        .unwrap()
+        .lines()
+        .map(str::to_owned)
+        .collect();
     for seq in facts["hoi4d"].as_array().unwrap() {
         let video = seq["video"].as_str().unwrap();
         assert_eq!(tests.iter().any(|t| t == video), seq["instance"] == "N07", "{video} split list");
@@ -257,8 +284,14 @@ fn hoi4d_sample_matches_the_recorded_positions() {
             let k: usize = frame.parse().unwrap();
             let t = theta.row(k);
             let transl: Vec<f64> = wrist.row(k).iter().zip(j0).map(|(w, j)| w - j).collect();
-            let hp = HandParams { betas: betas.clone(), global_orient: Orient::AxisAngle(v3(&t[..3])), hand_pose: Pose::AxisAngle(t[3..].to_vec()), transl: v3(&transl) };
-            let out = model.forward(&hp, &ForwardOptions { flat_hand_mean: true, ..ForwardOptions::default() }).unwrap();
+            let hp = HandParams {
+                betas: betas.clone(),
+                global_orient: Orient::AxisAngle(v3(&t[..3])),
+                hand_pose: Pose::AxisAngle(t[3..].to_vec()),
+                transl: v3(&transl),
+            };
+            let out =
+                model.forward(&hp, &ForwardOptions { flat_hand_mean: true, ..ForwardOptions::default() }).unwrap();
             check_vertices(&out.vertices, &want["right"]["vertices"], &format!("{video} frame {k}"));
             // hand_trans is the wrist joint: the posed J0 lands on it
             assert_close(&out.joints[0], wrist.row(k), 1e-6, "wrist");

@@ -99,7 +99,11 @@ impl<'a> At<'a> {
     }
 
     fn child(&self, value: &'a Value, step: &str) -> At<'a> {
-        let path = if self.path.is_empty() || step.starts_with('[') { format!("{}{step}", self.path) } else { format!("{}.{step}", self.path) };
+        let path = if self.path.is_empty() || step.starts_with('[') {
+            format!("{}{step}", self.path)
+        } else {
+            format!("{}.{step}", self.path)
+        };
         At { value, path }
     }
 
@@ -112,7 +116,11 @@ impl<'a> At<'a> {
         let mut v = self.value;
         for _ in 0..MAX_WRAPPER_DEPTH {
             match v {
-                Value::Array(NdArray { data: ArrayData::Object(items), shape, .. }) if shape.is_empty() && items.len() == 1 => v = &items[0],
+                Value::Array(NdArray { data: ArrayData::Object(items), shape, .. })
+                    if shape.is_empty() && items.len() == 1 =>
+                {
+                    v = &items[0]
+                }
                 _ => break,
             }
         }
@@ -136,7 +144,8 @@ impl<'a> At<'a> {
     pub fn get(&self, key: &str) -> Result<At<'a>> {
         self.opt(key).ok_or_else(|| {
             let keys = self.keys();
-            let available = if keys.is_empty() { format!("nothing: it is {}", self.item().kind_name()) } else { keys.join(", ") };
+            let available =
+                if keys.is_empty() { format!("nothing: it is {}", self.item().kind_name()) } else { keys.join(", ") };
             Error::Missing { path: self.path().to_owned(), key: format!("key {key:?}"), available }
         })
     }
@@ -158,12 +167,16 @@ impl<'a> At<'a> {
 
     /// A dict item under a non-string key (HOI4D's `obj` is keyed by ints).
     pub fn get_int_key(&self, key: i64) -> Result<At<'a>> {
-        if let Value::Dict(items) = self.item() {
-            if let Some((_, v)) = items.iter().find(|(k, _)| matches!(k, Value::Int(i) if *i == key)) {
-                return Ok(self.child(v, &format!("[{key}]")));
-            }
+        if let Value::Dict(items) = self.item()
+            && let Some((_, v)) = items.iter().find(|(k, _)| matches!(k, Value::Int(i) if *i == key))
+        {
+            return Ok(self.child(v, &format!("[{key}]")));
         }
-        Err(Error::Missing { path: self.path().to_owned(), key: format!("key {key}"), available: self.keys().join(", ") })
+        Err(Error::Missing {
+            path: self.path().to_owned(),
+            key: format!("key {key}"),
+            available: self.keys().join(", "),
+        })
     }
 
     /// Element `i` of a list, tuple or object array.
@@ -198,7 +211,9 @@ impl<'a> At<'a> {
     pub fn as_str(&self) -> Result<String> {
         match self.item() {
             Value::Str(s) => Ok(s.clone()),
-            Value::Bytes(b) => String::from_utf8(b.clone()).map_err(|_| self.unexpected("a string", "bytes that are not UTF-8")),
+            Value::Bytes(b) => {
+                String::from_utf8(b.clone()).map_err(|_| self.unexpected("a string", "bytes that are not UTF-8"))
+            }
             Value::Array(NdArray { data: ArrayData::Str(v), shape, .. }) if shape.is_empty() => Ok(v[0].clone()),
             Value::Array(NdArray { data: ArrayData::Bytes(v), shape, .. }) if shape.is_empty() => {
                 String::from_utf8(v[0].clone()).map_err(|_| self.unexpected("a string", "bytes that are not UTF-8"))
@@ -213,7 +228,9 @@ impl<'a> At<'a> {
             Value::Int(i) => Ok(*i as f64),
             Value::Float(f) => Ok(*f),
             Value::Bool(b) => Ok(f64::from(u8::from(*b))),
-            Value::Array(a) if a.len() == 1 => a.data.get_f64(0).ok_or_else(|| self.unexpected("a number", a.describe())),
+            Value::Array(a) if a.len() == 1 => {
+                a.data.get_f64(0).ok_or_else(|| self.unexpected("a number", a.describe()))
+            }
             other => Err(self.unexpected("a number", other.kind_name())),
         }
     }
@@ -223,7 +240,9 @@ impl<'a> At<'a> {
         let wide = match self.item() {
             Value::Int(i) => i128::from(*i),
             Value::Bool(b) => i128::from(u8::from(*b)),
-            Value::Array(a) if a.len() == 1 => a.data.get_int(0).ok_or_else(|| self.unexpected("an integer", a.describe()))?,
+            Value::Array(a) if a.len() == 1 => {
+                a.data.get_int(0).ok_or_else(|| self.unexpected("an integer", a.describe()))?
+            }
             other => return Err(self.unexpected("an integer", other.kind_name())),
         };
         i64::try_from(wide).map_err(|_| self.unexpected("an integer that fits 64 bits", wide.to_string()))
@@ -240,7 +259,9 @@ impl<'a> At<'a> {
     /// The array this value stands for, through 0-d object arrays, chumpy objects and
     /// sparse matrices.
     pub fn array(&self) -> Result<Cow<'a, NdArray>> {
-        resolve_array(self.item(), 0).map_err(|found| self.unexpected("an array", found))?.ok_or_else(|| self.unexpected("an array", self.item().kind_name()))
+        resolve_array(self.item(), 0)
+            .map_err(|found| self.unexpected("an array", found))?
+            .ok_or_else(|| self.unexpected("an array", self.item().kind_name()))
     }
 
     /// A float array (float16/32/64) as f64, any shape.
@@ -289,7 +310,9 @@ impl<'a> At<'a> {
     /// A scipy `csc_matrix`.
     pub fn as_csc(&self) -> Result<Csc> {
         match self.item() {
-            Value::Object(o) if is_csc(&o.class) => csc_from_object(o).map_err(|m| self.unexpected("a valid csc_matrix", m)),
+            Value::Object(o) if is_csc(&o.class) => {
+                csc_from_object(o).map_err(|m| self.unexpected("a valid csc_matrix", m))
+            }
             other => Err(self.unexpected("a scipy csc_matrix", other.kind_name())),
         }
     }
@@ -314,7 +337,13 @@ fn usize_items(v: &Value, what: &str) -> Result<Vec<usize>, String> {
         None => return Err(format!("{what} is {}", v.kind_name())),
     };
     (0..array.len())
-        .map(|i| array.data.get_int(i).and_then(|x| usize::try_from(x).ok()).ok_or_else(|| format!("{what} holds a non-index value")))
+        .map(|i| {
+            array
+                .data
+                .get_int(i)
+                .and_then(|x| usize::try_from(x).ok())
+                .ok_or_else(|| format!("{what} holds a non-index value"))
+        })
         .collect()
 }
 
@@ -329,11 +358,22 @@ fn csc_from_object(o: &Object) -> Result<Csc, String> {
         _ => return Err("csc_matrix shape is not a pair".into()),
     };
     let data_array = resolve_array(field("data")?, 0)?.ok_or("csc_matrix data is not an array")?;
-    let data: Vec<f64> = (0..data_array.len()).map(|i| data_array.data.get_f64(i).ok_or("csc_matrix data is not numeric")).collect::<Result<_, _>>()?;
+    let data: Vec<f64> = (0..data_array.len())
+        .map(|i| data_array.data.get_f64(i).ok_or("csc_matrix data is not numeric"))
+        .collect::<Result<_, _>>()?;
     let indices = usize_items(field("indices")?, "indices")?;
     let indptr = usize_items(field("indptr")?, "indptr")?;
-    if indptr.len() != cols + 1 || indptr.windows(2).any(|w| w[0] > w[1]) || indptr.last() != Some(&data.len()) || indices.len() != data.len() {
-        return Err(format!("inconsistent csc structure (shape {rows}x{cols}, {} values, {} indices, {} indptr)", data.len(), indices.len(), indptr.len()));
+    if indptr.len() != cols + 1
+        || indptr.windows(2).any(|w| w[0] > w[1])
+        || indptr.last() != Some(&data.len())
+        || indices.len() != data.len()
+    {
+        return Err(format!(
+            "inconsistent csc structure (shape {rows}x{cols}, {} values, {} indices, {} indptr)",
+            data.len(),
+            indices.len(),
+            indptr.len()
+        ));
     }
     if indices.iter().any(|&r| r >= rows) {
         return Err("row index out of range".into());
@@ -374,7 +414,13 @@ fn resolve_array(v: &Value, depth: usize) -> Result<Option<Cow<'_, NdArray>>, St
                 let a = resolve_array(a, depth + 1)?.ok_or("chumpy Select's a is not an array")?;
                 let idxs = usize_items(o.attr("idxs").ok_or("chumpy Select without idxs")?, "idxs")?;
                 let shape = match o.attr("preferred_shape") {
-                    Some(Value::Tuple(d)) => d.iter().map(|x| match x { Value::Int(i) if *i >= 0 => Ok(*i as usize), _ => Err("bad preferred_shape".to_string()) }).collect::<Result<Vec<_>, _>>()?,
+                    Some(Value::Tuple(d)) => d
+                        .iter()
+                        .map(|x| match x {
+                            Value::Int(i) if *i >= 0 => Ok(*i as usize),
+                            _ => Err("bad preferred_shape".to_string()),
+                        })
+                        .collect::<Result<Vec<_>, _>>()?,
                     _ => vec![idxs.len()],
                 };
                 if element_count(&shape).map_err(|e| e.to_string())? != idxs.len() {
@@ -399,7 +445,13 @@ fn resolve_array(v: &Value, depth: usize) -> Result<Option<Cow<'_, NdArray>>, St
                 }
                 let data = ArrayData::F64(csc.to_dense());
                 let dtype = super::array::Dtype::F64;
-                Ok(Some(Cow::Owned(NdArray { dtype, shape: vec![csc.rows, csc.cols], data, fortran_order: false, subclass: None })))
+                Ok(Some(Cow::Owned(NdArray {
+                    dtype,
+                    shape: vec![csc.rows, csc.cols],
+                    data,
+                    fortran_order: false,
+                    subclass: None,
+                })))
             }
             _ => Ok(None),
         },

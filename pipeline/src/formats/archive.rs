@@ -15,7 +15,8 @@ pub struct Archive<'a> {
 
 impl<'a> Archive<'a> {
     pub fn new(bytes: &'a [u8], format: &'static str) -> Result<Self> {
-        let zip = zip::ZipArchive::new(Cursor::new(bytes)).map_err(|e| Error::malformed(format, format!("not a readable zip archive ({e})")))?;
+        let zip = zip::ZipArchive::new(Cursor::new(bytes))
+            .map_err(|e| Error::malformed(format, format!("not a readable zip archive ({e})")))?;
         Ok(Archive { zip, format, file_len: bytes.len() as u64 })
     }
 
@@ -23,8 +24,10 @@ impl<'a> Archive<'a> {
     pub fn names_in_order(&mut self) -> Result<Vec<String>> {
         (0..self.zip.len())
             .map(|i| {
-                let file = self.zip.by_index_raw(i).map_err(|e| Error::malformed(self.format, format!("member {i}: {e}")))?;
-                let name = file.name().map_err(|e| Error::malformed(self.format, format!("member {i}: bad name ({e})")))?;
+                let file =
+                    self.zip.by_index_raw(i).map_err(|e| Error::malformed(self.format, format!("member {i}: {e}")))?;
+                let name =
+                    file.name().map_err(|e| Error::malformed(self.format, format!("member {i}: bad name ({e})")))?;
                 Ok(name.into_owned())
             })
             .collect()
@@ -42,7 +45,8 @@ impl<'a> Archive<'a> {
             return Err(bad(format!("compressed size {compressed} exceeds the archive size {file_len}")));
         }
         let stored = file.compression() == zip::CompressionMethod::Stored;
-        let plausible = if stored { compressed } else { compressed.saturating_mul(MAX_DEFLATE_RATIO).saturating_add(1024) };
+        let plausible =
+            if stored { compressed } else { compressed.saturating_mul(MAX_DEFLATE_RATIO).saturating_add(1024) };
         if size > plausible {
             return Err(bad(format!("declares {size} bytes from {compressed} compressed bytes")));
         }

@@ -48,11 +48,7 @@ impl Dtype {
         let mut chars = rest.chars();
         let code = chars.next().ok_or_else(bad)?;
         let digits = chars.as_str();
-        let number: Option<usize> = if digits.is_empty() {
-            None
-        } else {
-            Some(digits.parse().map_err(|_| bad())?)
-        };
+        let number: Option<usize> = if digits.is_empty() { None } else { Some(digits.parse().map_err(|_| bad())?) };
         let (kind, itemsize) = match (code, number) {
             ('b', Some(1)) | ('?', None) => (Kind::Bool, 1),
             ('i', Some(n @ (1 | 2 | 4 | 8))) => (Kind::Int, n),
@@ -282,7 +278,11 @@ impl NdArray {
         if dtype.itemsize == 0 && count > MAX_ZERO_WIDTH_ELEMENTS {
             return Err(Error::malformed(
                 "array",
-                format!("{} array of shape {} has {count} zero-width elements; refusing", dtype.name(), shape_str(&shape)),
+                format!(
+                    "{} array of shape {} has {count} zero-width elements; refusing",
+                    dtype.name(),
+                    shape_str(&shape)
+                ),
             ));
         }
         if raw.len() != expected {
@@ -333,7 +333,10 @@ impl NdArray {
                         let end = units.iter().rposition(|&u| u != 0).map_or(0, |p| p + 1);
                         let s: Option<String> = units[..end].iter().map(|&u| char::from_u32(u)).collect();
                         strings.push(s.ok_or_else(|| {
-                            Error::malformed("array", format!("element {index} of a {} array is not valid UTF-32", dtype.name()))
+                            Error::malformed(
+                                "array",
+                                format!("element {index} of a {} array is not valid UTF-32", dtype.name()),
+                            )
                         })?);
                     }
                 }

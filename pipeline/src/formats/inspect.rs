@@ -4,8 +4,8 @@
 use super::access::At;
 use super::array::{ArrayData, NdArray, shape_str};
 use super::error::{Error, Result};
-use super::value::Value;
 use super::pickle::is_allowed;
+use super::value::Value;
 use super::{Container, PickleOptions, mesh};
 use std::fmt::Write;
 use std::path::Path;
@@ -32,7 +32,13 @@ pub fn inspect_file(path: &Path, select: Option<&str>, options: &InspectOptions)
     let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     if matches!(ext.as_deref(), Some("obj" | "ply")) {
         let m = mesh::load(path)?;
-        return Ok(format!("{}: {} mesh, {} vertices, {} triangles\n", path.display(), ext.unwrap_or_default(), m.vertices.len(), m.faces.len()));
+        return Ok(format!(
+            "{}: {} mesh, {} vertices, {} triangles\n",
+            path.display(),
+            ext.unwrap_or_default(),
+            m.vertices.len(),
+            m.faces.len()
+        ));
     }
     let bytes = super::read_file(path)?;
     // Permissive: unknown classes are shown (as data) rather than refused; nothing runs.
@@ -66,7 +72,9 @@ pub fn select_path<'a>(value: &'a Value, path: &str) -> Result<At<'a>> {
         at = match at.opt(step) {
             Some(next) => next,
             None => match step.parse::<i64>() {
-                Ok(i) => at.get_int_key(i).or_else(|_| usize::try_from(i).map_err(|_| bad_step(&at, step)).and_then(|u| at.index(u)))?,
+                Ok(i) => at
+                    .get_int_key(i)
+                    .or_else(|_| usize::try_from(i).map_err(|_| bad_step(&at, step)).and_then(|u| at.index(u)))?,
                 Err(_) => at.get(step)?,
             },
         };
@@ -126,12 +134,20 @@ fn key_label(k: &Value) -> String {
 fn scalar_text(v: &Value) -> Option<String> {
     Some(match v {
         Value::None => "None".into(),
-        Value::Bool(b) => if *b { "True".into() } else { "False".into() },
+        Value::Bool(b) => {
+            if *b {
+                "True".into()
+            } else {
+                "False".into()
+            }
+        }
         Value::Int(i) => i.to_string(),
         Value::BigInt(b) => format!("{b} (big int)"),
         Value::Float(f) => format!("{f}"),
         Value::Str(s) if s.chars().count() <= 80 => format!("{s:?}"),
-        Value::Str(s) => format!("str of {} characters: {:?}…", s.chars().count(), s.chars().take(40).collect::<String>()),
+        Value::Str(s) => {
+            format!("str of {} characters: {:?}…", s.chars().count(), s.chars().take(40).collect::<String>())
+        }
         Value::Bytes(b) => format!("bytes ({}): b\"{}\"", b.len(), b[..b.len().min(24)].escape_ascii()),
         Value::Class(c) => format!("class {c}"),
         Value::Dtype(d) => format!("dtype {}", d.name()),
@@ -179,7 +195,8 @@ fn describe(v: &Value, label: &str, depth: usize, o: &InspectOptions, out: &mut 
                     list_items(items, depth, o, out);
                 }
             } else {
-                writeln!(out, "{label}: ndarray {}{notes}{}", a.describe(), array_values(a, o.max_values)).expect("string");
+                writeln!(out, "{label}: ndarray {}{notes}{}", a.describe(), array_values(a, o.max_values))
+                    .expect("string");
             }
         }
         Value::Tuple(items) | Value::List(items) | Value::Set(items) => {
@@ -188,7 +205,8 @@ fn describe(v: &Value, label: &str, depth: usize, o: &InspectOptions, out: &mut 
                 Value::List(_) => "list",
                 _ => "set",
             };
-            let all_scalar = items.iter().all(|i| matches!(i, Value::Int(_) | Value::Float(_) | Value::Bool(_) | Value::None));
+            let all_scalar =
+                items.iter().all(|i| matches!(i, Value::Int(_) | Value::Float(_) | Value::Bool(_) | Value::None));
             if all_scalar && items.len() <= 16 {
                 let parts: Vec<String> = items.iter().filter_map(scalar_text).collect();
                 writeln!(out, "{label}: {kind} ({})", parts.join(", ")).expect("string");

@@ -31,7 +31,9 @@ fn fan(polygon: &[u32], faces: &mut Vec<[u32; 3]>) {
 }
 
 fn check_indices(faces: &[[u32; 3]], vertex_count: usize, format: &'static str) -> Result<()> {
-    if let Some((face, &index)) = faces.iter().enumerate().find_map(|(i, f)| f.iter().find(|&&v| v as usize >= vertex_count).map(|v| (i, v))) {
+    if let Some((face, &index)) =
+        faces.iter().enumerate().find_map(|(i, f)| f.iter().find(|&&v| v as usize >= vertex_count).map(|v| (i, v)))
+    {
         return Err(Error::malformed(format, format!("face {face} uses vertex {index}, the mesh has {vertex_count}")));
     }
     Ok(())
@@ -63,14 +65,21 @@ pub fn read_obj(bytes: &[u8]) -> Result<Mesh> {
             Some("f") => {
                 polygon.clear();
                 for token in fields {
-                    let index: i64 = token.split('/').next().and_then(|t| t.parse().ok()).ok_or_else(|| bad("face index is not an integer"))?;
+                    let index: i64 = token
+                        .split('/')
+                        .next()
+                        .and_then(|t| t.parse().ok())
+                        .ok_or_else(|| bad("face index is not an integer"))?;
                     let resolved = match index {
                         i if i > 0 => i - 1,
                         i if i < 0 => mesh.vertices.len() as i64 + i,
                         _ => return Err(bad("face index 0 (OBJ counts from 1)")),
                     };
                     if resolved < 0 || resolved >= mesh.vertices.len() as i64 {
-                        return Err(bad(&format!("face uses vertex {index}, only {} defined so far", mesh.vertices.len())));
+                        return Err(bad(&format!(
+                            "face uses vertex {index}, only {} defined so far",
+                            mesh.vertices.len()
+                        )));
                     }
                     polygon.push(resolved as u32);
                 }
@@ -167,7 +176,9 @@ impl Body<'_> {
                 return Err(Error::malformed("ply", "truncated: the body ends before the declared elements"));
             }
             let token = std::str::from_utf8(&self.bytes[start..self.pos]).unwrap_or("");
-            return token.parse().map_err(|_| Error::malformed("ply", format!("{token:?} at byte {start} is not a number")));
+            return token
+                .parse()
+                .map_err(|_| Error::malformed("ply", format!("{token:?} at byte {start} is not a number")));
         }
         let n = kind.size();
         if self.remaining() < n {
@@ -203,10 +214,8 @@ pub fn read_ply(bytes: &[u8]) -> Result<Mesh> {
         return Err(bad("not a PLY file (no 'ply' magic line)".into()));
     }
     let marker = b"end_header";
-    let header_end = bytes
-        .windows(marker.len())
-        .position(|w| w == marker)
-        .ok_or_else(|| bad("no end_header line".into()))?;
+    let header_end =
+        bytes.windows(marker.len()).position(|w| w == marker).ok_or_else(|| bad("no end_header line".into()))?;
     let mut body_start = header_end + marker.len();
     if bytes.get(body_start) == Some(&b'\r') {
         body_start += 1;
@@ -231,7 +240,8 @@ pub fn read_ply(bytes: &[u8]) -> Result<Mesh> {
             }
             Some("element") => {
                 let name = f.next().ok_or_else(|| bad("element without a name".into()))?.to_owned();
-                let count = f.next().and_then(|c| c.parse().ok()).ok_or_else(|| bad(format!("element {name} has no count")))?;
+                let count =
+                    f.next().and_then(|c| c.parse().ok()).ok_or_else(|| bad(format!("element {name} has no count")))?;
                 elements.push(Element { name, count, properties: Vec::new() });
             }
             Some("property") => {
@@ -263,14 +273,27 @@ pub fn read_ply(bytes: &[u8]) -> Result<Mesh> {
         let min_record: usize = if encoding == Encoding::Ascii {
             1
         } else {
-            element.properties.iter().map(|p| match p { Property::Scalar { kind, .. } => kind.size(), Property::List { count, .. } => count.size() }).sum::<usize>().max(1)
+            element
+                .properties
+                .iter()
+                .map(|p| match p {
+                    Property::Scalar { kind, .. } => kind.size(),
+                    Property::List { count, .. } => count.size(),
+                })
+                .sum::<usize>()
+                .max(1)
         };
         if element.count > body.remaining() / min_record {
-            return Err(bad(format!("element {} declares {} records, more than the file can hold", element.name, element.count)));
+            return Err(bad(format!(
+                "element {} declares {} records, more than the file can hold",
+                element.name, element.count
+            )));
         }
         let is_vertex = element.name == "vertex";
         let is_face = element.name == "face";
-        let position = |axis: &str| element.properties.iter().position(|p| matches!(p, Property::Scalar { name, .. } if name == axis));
+        let position = |axis: &str| {
+            element.properties.iter().position(|p| matches!(p, Property::Scalar { name, .. } if name == axis))
+        };
         let xyz = [position("x"), position("y"), position("z")];
         if is_vertex && xyz.iter().any(Option::is_none) {
             return Err(bad("vertex element lacks x, y or z".into()));

@@ -74,7 +74,9 @@ pub fn read(bytes: &[u8], options: &PickleOptions) -> Result<(Container, Value)>
     let container = detect(bytes)?;
     let value = match container {
         Container::Npy => Value::Array(npy::read_with(bytes, options)?),
-        Container::Npz => Value::Dict(npz::read_with(bytes, options)?.into_iter().map(|(k, a)| (Value::Str(k), Value::Array(a))).collect()),
+        Container::Npz => Value::Dict(
+            npz::read_with(bytes, options)?.into_iter().map(|(k, a)| (Value::Str(k), Value::Array(a))).collect(),
+        ),
         Container::Pickle => pickle::parse_with(bytes, options, None)?,
         Container::Torch => torch::read_with(bytes, options)?,
     };

@@ -29,7 +29,11 @@ fn malformed(message: impl Into<String>) -> Error {
 /// Parses the header only.
 pub fn read_header(bytes: &[u8]) -> Result<Header> {
     if bytes.len() < 10 || &bytes[..6] != MAGIC {
-        return Err(malformed(if bytes.len() < 6 { "file too short for the numpy magic".into() } else { "not a .npy file (wrong magic)".to_string() }));
+        return Err(malformed(if bytes.len() < 6 {
+            "file too short for the numpy magic".into()
+        } else {
+            "not a .npy file (wrong magic)".to_string()
+        }));
     }
     let version = (bytes[6], bytes[7]);
     let (header_len, start) = match version.0 {
@@ -47,14 +51,19 @@ pub fn read_header(bytes: &[u8]) -> Result<Header> {
     }
     let end = start + header_len;
     if end > bytes.len() {
-        return Err(malformed(format!("truncated: header declares {header_len} bytes, file has {}", bytes.len() - start)));
+        return Err(malformed(format!(
+            "truncated: header declares {header_len} bytes, file has {}",
+            bytes.len() - start
+        )));
     }
     let text = std::str::from_utf8(&bytes[start..end]).map_err(|_| malformed("header is not text"))?;
     let dict = match Literal::parse(text)? {
         Literal::Dict(items) => items,
         _ => return Err(malformed("header is not a dict")),
     };
-    let field = |name: &str| dict.iter().find(|(k, _)| k == name).map(|(_, v)| v).ok_or_else(|| malformed(format!("header has no {name:?}")));
+    let field = |name: &str| {
+        dict.iter().find(|(k, _)| k == name).map(|(_, v)| v).ok_or_else(|| malformed(format!("header has no {name:?}")))
+    };
     let dtype = match field("descr")? {
         Literal::Str(descr) => Dtype::from_descr(descr)?,
         Literal::List(_) => return Err(malformed("structured dtypes (a list descr) are not supported")),
@@ -243,7 +252,9 @@ impl LiteralParser<'_> {
             }
             Some(_) => {
                 let rest = &self.bytes[self.pos..];
-                for (word, literal) in [("True", Literal::Bool(true)), ("False", Literal::Bool(false)), ("None", Literal::None)] {
+                for (word, literal) in
+                    [("True", Literal::Bool(true)), ("False", Literal::Bool(false)), ("None", Literal::None)]
+                {
                     if rest.starts_with(word.as_bytes()) {
                         self.pos += word.len();
                         self.depth -= 1;

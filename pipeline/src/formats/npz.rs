@@ -19,7 +19,8 @@ pub fn read_with(bytes: &[u8], options: &PickleOptions) -> Result<Vec<(String, N
             continue;
         }
         let data = archive.read(&name)?;
-        let array = npy::read_with(&data, options).map_err(|e| Error::malformed("npz", format!("member {name}: {e}")))?;
+        let array =
+            npy::read_with(&data, options).map_err(|e| Error::malformed("npz", format!("member {name}: {e}")))?;
         let key = name.strip_suffix(".npy").unwrap_or(&name).to_owned();
         members.push((key, array));
     }

@@ -48,12 +48,8 @@ impl Default for PickleOptions {
 }
 
 /// Classes kept as data objects by default: the ones the hand-model and dataset files use.
-pub const DEFAULT_DATA_CLASSES: &[&str] = &[
-    "scipy.sparse.csc.csc_matrix",
-    "scipy.sparse._csc.csc_matrix",
-    "chumpy.ch.Ch",
-    "chumpy.reordering.Select",
-];
+pub const DEFAULT_DATA_CLASSES: &[&str] =
+    &["scipy.sparse.csc.csc_matrix", "scipy.sparse._csc.csc_matrix", "chumpy.ch.Ch", "chumpy.reordering.Select"];
 
 /// What an allowed global is, to the interpreter.
 #[derive(Clone, Debug, PartialEq)]
@@ -102,7 +98,7 @@ fn lookup_global(module: &str, name: &str, options: &PickleOptions) -> Option<Bu
         ("torch", storage) if storage_dtype(storage).is_some() => Builtin::Class,
         _ => {
             let full = format!("{module}.{name}");
-            if DEFAULT_DATA_CLASSES.contains(&full.as_str()) || options.extra_classes.iter().any(|c| *c == full) {
+            if DEFAULT_DATA_CLASSES.contains(&full.as_str()) || options.extra_classes.contains(&full) {
                 Builtin::Class
             } else {
                 return None;
@@ -143,9 +139,19 @@ enum Node {
     List(Vec<Id>),
     Dict(Vec<(Id, Id)>),
     Set(Vec<Id>),
-    Global { module: String, name: String, builtin: Builtin },
+    Global {
+        module: String,
+        name: String,
+        builtin: Builtin,
+    },
     /// `func(*args)` (REDUCE) or `cls.__new__(cls, *args)` (NEWOBJ), then BUILD/items.
-    Call { func: Id, args: Id, state: Option<Id>, list_items: Vec<Id>, dict_items: Vec<(Id, Id)> },
+    Call {
+        func: Id,
+        args: Id,
+        state: Option<Id>,
+        list_items: Vec<Id>,
+        dict_items: Vec<(Id, Id)>,
+    },
     Persistent(Id),
 }
 
@@ -284,7 +290,10 @@ impl<'a> Machine<'a> {
     }
 
     fn memo_get(&mut self, key: u64) -> Result<()> {
-        let id = *self.memo.get(&key).ok_or_else(|| malformed(format!("memo key {key} at byte {} was never stored", self.pos)))?;
+        let id = *self
+            .memo
+            .get(&key)
+            .ok_or_else(|| malformed(format!("memo key {key} at byte {} was never stored", self.pos)))?;
         self.stack.push(id);
         Ok(())
     }
@@ -397,7 +406,11 @@ impl<'a> Machine<'a> {
                 }
                 // py2 str: raw bytes, decoded as latin1 (every byte is a code point).
                 b'T' | b'U' => {
-                    let n = if op == b'U' { usize::from(self.u8("SHORT_BINSTRING")?) } else { self.le_u32("BINSTRING")? as usize };
+                    let n = if op == b'U' {
+                        usize::from(self.u8("SHORT_BINSTRING")?)
+                    } else {
+                        self.le_u32("BINSTRING")? as usize
+                    };
                     let bytes = self.take(n, "BINSTRING")?;
                     self.leaf(Value::Str(bytes.iter().map(|&b| char::from(b)).collect()));
                 }
@@ -536,7 +549,9 @@ impl<'a> Machine<'a> {
                     self.expect_global(cls, "NEWOBJ_EX", at)?;
                     self.expect_tuple(args, "NEWOBJ_EX", at)?;
                     if !matches!(&self.nodes[kwargs], Node::Dict(d) if d.is_empty()) {
-                        return Err(malformed(format!("NEWOBJ_EX at byte {at} with keyword arguments is not supported")));
+                        return Err(malformed(format!(
+                            "NEWOBJ_EX at byte {at} with keyword arguments is not supported"
+                        )));
                     }
                     self.call(cls, args);
                 }
@@ -573,7 +588,8 @@ impl<'a> Machine<'a> {
                 }
                 b'p' => {
                     let line = self.line("PUT")?;
-                    let key = parse_memo_key(line).ok_or_else(|| malformed(format!("PUT at byte {at} has a bad key")))?;
+                    let key =
+                        parse_memo_key(line).ok_or_else(|| malformed(format!("PUT at byte {at} has a bad key")))?;
                     self.memo_put(key)?;
                 }
                 b'h' => {
@@ -586,13 +602,22 @@ impl<'a> Machine<'a> {
                 }
                 b'g' => {
                     let line = self.line("GET")?;
-                    let key = parse_memo_key(line).ok_or_else(|| malformed(format!("GET at byte {at} has a bad key")))?;
+                    let key =
+                        parse_memo_key(line).ok_or_else(|| malformed(format!("GET at byte {at} has a bad key")))?;
                     self.memo_get(key)?;
                 }
                 b'S' => return Err(malformed(format!("protocol-0 STRING at byte {at} is not supported"))),
-                b'i' | b'o' => return Err(malformed(format!("INST/OBJ at byte {at} (protocol 0/1 instances) are not supported"))),
-                0x82..=0x84 => return Err(malformed(format!("EXT opcode at byte {at}: the copyreg extension registry is not supported"))),
-                0x97 | 0x98 => return Err(malformed(format!("out-of-band buffers (opcode at byte {at}) are not supported"))),
+                b'i' | b'o' => {
+                    return Err(malformed(format!("INST/OBJ at byte {at} (protocol 0/1 instances) are not supported")));
+                }
+                0x82..=0x84 => {
+                    return Err(malformed(format!(
+                        "EXT opcode at byte {at}: the copyreg extension registry is not supported"
+                    )));
+                }
+                0x97 | 0x98 => {
+                    return Err(malformed(format!("out-of-band buffers (opcode at byte {at}) are not supported")));
+                }
                 other => return Err(malformed(format!("unknown opcode 0x{other:02x} at byte {at}"))),
             }
         }
@@ -766,13 +791,19 @@ impl Builder<'_> {
             }
             _ => return Err(bad("persistent id is not ('storage', type, key, location, numel)".into())),
         };
-        let source = self.storages.ok_or_else(|| bad("storage reference in a pickle that is not inside a torch archive".into()))?;
+        let source = self
+            .storages
+            .ok_or_else(|| bad("storage reference in a pickle that is not inside a torch archive".into()))?;
         let bytes = source.storage(&key)?;
         let needed = numel.checked_mul(dtype.itemsize).ok_or_else(|| bad("storage size overflows".into()))?;
         if bytes.len() < needed {
-            return Err(bad(format!("storage {key} declares {numel} elements ({needed} bytes) but holds {} bytes", bytes.len())));
+            return Err(bad(format!(
+                "storage {key} declares {numel} elements ({needed} bytes) but holds {} bytes",
+                bytes.len()
+            )));
         }
-        let offset = rest.first().and_then(as_usize).ok_or_else(|| bad("storage offset is not a non-negative int".into()))?;
+        let offset =
+            rest.first().and_then(as_usize).ok_or_else(|| bad("storage offset is not a non-negative int".into()))?;
         let size = rest.get(1).and_then(usize_tuple).ok_or_else(|| bad("size is not a tuple of ints".into()))?;
         let stride = rest.get(2).and_then(usize_tuple).ok_or_else(|| bad("stride is not a tuple of ints".into()))?;
         if size.len() != stride.len() {
@@ -783,7 +814,10 @@ impl Builder<'_> {
             // Highest element the view touches must lie inside the storage.
             let mut last = offset;
             for (&d, &s) in size.iter().zip(&stride) {
-                last = (d - 1).checked_mul(s).and_then(|x| x.checked_add(last)).ok_or_else(|| bad("view overflows".into()))?;
+                last = (d - 1)
+                    .checked_mul(s)
+                    .and_then(|x| x.checked_add(last))
+                    .ok_or_else(|| bad("view overflows".into()))?;
             }
             if last >= numel {
                 return Err(bad(format!(
@@ -843,7 +877,9 @@ fn brief(v: &Value) -> String {
 fn raw_bytes(v: &Value, what: &str) -> Result<Vec<u8>> {
     match v {
         Value::Bytes(b) => Ok(b.clone()),
-        Value::Str(s) => latin1_bytes(s).ok_or_else(|| malformed(format!("{what}: str holds characters beyond latin1"))),
+        Value::Str(s) => {
+            latin1_bytes(s).ok_or_else(|| malformed(format!("{what}: str holds characters beyond latin1")))
+        }
         other => Err(malformed(format!("{what}: expected bytes, found {}", other.kind_name()))),
     }
 }
@@ -896,7 +932,9 @@ fn interpret(
         }
         Builtin::Scalar => match args.as_slice() {
             [Value::Dtype(d), obj] if d.kind == Kind::Object => Ok(obj.clone()),
-            [Value::Dtype(d), raw] => Ok(Value::Array(NdArray::from_raw(*d, Vec::new(), false, &raw_bytes(raw, "numpy scalar")?)?)),
+            [Value::Dtype(d), raw] => {
+                Ok(Value::Array(NdArray::from_raw(*d, Vec::new(), false, &raw_bytes(raw, "numpy scalar")?)?))
+            }
             _ => Err(bad("expected (dtype, bytes)".into())),
         },
         Builtin::FromBuffer => match args.as_slice() {
@@ -918,10 +956,10 @@ fn interpret(
                 if !matches!(parts.get(3), None | Some(Value::None)) {
                     return Err(bad(format!("structured dtype {descr:?} is not supported")));
                 }
-                if let (Some(Value::Int(elsize)), Kind::Bytes | Kind::Unicode) = (parts.get(5), dtype.kind) {
-                    if *elsize >= 0 {
-                        dtype.itemsize = *elsize as usize;
-                    }
+                if let (Some(Value::Int(elsize)), Kind::Bytes | Kind::Unicode) = (parts.get(5), dtype.kind)
+                    && *elsize >= 0
+                {
+                    dtype.itemsize = *elsize as usize;
                 }
             }
             Ok(Value::Dtype(dtype))
@@ -951,7 +989,9 @@ fn interpret(
             if let Some(Value::List(pairs)) = args.first() {
                 for pair in pairs {
                     match pair {
-                        Value::Tuple(kv) | Value::List(kv) if kv.len() == 2 => items.push((kv[0].clone(), kv[1].clone())),
+                        Value::Tuple(kv) | Value::List(kv) if kv.len() == 2 => {
+                            items.push((kv[0].clone(), kv[1].clone()))
+                        }
                         _ => return Err(bad("initial items are not pairs".into())),
                     }
                 }
@@ -993,7 +1033,11 @@ pub fn parse_with(bytes: &[u8], options: &PickleOptions, storages: Option<&dyn S
 }
 
 /// Reads one pickle from the start of `bytes`; returns it and the number of bytes used.
-pub fn parse_prefix(bytes: &[u8], options: &PickleOptions, storages: Option<&dyn StorageSource>) -> Result<(Value, usize)> {
+pub fn parse_prefix(
+    bytes: &[u8],
+    options: &PickleOptions,
+    storages: Option<&dyn StorageSource>,
+) -> Result<(Value, usize)> {
     let mut machine = Machine {
         input: bytes,
         pos: 0,

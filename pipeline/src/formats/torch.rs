@@ -15,10 +15,9 @@ struct Storages {
 
 impl StorageSource for Storages {
     fn storage(&self, key: &str) -> Result<&[u8]> {
-        self.members
-            .get(key)
-            .map(Vec::as_slice)
-            .ok_or_else(|| Error::malformed("torch", format!("storage {key:?} is referenced but the archive has no data/{key} member")))
+        self.members.get(key).map(Vec::as_slice).ok_or_else(|| {
+            Error::malformed("torch", format!("storage {key:?} is referenced but the archive has no data/{key} member"))
+        })
     }
 
     fn total_bytes(&self) -> usize {
@@ -60,5 +59,6 @@ pub fn read_with(bytes: &[u8], options: &PickleOptions) -> Result<Value> {
     }
     let pickle_bytes = archive.read(&pkl)?;
     let storages = Storages { members, total };
-    pickle::parse_with(&pickle_bytes, options, Some(&storages)).map_err(|e| Error::malformed("torch", format!("{pkl}: {e}")))
+    pickle::parse_with(&pickle_bytes, options, Some(&storages))
+        .map_err(|e| Error::malformed("torch", format!("{pkl}: {e}")))
 }

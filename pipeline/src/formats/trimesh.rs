@@ -26,7 +26,10 @@ pub const TRIMESH_CLASSES: &[&str] = &[
 
 /// Pickle options that accept trimesh objects (plus the defaults).
 pub fn pickle_options() -> PickleOptions {
-    PickleOptions { extra_classes: TRIMESH_CLASSES.iter().map(|c| (*c).to_owned()).collect(), ..PickleOptions::default() }
+    PickleOptions {
+        extra_classes: TRIMESH_CLASSES.iter().map(|c| (*c).to_owned()).collect(),
+        ..PickleOptions::default()
+    }
 }
 
 /// The vertices and faces of a pickled `trimesh.Trimesh`, in its stored order.

@@ -13,6 +13,9 @@
 //! scipy csc `J_regressor`, Fortran-order `kintree_table`), chumpy-free conversions and
 //! `.npz` files with the same keys.
 
+// Index loops mirror the equations (joint j, vertex v, component c).
+#![allow(clippy::needless_range_loop)]
+
 use crate::formats::{self, At, Error, Result, Value};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -212,8 +215,11 @@ impl ManoModel {
     /// Loads `MANO_{LEFT,RIGHT}.pkl` (original or chumpy-free) or an `.npz` with the same keys.
     pub fn load(path: &Path, options: &LoadOptions) -> Result<ManoModel> {
         let side = Side::from_file_name(path).or(options.side).ok_or_else(|| {
-            Error::malformed("mano", "cannot tell the hand side from the file name; name it MANO_LEFT/MANO_RIGHT or give the side")
-                .in_file(path)
+            Error::malformed(
+                "mano",
+                "cannot tell the hand side from the file name; name it MANO_LEFT/MANO_RIGHT or give the side",
+            )
+            .in_file(path)
         })?;
         let value = formats::load(path)?;
         let mut model = ManoModel::from_value(&value, side, options).map_err(|e| e.in_file(path))?;
@@ -237,7 +243,11 @@ impl ManoModel {
         let j_regressor: Vec<Vec<(usize, f64)>> = match j_at.as_csc() {
             Ok(csc) => {
                 if (csc.rows, csc.cols) != (NUM_JOINTS, v) {
-                    return Err(bad_model(&j_at, format!("sparse ({NUM_JOINTS}, {v})"), format!("({}, {})", csc.rows, csc.cols)));
+                    return Err(bad_model(
+                        &j_at,
+                        format!("sparse ({NUM_JOINTS}, {v})"),
+                        format!("({}, {})", csc.rows, csc.cols),
+                    ));
                 }
                 let mut rows = vec![Vec::new(); NUM_JOINTS];
                 for col in 0..csc.cols {
@@ -250,7 +260,9 @@ impl ManoModel {
             Err(_) => {
                 let dense = j_at.f64_array(&format!("{NUM_JOINTS},{v}"))?;
                 (0..NUM_JOINTS)
-                    .map(|j| dense.row(j).iter().enumerate().filter(|(_, w)| **w != 0.0).map(|(i, w)| (i, *w)).collect())
+                    .map(|j| {
+                        dense.row(j).iter().enumerate().filter(|(_, w)| **w != 0.0).map(|(i, w)| (i, *w)).collect()
+                    })
                     .collect()
             }
         };
@@ -261,12 +273,22 @@ impl ManoModel {
         for j in 0..NUM_JOINTS {
             let (parent, id) = (kintree.data[j], kintree.data[NUM_JOINTS + j]);
             if id != j as i64 {
-                return Err(bad_model(&kt_at, format!("joint ids 0..{NUM_JOINTS} in order"), format!("id {id} at column {j}")));
+                return Err(bad_model(
+                    &kt_at,
+                    format!("joint ids 0..{NUM_JOINTS} in order"),
+                    format!("id {id} at column {j}"),
+                ));
             }
             parents[j] = match parent {
                 4294967295 | -1 if j == 0 => None,
                 p if j > 0 && (0..j as i64).contains(&p) => Some(p as usize),
-                p => return Err(bad_model(&kt_at, "a parent before each joint (root: 4294967295)", format!("parent {p} of joint {j}"))),
+                p => {
+                    return Err(bad_model(
+                        &kt_at,
+                        "a parent before each joint (root: 4294967295)",
+                        format!("parent {p} of joint {j}"),
+                    ));
+                }
             };
         }
 
@@ -274,9 +296,10 @@ impl ManoModel {
         for f in faces.data.chunks_exact(3) {
             let mut tri = [0u32; 3];
             for (slot, &i) in tri.iter_mut().zip(f) {
-                *slot = u32::try_from(i).ok().filter(|&i| (i as usize) < v).ok_or_else(|| {
-                    bad_model(&root, format!("face indices below {v}"), format!("f holds {i}"))
-                })?;
+                *slot = u32::try_from(i)
+                    .ok()
+                    .filter(|&i| (i as usize) < v)
+                    .ok_or_else(|| bad_model(&root, format!("face indices below {v}"), format!("f holds {i}")))?;
             }
             faces_out.push(tri);
         }
@@ -304,8 +327,9 @@ impl ManoModel {
             hands_mean: hands_mean.data,
             source: None,
         };
-        let all_finite = model.shapedirs.iter().chain(&model.posedirs).chain(&model.hands_components).all(|x| x.is_finite())
-            && model.v_template.iter().flatten().all(|x| x.is_finite());
+        let all_finite =
+            model.shapedirs.iter().chain(&model.posedirs).chain(&model.hands_components).all(|x| x.is_finite())
+                && model.v_template.iter().flatten().all(|x| x.is_finite());
         if !all_finite {
             return Err(bad_model(&root, "finite model arrays", "NaN or Inf"));
         }
@@ -319,7 +343,10 @@ impl ManoModel {
     /// Step 1: `v_template + shapedirs · β` (V × 3).
     pub fn blend_shapes(&self, betas: &[f64]) -> Result<Vec<[f64; 3]>> {
         if betas.len() > self.num_betas {
-            return Err(Error::malformed("mano", format!("{} betas given, the model has {}", betas.len(), self.num_betas)));
+            return Err(Error::malformed(
+                "mano",
+                format!("{} betas given, the model has {}", betas.len(), self.num_betas),
+            ));
         }
         let b = self.num_betas;
         Ok(self
@@ -358,7 +385,10 @@ impl ManoModel {
     /// The 45 axis-angle finger values a pose stands for (before `hands_mean`).
     pub fn decode_pca(&self, coeffs: &[f64]) -> Result<Vec<f64>> {
         if coeffs.len() > POSE_DIM {
-            return Err(Error::malformed("mano", format!("{} PCA coefficients given, at most {POSE_DIM}", coeffs.len())));
+            return Err(Error::malformed(
+                "mano",
+                format!("{} PCA coefficients given, at most {POSE_DIM}", coeffs.len()),
+            ));
         }
         let mut pose = vec![0.0; POSE_DIM];
         for (k, c) in coeffs.iter().enumerate() {
@@ -388,7 +418,10 @@ impl ManoModel {
                 None
             }
             Pose::Matrices(m) => {
-                return Err(Error::malformed("mano", format!("{} pose matrices, expected {}", m.len(), NUM_JOINTS - 1)));
+                return Err(Error::malformed(
+                    "mano",
+                    format!("{} pose matrices, expected {}", m.len(), NUM_JOINTS - 1),
+                ));
             }
         };
         if let Some(mut pose) = axis_angle {
@@ -443,7 +476,8 @@ impl ManoModel {
             }
         }
         // Skinning transforms A_j = [G_R | G_t − G_R · J_j].
-        let skin_t: Vec<Vector3<f64>> = (0..NUM_JOINTS).map(|j| world_pos[j] - world_rot[j] * Vector3::from(rest[j])).collect();
+        let skin_t: Vec<Vector3<f64>> =
+            (0..NUM_JOINTS).map(|j| world_pos[j] - world_rot[j] * Vector3::from(rest[j])).collect();
         let transl = Vector3::from(params.transl);
 
         let mut vertices = Vec::with_capacity(v_count);
@@ -485,11 +519,12 @@ pub struct HandModels {
 impl HandModels {
     /// Loads `MANO_LEFT` and `MANO_RIGHT` (`.pkl` or `.npz`) from a folder.
     pub fn load_dir(dir: &Path, options: &LoadOptions) -> Result<HandModels> {
-        let find = |stem: &str| -> Result<PathBuf> {
-            ["pkl", "npz"].iter().map(|ext| dir.join(format!("{stem}.{ext}"))).find(|p| p.is_file()).ok_or_else(|| {
-                Error::malformed("mano", format!("no {stem}.pkl or {stem}.npz in {}", dir.display()))
-            })
-        };
+        let find =
+            |stem: &str| -> Result<PathBuf> {
+                ["pkl", "npz"].iter().map(|ext| dir.join(format!("{stem}.{ext}"))).find(|p| p.is_file()).ok_or_else(
+                    || Error::malformed("mano", format!("no {stem}.pkl or {stem}.npz in {}", dir.display())),
+                )
+            };
         let left = ManoModel::load(&find("MANO_LEFT")?, &LoadOptions { side: Some(Side::Left), ..options.clone() })?;
         let right = ManoModel::load(&find("MANO_RIGHT")?, &LoadOptions { side: Some(Side::Right), ..options.clone() })?;
         Ok(HandModels { left, right })

@@ -20,10 +20,14 @@ pub fn f64s(v: &serde_json::Value) -> Vec<f64> {
 }
 
 pub fn rows3(v: &serde_json::Value) -> Vec<[f64; 3]> {
-    v.as_array().expect("array").iter().map(|r| {
-        let r = f64s(r);
-        [r[0], r[1], r[2]]
-    }).collect()
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|r| {
+            let r = f64s(r);
+            [r[0], r[1], r[2]]
+        })
+        .collect()
 }
 
 pub fn assert_close(a: &[f64], b: &[f64], tol: f64, what: &str) {
