@@ -10,5 +10,6 @@
 //! Nothing here depends on a deep-learning framework: training lives in `train`.
 
 pub mod formats;
+pub mod geometry;
 pub mod hand;
 pub mod posing;

@@ -1,0 +1,3 @@
+//! Geometry on meshes: exact surface geodesics ([`geodesic`]).
+
+pub mod geodesic;
