@@ -9,6 +9,7 @@
 //!
 //! Nothing here depends on a deep-learning framework: training lives in `train`.
 
+pub mod embed;
 pub mod formats;
 pub mod geometry;
 pub mod hand;

@@ -100,7 +100,8 @@ fn cylinder_side_unrolls_to_a_rectangle() {
         remap[old] = new as u32;
     }
     let v: Vec<[f64; 3]> = used.iter().map(|&k| v[k]).collect();
-    let f: Vec<[u32; 3]> = f.iter().map(|t| [remap[t[0] as usize], remap[t[1] as usize], remap[t[2] as usize]]).collect();
+    let f: Vec<[u32; 3]> =
+        f.iter().map(|t| [remap[t[0] as usize], remap[t[1] as usize], remap[t[2] as usize]]).collect();
     let surface = Surface::new(&v, &f).unwrap();
     for source in [0usize, 5 * segments + 7] {
         let d = surface.distances_from(source).unwrap();
@@ -151,9 +152,9 @@ fn cube_surface_by_unfolding() {
     let find = |p: [f64; 3]| vertices.iter().position(|q| q.iter().zip(&p).all(|(a, b)| (a - b).abs() < 1e-9)).unwrap();
     let surface = Surface::new(&vertices, &faces).unwrap();
     let cases = [
-        ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 5f64.sqrt()),   // opposite corners: a 2×1 unfolding
-        ([0.5, 0.5, 0.0], [0.5, 0.5, 1.0], 2.0),           // centres of opposite faces
-        ([0.5, 0.0, 0.5], [1.0, 0.5, 0.5], 1.0),           // centres of adjacent faces
+        ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 5f64.sqrt()), // opposite corners: a 2×1 unfolding
+        ([0.5, 0.5, 0.0], [0.5, 0.5, 1.0], 2.0),         // centres of opposite faces
+        ([0.5, 0.0, 0.5], [1.0, 0.5, 0.5], 1.0),         // centres of adjacent faces
         ([0.0, 0.0, 0.0], [1.0, 1.0, 0.5], 3.25f64.sqrt()), // bottom then x = 1 face unfold to (1.5, 1)
     ];
     for (a, b, want) in cases {

@@ -43,7 +43,8 @@ pub struct Surface {
     positions: Vec<Vector3<f64>>,
     faces: Vec<[usize; 3]>,
     edges: Vec<Edge>,
-    edge_index: HashMap<(usize, usize), usize>,
+    /// Edge ids of (t0, t1), (t1, t2), (t2, t0) for each face (t0, t1, t2).
+    face_edges: Vec<[usize; 3]>,
     vertex_faces: Vec<Vec<usize>>,
     /// Saddle (angle sum above 2π) or boundary vertices: shortest paths may pass through them.
     pseudo_source: Vec<bool>,
@@ -138,6 +139,7 @@ impl Surface {
         let mut edge_index = HashMap::new();
         let mut vertex_faces = vec![Vec::new(); count];
         let mut out_faces = Vec::with_capacity(faces.len());
+        let mut face_edges = Vec::with_capacity(faces.len());
         for (f, tri) in faces.iter().enumerate() {
             let tri = [tri[0] as usize, tri[1] as usize, tri[2] as usize];
             if let Some(&vertex) = tri.iter().find(|&&v| v >= count) {
@@ -147,11 +149,16 @@ impl Surface {
             if tri[0] == tri[1] || tri[1] == tri[2] || tri[0] == tri[2] || area <= 1e-300 {
                 return Err(GeodesicError::Degenerate(f));
             }
+            let mut ids = [0usize; 3];
             for k in 0..3 {
                 let (a, b) = (tri[k], tri[(k + 1) % 3]);
                 let key = (a.min(b), a.max(b));
                 let id = *edge_index.entry(key).or_insert_with(|| {
-                    edges.push(Edge { vertices: [key.0, key.1], faces: [None, None], length: (positions[a] - positions[b]).norm() });
+                    edges.push(Edge {
+                        vertices: [key.0, key.1],
+                        faces: [None, None],
+                        length: (positions[a] - positions[b]).norm(),
+                    });
                     edges.len() - 1
                 });
                 let slots = &mut edges[id].faces;
@@ -163,8 +170,10 @@ impl Surface {
                     return Err(GeodesicError::NonManifold(key.0, key.1));
                 }
                 vertex_faces[tri[k]].push(f);
+                ids[k] = id;
             }
             out_faces.push(tri);
+            face_edges.push(ids);
         }
         let mut angle_sum = vec![0.0f64; count];
         for tri in &out_faces {
@@ -174,27 +183,31 @@ impl Surface {
                 angle_sum[v] += ea.angle(&eb);
             }
         }
-        let mut pseudo_source: Vec<bool> = angle_sum.iter().map(|&s| s > 2.0 * std::f64::consts::PI - FLAT_TOLERANCE).collect();
+        let mut pseudo_source: Vec<bool> =
+            angle_sum.iter().map(|&s| s > 2.0 * std::f64::consts::PI - FLAT_TOLERANCE).collect();
         for e in &edges {
             if e.faces[1].is_none() {
                 pseudo_source[e.vertices[0]] = true;
                 pseudo_source[e.vertices[1]] = true;
             }
         }
-        Ok(Surface { positions, faces: out_faces, edges, edge_index, vertex_faces, pseudo_source })
+        Ok(Surface { positions, faces: out_faces, edges, face_edges, vertex_faces, pseudo_source })
     }
 
     pub fn vertex_count(&self) -> usize {
         self.positions.len()
     }
 
-    fn edge(&self, a: usize, b: usize) -> &Edge {
-        &self.edges[self.edge_index[&(a.min(b), a.max(b))]]
+    /// The edge (a, b) of `face`.
+    fn edge(&self, face: usize, a: usize, b: usize) -> &Edge {
+        let tri = &self.faces[face];
+        let k = (0..3).find(|&k| (tri[k] == a && tri[(k + 1) % 3] == b) || (tri[k] == b && tri[(k + 1) % 3] == a));
+        &self.edges[self.face_edges[face][k.expect("edge of its face")]]
     }
 
     /// The face across edge (a, b) from `face`, if any.
     fn across(&self, a: usize, b: usize, face: usize) -> Option<usize> {
-        self.edge(a, b).faces.iter().flatten().copied().find(|&f| f != face)
+        self.edge(face, a, b).faces.iter().flatten().copied().find(|&f| f != face)
     }
 
     fn third(&self, face: usize, a: usize, b: usize) -> usize {
@@ -210,7 +223,8 @@ impl Surface {
         if source >= self.vertex_count() {
             return Err(GeodesicError::BadSource(source));
         }
-        let mut run = Run { surface: self, best: vec![f64::INFINITY; self.vertex_count()], queue: BinaryHeap::new(), order: 0 };
+        let mut run =
+            Run { surface: self, best: vec![f64::INFINITY; self.vertex_count()], queue: BinaryHeap::new(), order: 0 };
         run.best[source] = 0.0;
         run.push(0.0, Event::Vertex(source));
         let limit = MAX_WINDOWS_PER_VERTEX * self.vertex_count().max(16);
@@ -281,8 +295,16 @@ impl Run<'_> {
     }
 
     /// Queues the window on edge (from, to) entering the face across it from `face`.
-    fn add_window(&mut self, from: usize, to: usize, came_from: usize, interval: (f64, f64), distances: (f64, f64), sigma: f64) {
-        let length = self.surface.edge(from, to).length;
+    fn add_window(
+        &mut self,
+        from: usize,
+        to: usize,
+        came_from: usize,
+        interval: (f64, f64),
+        distances: (f64, f64),
+        sigma: f64,
+    ) {
+        let length = self.surface.edge(came_from, from, to).length;
         let (b0, b1) = interval;
         if b0 <= EPS * length {
             self.improve(from, sigma + distances.0);
@@ -312,7 +334,7 @@ impl Run<'_> {
             let (da, db) = (self.surface.dist(v, a), self.surface.dist(v, b));
             self.improve(a, sigma + da);
             self.improve(b, sigma + db);
-            let length = self.surface.edge(a, b).length;
+            let length = self.surface.edge(f, a, b).length;
             self.add_window(a, b, f, (0.0, length), (da, db), sigma);
         }
     }
@@ -320,7 +342,7 @@ impl Run<'_> {
     /// Carries a window across its face onto the face's other two edges.
     fn propagate(&mut self, w: &Window) {
         let s = self.surface;
-        let length = s.edge(w.from, w.to).length;
+        let length = s.edge(w.face, w.from, w.to).length;
         if self.dominated(w, length) {
             return;
         }
