@@ -142,6 +142,17 @@ expected["tree"] = {"int": tree["int"], "big": [str(big_positive), str(big_negat
                     "str": tree["str"], "f4": listify(tree["f4"].ravel()), "f8_fortran": listify(tree["f8_fortran"].ravel()),
                     "i8_be": listify(tree["i8_be"]), "csc_dense": listify(tree["csc"].toarray().ravel()),
                     "csc_class": type(tree["csc"]).__module__ + "." + type(tree["csc"]).__name__}
+# copyreg._reconstructor (what object.__reduce_ex__ gives below protocol 2) and REDUCE of
+# an allowed class with arguments
+Old = stand_in_class("fixtures", "Old")
+old = Old()
+old.kind = "reconstructed"
+Called = stand_in_class("fixtures", "Called")
+Called.__reduce__ = lambda self: (Called, (1, "two"), {"extra": 3.5})
+with open(path("pickle/reconstructor_p1.pkl"), "wb") as f:
+    pickle.dump({"old": old}, f, protocol=1)
+with open(path("pickle/reconstructor_p2.pkl"), "wb") as f:
+    pickle.dump({"called": Called.__new__(Called)}, f, protocol=2)
 with open(path("pickle/unknown_global.pkl"), "wb") as f:
     pickle.dump({"ok": 1, "bad": os.system}, f, protocol=2)
 

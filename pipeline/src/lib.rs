@@ -14,3 +14,4 @@ pub mod formats;
 pub mod geometry;
 pub mod hand;
 pub mod posing;
+pub mod stages;

@@ -167,6 +167,25 @@ fn pickle_protocols_2_to_5() {
 }
 
 #[test]
+fn copyreg_reconstructor_and_reduce_of_an_allowed_class() {
+    let options = PickleOptions {
+        extra_classes: vec!["fixtures.Old".into(), "fixtures.Called".into()],
+        ..PickleOptions::default()
+    };
+    let old = formats::pickle::parse_with(&bytes("pickle/reconstructor_p1.pkl"), &options, None).unwrap();
+    let old = old.at().get("old").unwrap();
+    assert!(matches!(old.value(), Value::Object(o) if o.class == "fixtures.Old"), "{:?}", old.value());
+    assert_eq!(old.get("kind").unwrap().as_str().unwrap(), "reconstructed");
+    let called = formats::pickle::parse_with(&bytes("pickle/reconstructor_p2.pkl"), &options, None).unwrap();
+    let Value::Object(o) = called.at().get("called").unwrap().value().clone() else { panic!("not an object") };
+    assert_eq!(o.class, "fixtures.Called");
+    assert_eq!(o.args, vec![Value::Int(1), Value::Str("two".into())]);
+    assert_eq!(called.at().get("called").unwrap().get("extra").unwrap().as_f64().unwrap(), 3.5);
+    // protocol 1 has no PROTO opcode: `load` still knows a .pkl by its extension
+    assert!(formats::load(&fixture("pickle/reconstructor_p1.pkl")).unwrap_err().to_string().contains("fixtures.Old"));
+}
+
+#[test]
 fn unknown_global_is_named_and_refused() {
     let err = formats::load(&fixture("pickle/unknown_global.pkl")).unwrap_err();
     let text = err.to_string();

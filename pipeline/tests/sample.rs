@@ -226,8 +226,21 @@ fn grab_sample_matches_the_recorded_positions() {
                 let params = hand.get("params").unwrap();
                 let fullpose = params.get("fullpose").unwrap().f64_array("T,45").unwrap();
                 let pca = params.get("hand_pose").unwrap().f64_array(&format!("T,{n_comps}")).unwrap();
-                let vtemp = mesh::load(&root.join(hand.get("vtemp").unwrap().as_str().unwrap())).unwrap();
+                let vtemp_path = root.join(hand.get("vtemp").unwrap().as_str().unwrap());
+                let vtemp = mesh::load(&vtemp_path).unwrap();
                 let mut model = model_for(&hands, side).clone();
+                // where the subject's betas ship beside the template, they shape the
+                // standard template into it
+                let betas_path = vtemp_path
+                    .with_file_name(format!("{}_betas.npy", vtemp_path.file_stem().unwrap().to_str().unwrap()));
+                assert_eq!(betas_path.exists(), seq["betas_file"].as_bool().unwrap());
+                if betas_path.exists() {
+                    let betas = formats::load(&betas_path).unwrap().at().f64_array("10").unwrap().data;
+                    let shaped = model.blend_shapes(&betas).unwrap();
+                    for (a, b) in shaped.iter().zip(&vtemp.vertices) {
+                        assert_close(a, b, 1e-6, "vtemp = template + shapedirs · betas");
+                    }
+                }
                 model.v_template = vtemp.vertices;
                 // PCA coefficients decode to fullpose (GRAB's MANO: flat_hand_mean = true)
                 let decoded = model.decode_pca(pca.row(k)).unwrap();

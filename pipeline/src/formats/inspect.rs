@@ -43,10 +43,11 @@ pub fn inspect_file(path: &Path, select: Option<&str>, options: &InspectOptions)
     let bytes = super::read_file(path)?;
     // Permissive: unknown classes are shown (as data) rather than refused; nothing runs.
     let permissive = PickleOptions { permissive: true, ..PickleOptions::default() };
-    let (container, value) = super::read(&bytes, &permissive).map_err(|e| e.in_file(path))?;
+    let (container, value) = super::read_named(path, &bytes, &permissive)?;
     let mut out = String::new();
-    let extra = match (container, bytes.get(1)) {
-        (Container::Pickle, Some(p)) => format!(", protocol {p}"),
+    let extra = match (container, bytes.first(), bytes.get(1)) {
+        (Container::Pickle, Some(0x80), Some(p)) => format!(", protocol {p}"),
+        (Container::Pickle, _, _) => ", protocol 0 or 1".to_owned(),
         _ => String::new(),
     };
     writeln!(out, "{}: {}{extra}, {} bytes", path.display(), container.name(), bytes.len()).expect("string");

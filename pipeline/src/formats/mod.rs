@@ -90,7 +90,17 @@ pub fn load(path: &Path) -> Result<Value> {
 
 pub fn load_with(path: &Path, options: &PickleOptions) -> Result<(Container, Value)> {
     let bytes = read_file(path)?;
-    read(&bytes, options).map_err(|e| e.in_file(path))
+    read_named(path, &bytes, options)
+}
+
+/// [`read`] for the bytes of the file at `path`: errors name the file, and a `.pkl` that
+/// starts without a PROTO opcode (protocols 0 and 1 have none) is read as a pickle.
+pub fn read_named(path: &Path, bytes: &[u8], options: &PickleOptions) -> Result<(Container, Value)> {
+    let named_pickle = path.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e, "pkl" | "pickle" | "pk"));
+    if named_pickle && bytes.first() != Some(&0x80) {
+        return pickle::parse_with(bytes, options, None).map(|v| (Container::Pickle, v)).map_err(|e| e.in_file(path));
+    }
+    read(bytes, options).map_err(|e| e.in_file(path))
 }
 
 /// `std::fs::read` with the path in the error.

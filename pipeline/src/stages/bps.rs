@@ -1,0 +1,82 @@
+//! Basis point set features (paper §4.1, §6.2; METHOD.md §3). A fixed basis of n points
+//! uniform in a ball of radius r is centred per frame on the exact minimum enclosing
+//! sphere of the object's vertices (object frame, articulation applied); each basis
+//! point `p_q = b_q + c` records `X_q = nearest object vertex − p_q`. The object points
+//! of the contact maps are `o_q = p_q + X_q`.
+
+use super::object::ObjectModel;
+use crate::geometry::sphere::minimum_enclosing_sphere;
+use crate::posing::Rigid;
+use sha2::{Digest, Sha256};
+
+/// A seeded basis: n points uniform in the ball of `radius` metres.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Basis {
+    pub radius: f64,
+    pub seed: u64,
+    pub points: Vec<[f64; 3]>,
+}
+
+impl Basis {
+    /// Rejection sampling from the cube with SplitMix64: uniform in the ball.
+    pub fn new(count: usize, radius: f64, seed: u64) -> Basis {
+        let mut state = seed ^ 0xB5_B5_B5_B5_B5_B5_B5_B5;
+        let mut uniform = move || {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let mut points = Vec::with_capacity(count);
+        while points.len() < count {
+            let p = [uniform(), uniform(), uniform()];
+            if p[0] * p[0] + p[1] * p[1] + p[2] * p[2] <= 1.0 {
+                points.push(p.map(|c| c * radius));
+            }
+        }
+        Basis { radius, seed, points }
+    }
+
+    /// SHA-256 of the basis as stored (f32 little-endian), hex.
+    pub fn hash(&self) -> String {
+        let mut h = Sha256::new();
+        for c in self.points.iter().flatten() {
+            h.update((*c as f32).to_le_bytes());
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// BPS of one frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BpsFrame {
+    /// Centre of the minimum enclosing sphere (object frame).
+    pub center: [f64; 3],
+    /// `X_q`, n × 3.
+    pub deltas: Vec<[f64; 3]>,
+    /// Object vertex nearest to each basis point.
+    pub nearest: Vec<u32>,
+    /// `o_q = p_q + X_q` (that vertex's position), n × 3.
+    pub object_points: Vec<[f64; 3]>,
+}
+
+/// BPS for one frame given the part transforms (object frame).
+pub fn frame(basis: &Basis, object: &ObjectModel, parts: &[Rigid]) -> BpsFrame {
+    let posed = object.posed(parts);
+    let sphere = minimum_enclosing_sphere(&posed);
+    let c = sphere.center;
+    let mut deltas = Vec::with_capacity(basis.points.len());
+    let mut nearest = Vec::with_capacity(basis.points.len());
+    let mut object_points = Vec::with_capacity(basis.points.len());
+    for b in &basis.points {
+        let p = [b[0] + c.x, b[1] + c.y, b[2] + c.z];
+        let (id, _) = object.nearest(parts, &p);
+        let o = posed[id as usize];
+        deltas.push([o[0] - p[0], o[1] - p[1], o[2] - p[2]]);
+        nearest.push(id);
+        object_points.push(o);
+    }
+    BpsFrame { center: c.into(), deltas, nearest, object_points }
+}

@@ -1,0 +1,76 @@
+//! Objects as rigid parts. Each part keeps its vertices in its own frame with a kd-tree
+//! built once; a frame's state is the transform of each part into the object frame
+//! (the base part's frame). Queries transform the query point into each part instead of
+//! moving thousands of vertices.
+
+use crate::geometry::kdtree::KdTree;
+use crate::posing::Rigid;
+use nalgebra::{Matrix3, Vector3};
+
+/// One rigid part: its vertices (in the part's own frame) and their object-vertex ids.
+#[derive(Clone, Debug)]
+pub struct Part {
+    pub vertex_ids: Vec<u32>,
+    pub tree: KdTree,
+}
+
+/// An object with its template vertices (metres, part frames) split into parts.
+#[derive(Clone, Debug)]
+pub struct ObjectModel {
+    pub name: String,
+    pub vertices: Vec<[f64; 3]>,
+    pub faces: Vec<[u32; 3]>,
+    /// Part index of each vertex (0 = base).
+    pub part_of_vertex: Vec<u8>,
+    pub parts: Vec<Part>,
+    /// Articulation axis in the base frame (unit), if the object is articulated.
+    pub axis: Option<[f64; 3]>,
+}
+
+impl ObjectModel {
+    /// Builds the parts from a per-vertex part index.
+    pub fn new(
+        name: &str,
+        vertices: Vec<[f64; 3]>,
+        faces: Vec<[u32; 3]>,
+        part_of_vertex: Vec<u8>,
+        axis: Option<[f64; 3]>,
+    ) -> Self {
+        let count = part_of_vertex.iter().copied().max().map_or(1, |m| m as usize + 1);
+        let parts = (0..count)
+            .map(|p| {
+                let vertex_ids: Vec<u32> =
+                    (0..vertices.len() as u32).filter(|&v| part_of_vertex[v as usize] as usize == p).collect();
+                let points: Vec<[f64; 3]> = vertex_ids.iter().map(|&v| vertices[v as usize]).collect();
+                Part { vertex_ids, tree: KdTree::new(&points) }
+            })
+            .collect();
+        ObjectModel { name: name.to_owned(), vertices, faces, part_of_vertex, parts, axis }
+    }
+
+    /// All vertices in the object frame under the given part transforms.
+    pub fn posed(&self, parts: &[Rigid]) -> Vec<[f64; 3]> {
+        self.vertices.iter().zip(&self.part_of_vertex).map(|(&v, &p)| parts[p as usize].apply(v)).collect()
+    }
+
+    /// Nearest object vertex (id, distance²) to `q` (object frame). Ties: lower id.
+    pub fn nearest(&self, parts: &[Rigid], q: &[f64; 3]) -> (u32, f64) {
+        let mut best = (u32::MAX, f64::INFINITY);
+        for (part, transform) in self.parts.iter().zip(parts) {
+            // into the part frame: Rᵀ (q − t)
+            let local = transform.rotation.transpose() * (Vector3::from(*q) - transform.translation);
+            if let Some((k, d)) = part.tree.nearest(&local.into()) {
+                let id = part.vertex_ids[k];
+                if d < best.1 || (d == best.1 && id < best.0) {
+                    best = (id, d);
+                }
+            }
+        }
+        best
+    }
+}
+
+/// Identity transforms for every part (a rigid object, or articulation 0).
+pub fn rest(parts: usize) -> Vec<Rigid> {
+    vec![Rigid { rotation: Matrix3::identity(), translation: Vector3::zeros() }; parts]
+}
