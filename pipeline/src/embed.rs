@@ -441,3 +441,42 @@ pub fn template_hash(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> String {
     }
     hex(&hasher.finalize())
 }
+
+/// Reads a `hand_embedding.parquet` written by [`write_parquet`]: the embedding, its
+/// config and the hand-template hash it was made for.
+pub fn read_parquet(path: &std::path::Path) -> Result<(Embedding, EmbedConfig, String), crate::formats::Error> {
+    use arrow_array::{Array, FixedSizeListArray, Float32Array};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    use schemas::hand_embedding as table;
+    let bad = |m: String| crate::formats::Error::malformed("hand_embedding", m).in_file(path);
+    let file = std::fs::File::open(path).map_err(|error| crate::formats::Error::Io { path: path.to_owned(), error })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(e.to_string()))?;
+    let kv: std::collections::HashMap<String, String> = builder
+        .metadata()
+        .file_metadata()
+        .key_value_metadata()
+        .map(|v| v.iter().map(|kv| (kv.key.clone(), kv.value.clone().unwrap_or_default())).collect())
+        .unwrap_or_default();
+    let config: EmbedConfig = serde_json::from_str(kv.get(table::META_CONFIG).ok_or_else(|| bad("no config metadata".into()))?)
+        .map_err(|e| bad(format!("config metadata: {e}")))?;
+    let model_hash = kv.get(table::META_HAND_MODEL_HASH).cloned().ok_or_else(|| bad("no hand-model hash".into()))?;
+    let final_loss = kv.get(table::META_FINAL_LOSS).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
+    let mut values = Vec::new();
+    let mut dim = 0;
+    for batch in builder.build().map_err(|e| bad(e.to_string()))? {
+        let batch = batch.map_err(|e| bad(e.to_string()))?;
+        let list = batch.column_by_name(table::EMBEDDING).ok_or_else(|| bad("no embedding column".into()))?;
+        let list = list.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(|| bad("embedding is not a fixed-size list".into()))?;
+        dim = list.value_length() as usize;
+        let v = list.values().as_any().downcast_ref::<Float32Array>().ok_or_else(|| bad("embedding values are not f32".into()))?;
+        if v.null_count() > 0 {
+            return Err(bad("null embedding values".into()));
+        }
+        values.extend(v.values().iter().map(|&x| f64::from(x)));
+    }
+    if dim == 0 || values.len() % dim != 0 {
+        return Err(bad("empty embedding".into()));
+    }
+    let vertices = values.len() / dim;
+    Ok((Embedding { vertices, dim, values, final_loss, history: Vec::new() }, config, model_hash))
+}

@@ -9,9 +9,11 @@
 //!
 //! Nothing here depends on a deep-learning framework: training lives in `train`.
 
+pub mod datasets;
 pub mod embed;
 pub mod formats;
 pub mod geometry;
 pub mod hand;
 pub mod posing;
+pub mod prep;
 pub mod stages;

@@ -15,6 +15,8 @@ pub const HAND_VECTOR: usize = 99;
 /// BPS basis points.
 pub const BPS_POINTS: usize = 512;
 
+pub mod tables;
+
 /// Version of the table layouts written by this crate's schemas.
 pub const SCHEMA_VERSION: &str = "0.1.0";
 

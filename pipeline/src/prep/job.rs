@@ -1,0 +1,453 @@
+//! The prep job: discover → read (one thread) → compute (rayon) → write (in sequence
+//! order), with at most `in_flight` sequences in memory, a journal after every finished
+//! shard (for `--resume`), the side tables and finally the manifest.
+
+use super::config::PrepConfig;
+use super::process::{Context, Outcome, StageParams, process};
+use super::sink::{Location, ShardRecord, Sink, io, sha256_file, write_atomic};
+use crate::datasets::{RawSequence, SequenceInfo, arctic};
+use crate::embed::{self, Embedding};
+use crate::formats::{Error, Result};
+use crate::geometry::geodesic::Surface;
+use crate::hand::{HandModels, LoadOptions};
+use crate::stages::bps::Basis;
+use crate::stages::labels;
+use crate::stages::object::ObjectModel;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::mpsc::sync_channel;
+use std::time::Instant;
+
+/// Options that are not part of the config (they do not change the output).
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    pub resume: bool,
+    pub keep_going: bool,
+    /// `(i, n)`: only sequences whose id hashes to i modulo n.
+    pub shard: Option<(u64, u64)>,
+}
+
+/// A sequence's row in `sequences.parquet` (kept in the journal between runs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SequenceRecord {
+    pub id: String,
+    pub dataset: String,
+    pub subject: String,
+    pub object: String,
+    pub action: String,
+    pub split: String,
+    pub fps: f64,
+    pub source_fps: f64,
+    pub raw_frames: u32,
+    pub clip_start: u32,
+    pub clip_end: u32,
+    pub frames: u32,
+    pub betas: Vec<f64>,
+    pub start_rotation: Vec<f64>,
+    pub start_translation: Vec<f64>,
+    pub start_articulation: f64,
+    pub source_files: Vec<String>,
+    pub location: Location,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Skipped {
+    pub id: String,
+    pub reason: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InputFile {
+    pub path: String,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+/// What `--resume` needs: finished shards with their sequences.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+struct Journal {
+    config_hash: String,
+    shards: Vec<ShardRecord>,
+    sequences: Vec<SequenceRecord>,
+    skipped: Vec<Skipped>,
+    inputs: Vec<InputFile>,
+}
+
+const JOURNAL: &str = ".prep-journal.json";
+const NO_CONTACT: &str = "no frame in contact";
+pub const MANIFEST: &str = "manifest.json";
+
+/// `manifest.json`, written last.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Manifest {
+    pub schema_version: String,
+    pub config: PrepConfig,
+    pub config_hash: String,
+    pub embedding_hash: String,
+    pub hand_model_hash: String,
+    pub bps_basis: BTreeMap<String, String>,
+    pub shard_of: Option<String>,
+    pub sequences: usize,
+    pub frames: u64,
+    pub inputs: Vec<InputFile>,
+    pub shards: Vec<ShardRecord>,
+    pub skipped: Vec<Skipped>,
+}
+
+/// What happened, for the summary.
+#[derive(Clone, Debug, Default)]
+pub struct Summary {
+    pub sequences_total: usize,
+    pub kept: usize,
+    /// Kept sequences that lost frames to clipping.
+    pub clipped: usize,
+    pub skipped: Vec<Skipped>,
+    pub frames_in: u64,
+    pub frames_out: u64,
+    pub bytes: u64,
+    pub resumed_shards: usize,
+    pub seconds: f64,
+}
+
+/// Progress events for the CLI.
+pub enum Progress<'a> {
+    Start { sequences: usize, frames: u64 },
+    Note(&'a str),
+    Sequence { id: &'a str, frames: u64, kept: bool },
+}
+
+/// Stable hash of a sequence id (for `--shard`).
+pub fn id_hash(id: &str) -> u64 {
+    let d = Sha256::digest(id.as_bytes());
+    u64::from_le_bytes(d[..8].try_into().expect("8 bytes"))
+}
+
+fn relative(path: &Path) -> String {
+    path.to_string_lossy().into_owned()
+}
+
+fn embedding_for(config: &PrepConfig, hands: &HandModels, out: &Path, note: &mut dyn FnMut(&str)) -> Result<Embedding> {
+    let template = &hands.right;
+    let model_hash = embed::template_hash(&template.v_template, &template.faces);
+    let cached = out.join("hand_embedding.parquet");
+    let source = config.embedding.clone().unwrap_or(cached.clone());
+    if source.is_file() {
+        let (embedding, stored_config, stored_hash) = embed::read_parquet(&source)?;
+        let usable = stored_hash == model_hash && embedding.vertices == template.num_vertices();
+        if config.embedding.is_some() && !usable {
+            return Err(Error::malformed("embedding", format!("{} was made for another hand template", source.display())));
+        }
+        if usable && (config.embedding.is_some() || stored_config == config.embedding_config) {
+            if source != cached {
+                write_embedding(&cached, &embedding, &stored_config, &model_hash)?;
+            }
+            return Ok(embedding);
+        }
+    }
+    note("computing the hand embedding (geodesics + Adam); it is cached in the output for later runs");
+    let surface = Surface::new(&template.v_template, &template.faces).map_err(|e| Error::malformed("geodesic", e.to_string()))?;
+    let geodesic = surface.all_pairs().map_err(|e| Error::malformed("geodesic", e.to_string()))?;
+    let embedding = embed::optimise(&geodesic, template.num_vertices(), &config.embedding_config, 1000, |_, _| {})
+        .map_err(|e| Error::malformed("embedding", e.to_string()))?;
+    write_embedding(&cached, &embedding, &config.embedding_config, &model_hash)?;
+    Ok(embedding)
+}
+
+fn write_embedding(path: &Path, e: &Embedding, c: &embed::EmbedConfig, hash: &str) -> Result<()> {
+    embed::write_parquet(path, e, c, hash).map(|_| ())
+}
+
+enum Source {
+    Arctic(arctic::Arctic, Vec<arctic::SequenceRef>),
+}
+
+struct Work {
+    dataset: usize,
+    info: SequenceInfo,
+}
+
+/// Runs prep. Returns the summary; the error of the first bad sequence unless
+/// `keep_going` (then bad sequences are in `summary.skipped`).
+pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(Progress<'_>)) -> Result<Summary> {
+    let started = Instant::now();
+    let out = config.out.clone();
+    std::fs::create_dir_all(&out).map_err(io(&out))?;
+    let config_hash = config.output_hash();
+    let hands = HandModels::load_dir(&config.hand_model, &LoadOptions::default())?;
+    let embedding = embedding_for(config, &hands, &out, &mut |m| progress(Progress::Note(m)))?;
+    let embedding_hash = embed::embedding_hash(&embedding);
+    let distances = labels::embedding_distances(&embedding.values, embedding.vertices, embedding.dim);
+    let params = StageParams { contact_threshold: config.contact_threshold, clip_margin: config.clip_margin, contact_sigma: config.contact_sigma };
+
+    // sources and their sequences, in a fixed order
+    let mut sources = Vec::new();
+    let mut bases = Vec::new();
+    let mut work = Vec::new();
+    for (d, dataset) in config.datasets.iter().enumerate() {
+        let source = match dataset.name.as_str() {
+            "arctic" => {
+                let a = arctic::Arctic::new(&dataset.root, &dataset.test_subjects)?;
+                let seqs = a.discover()?;
+                Source::Arctic(a, seqs)
+            }
+            other => return Err(Error::malformed("config", format!("dataset {other:?} is not implemented (arctic is)"))),
+        };
+        let Source::Arctic(_, seqs) = &source;
+        for s in seqs {
+            if options.shard.is_none_or(|(i, n)| id_hash(&s.info.id) % n == i) {
+                work.push(Work { dataset: d, info: s.info.clone() });
+            }
+        }
+        bases.push(Basis::new(schemas::BPS_POINTS, dataset.bps_radius, config.bps_seed));
+        sources.push(source);
+    }
+    let bps_hashes: BTreeMap<String, String> = config.datasets.iter().zip(&bases).map(|(d, b)| (d.name.clone(), b.hash())).collect();
+
+    // resume: keep verified shards, redo the rest
+    let mut journal = Journal { config_hash: config_hash.clone(), ..Journal::default() };
+    let journal_path = out.join(JOURNAL);
+    if options.resume && journal_path.is_file() {
+        let text = std::fs::read(&journal_path).map_err(io(&journal_path))?;
+        let old: Journal = serde_json::from_slice(&text).map_err(|e| Error::malformed("journal", e.to_string()).in_file(&journal_path))?;
+        if old.config_hash != config_hash {
+            return Err(Error::malformed("resume", "the configuration changed since the interrupted run; start without --resume").in_file(&journal_path));
+        }
+        for shard in old.shards {
+            let path = out.join(&shard.path);
+            if path.is_file() && sha256_file(&path)? == shard.sha256 {
+                journal.sequences.extend(old.sequences.iter().filter(|s| s.location.shard == shard.path).cloned());
+                journal.shards.push(shard);
+            }
+        }
+        // sequences without contact stay skipped; failed ones are tried again
+        journal.skipped = old.skipped.into_iter().filter(|s| s.reason == NO_CONTACT).collect();
+        journal.inputs = old.inputs.into_iter().filter(|i| journal.sequences.iter().any(|s| s.source_files.contains(&i.path))).collect();
+    }
+    // leftovers of a crashed run are never taken for output
+    remove_partials(&out.join("frames"))?;
+    let resumed_shards = journal.shards.len();
+    let done: BTreeSet<String> = journal.sequences.iter().map(|s| s.id.clone()).chain(journal.skipped.iter().map(|s| s.id.clone())).collect();
+    let mut next_index: BTreeMap<(String, String), u32> = BTreeMap::new();
+    for shard in &journal.shards {
+        if let Some(seq) = journal.sequences.iter().find(|s| s.location.shard == shard.path) {
+            *next_index.entry((seq.dataset.clone(), seq.split.clone())).or_insert(0) += 1;
+        }
+    }
+    let todo: Vec<&Work> = work.iter().filter(|w| !done.contains(&w.info.id)).collect();
+    let mut summary = Summary { sequences_total: work.len(), resumed_shards, ..Summary::default() };
+    summary.kept = journal.sequences.len();
+    summary.frames_out = journal.sequences.iter().map(|s| u64::from(s.frames)).sum();
+    summary.skipped = journal.skipped.clone();
+    progress(Progress::Start { sequences: todo.len(), frames: 0 });
+
+    let metadata = vec![
+        (schemas::tables::keys::SCHEMA_VERSION.to_owned(), schemas::SCHEMA_VERSION.to_owned()),
+        (schemas::tables::keys::CONFIG_HASH.to_owned(), config_hash.clone()),
+        (schemas::tables::keys::EMBEDDING_HASH.to_owned(), embedding_hash.clone()),
+        (schemas::tables::keys::BPS_HASH.to_owned(), serde_json::to_string(&bps_hashes).expect("hashes serialise")),
+    ];
+    let target = (config.shard_target_mb * 1024.0 * 1024.0) as u64;
+    let row_group = ((config.row_group_mb * 1024.0 * 1024.0) as usize).max(1);
+    let mut sink = Sink::new(&out, target.max(1), row_group, metadata, next_index);
+    let threads = if config.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { config.jobs };
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| Error::malformed("threads", e.to_string()))?;
+    let in_flight = threads + 1;
+
+    let result = std::thread::scope(|scope| -> Result<()> {
+        // tickets bound the sequences in memory; the writer returns one per sequence written
+        let (ticket_tx, ticket_rx) = sync_channel::<()>(in_flight);
+        for _ in 0..in_flight {
+            ticket_tx.send(()).expect("fresh channel");
+        }
+        let (raw_tx, raw_rx) = sync_channel::<(usize, Result<RawSequence>)>(in_flight);
+        let (out_tx, out_rx) = sync_channel::<(usize, Result<Outcome>, u64)>(in_flight);
+        let sources = &sources;
+        let hands = &hands;
+        let todo_ref = &todo;
+        scope.spawn(move || {
+            for (slot, w) in todo_ref.iter().enumerate() {
+                if ticket_rx.recv().is_err() {
+                    return;
+                }
+                let raw = match &sources[w.dataset] {
+                    Source::Arctic(a, seqs) => {
+                        let r = seqs.iter().find(|s| s.info.id == w.info.id).expect("discovered");
+                        a.load(r, hands)
+                    }
+                };
+                if raw_tx.send((slot, raw)).is_err() {
+                    return;
+                }
+            }
+        });
+        let bases = &bases;
+        let distances = &distances;
+        let params = &params;
+        let worker = scope.spawn(move || {
+            pool.install(|| {
+                use rayon::iter::{ParallelBridge, ParallelIterator};
+                raw_rx.into_iter().par_bridge().for_each(|(slot, raw)| {
+                    let (outcome, frames) = match raw {
+                        Ok(raw) => {
+                            let frames = raw.frames() as u64;
+                            let ctx = Context { hands, basis: &bases[todo_ref[slot].dataset], embedding_distance: distances, params };
+                            (process(&raw, &ctx), frames)
+                        }
+                        Err(e) => (Err(e), 0),
+                    };
+                    let _ = out_tx.send((slot, outcome, frames));
+                });
+            });
+        });
+        // the writer: strictly in order
+        let mut pending: HashMap<usize, (Result<Outcome>, u64)> = HashMap::new();
+        let mut next = 0usize;
+        let mut failure = None;
+        while next < todo.len() {
+            let Ok((slot, outcome, frames)) = out_rx.recv() else { break };
+            pending.insert(slot, (outcome, frames));
+            while let Some((outcome, frames)) = pending.remove(&next) {
+                let w = todo[next];
+                next += 1;
+                let _ = ticket_tx.send(());
+                summary.frames_in += frames;
+                match outcome {
+                    Ok(Outcome::NoContact) => {
+                        let s = Skipped { id: w.info.id.clone(), reason: NO_CONTACT.into() };
+                        summary.skipped.push(s.clone());
+                        journal.skipped.push(s);
+                        progress(Progress::Sequence { id: &w.info.id, frames, kept: false });
+                    }
+                    Ok(Outcome::Kept(kept)) => {
+                        let (location, closed) = sink.write(&w.info.dataset, &w.info.split, &w.info.id, &kept.batch)?;
+                        let n = kept.batch.num_rows() as u64;
+                        summary.kept += 1;
+                        summary.frames_out += n;
+                        if kept.clip.len() < frames as usize {
+                            summary.clipped += 1;
+                        }
+                        let r = kept.start.rotation;
+                        journal.sequences.push(SequenceRecord {
+                            id: w.info.id.clone(),
+                            dataset: w.info.dataset.clone(),
+                            subject: w.info.subject.clone(),
+                            object: w.info.object.clone(),
+                            action: w.info.action.clone(),
+                            split: w.info.split.clone(),
+                            fps: w.info.source_fps,
+                            source_fps: w.info.source_fps,
+                            raw_frames: frames as u32,
+                            clip_start: kept.clip.start as u32,
+                            clip_end: kept.clip.end as u32,
+                            frames: n as u32,
+                            betas: kept.betas.iter().flatten().copied().collect(),
+                            start_rotation: (0..3).flat_map(|i| (0..3).map(move |j| r[(i, j)])).collect(),
+                            start_translation: kept.start.translation.iter().copied().collect(),
+                            start_articulation: kept.start.articulation,
+                            source_files: w.info.source_files.iter().map(|p| relative(p)).collect(),
+                            location,
+                        });
+                        for f in &w.info.source_files {
+                            journal.inputs.push(InputFile { path: relative(f), bytes: std::fs::metadata(f).map_err(io(f))?.len(), sha256: sha256_file(f)? });
+                        }
+                        if let Some(shard) = closed {
+                            journal.shards.push(shard);
+                            write_atomic(&journal_path, &serde_json::to_vec_pretty(&journal).expect("journal serialises"))?;
+                        }
+                        progress(Progress::Sequence { id: &w.info.id, frames, kept: true });
+                    }
+                    Err(e) => {
+                        if options.keep_going {
+                            let s = Skipped { id: w.info.id.clone(), reason: e.to_string() };
+                            summary.skipped.push(s.clone());
+                            journal.skipped.push(s);
+                            progress(Progress::Sequence { id: &w.info.id, frames, kept: false });
+                        } else {
+                            failure = Some(e);
+                            break;
+                        }
+                    }
+                }
+            }
+            if failure.is_some() {
+                break;
+            }
+        }
+        drop(ticket_tx);
+        drop(out_rx);
+        let _ = worker.join();
+        match failure {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    });
+    if let Err(e) = result {
+        sink.abandon();
+        return Err(e);
+    }
+    for shard in sink.finish()? {
+        journal.shards.push(shard);
+    }
+    write_atomic(&journal_path, &serde_json::to_vec_pretty(&journal).expect("journal serialises"))?;
+
+    // side tables, then the manifest last
+    let mut sequences = journal.sequences.clone();
+    sequences.sort_by(|a, b| a.id.cmp(&b.id));
+    let mut objects: BTreeMap<(String, String), Arc<ObjectModel>> = BTreeMap::new();
+    for (source, dataset) in sources.iter().zip(&config.datasets) {
+        let Source::Arctic(a, _) = source;
+        for s in sequences.iter().filter(|s| s.dataset == dataset.name) {
+            objects.entry((dataset.name.clone(), s.object.clone())).or_insert(a.object(&s.object)?);
+        }
+    }
+    super::tables::write_sequences(&out.join("sequences.parquet"), &sequences)?;
+    super::tables::write_objects(&out.join("objects.parquet"), &objects)?;
+    super::tables::write_bps(&out.join("bps_basis.parquet"), &config.datasets.iter().map(|d| d.name.clone()).zip(bases.iter().cloned()).collect::<Vec<_>>())?;
+    let mut shards = journal.shards.clone();
+    shards.sort_by(|a, b| a.path.cmp(&b.path));
+    let mut inputs = journal.inputs.clone();
+    inputs.sort_by(|a, b| a.path.cmp(&b.path));
+    inputs.dedup();
+    let mut skipped = journal.skipped.clone();
+    skipped.sort_by(|a, b| a.id.cmp(&b.id));
+    let manifest = Manifest {
+        schema_version: schemas::SCHEMA_VERSION.into(),
+        config: config.clone(),
+        config_hash,
+        embedding_hash,
+        hand_model_hash: embed::template_hash(&hands.right.v_template, &hands.right.faces),
+        bps_basis: bps_hashes,
+        shard_of: options.shard.map(|(i, n)| format!("{i}/{n}")),
+        sequences: sequences.len(),
+        frames: sequences.iter().map(|s| u64::from(s.frames)).sum(),
+        inputs,
+        shards,
+        skipped,
+    };
+    write_atomic(&out.join(MANIFEST), &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))?;
+    summary.bytes = manifest.shards.iter().map(|s| s.bytes).sum();
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// Deletes `*.partial` files below `dir` (a crashed run's unfinished shards).
+fn remove_partials(dir: &Path) -> Result<()> {
+    if !dir.is_dir() {
+        return Ok(());
+    }
+    let mut stack: Vec<PathBuf> = vec![dir.to_owned()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).map_err(io(&d))? {
+            let path = entry.map_err(io(&d))?.path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if path.extension().is_some_and(|e| e == "partial") {
+                std::fs::remove_file(&path).map_err(io(&path))?;
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,9 @@
+//! `manidext prep`: raw sequences → sharded Parquet. [`process`] runs the stages on one
+//! sequence, [`sink`] writes the rolling shards, [`tables`] the side tables, and [`job`]
+//! wires them together with the journal (resume) and the manifest.
+
+pub mod config;
+pub mod job;
+pub mod process;
+pub mod sink;
+pub mod tables;

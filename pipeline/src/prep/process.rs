@@ -1,0 +1,216 @@
+//! One sequence through the stages: hands → object → clip → canon → BPS → labels, into an
+//! Arrow record batch of the frames table. Frames are independent after clipping, so
+//! they run in parallel; results do not depend on the thread count.
+
+use crate::datasets::RawSequence;
+use crate::hand::{ForwardOptions, HandModels, Orient, Pose, rodrigues};
+use crate::stages::bps::{self, Basis};
+use crate::stages::{canon, clip, labels};
+use arrow_array::builder::{BooleanBuilder, FixedSizeListBuilder, Float32Builder, StringBuilder, UInt16Builder, UInt32Builder};
+use arrow_array::{ArrayRef, RecordBatch};
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+use schemas::tables::frames as col;
+use std::sync::Arc;
+
+/// Stage parameters (METHOD.md defaults live in the config).
+#[derive(Clone, Debug)]
+pub struct StageParams {
+    pub contact_threshold: f64,
+    pub clip_margin: usize,
+    pub contact_sigma: f64,
+}
+
+/// Everything a sequence needs besides itself.
+pub struct Context<'a> {
+    pub hands: &'a HandModels,
+    pub basis: &'a Basis,
+    /// ‖E_a − E_b‖ for the hand embedding, 778 × 778.
+    pub embedding_distance: &'a [f32],
+    pub params: &'a StageParams,
+}
+
+/// A kept sequence: its frames and what the sequences table records.
+pub struct Kept {
+    pub batch: RecordBatch,
+    pub clip: std::ops::Range<usize>,
+    pub betas: [[f64; 10]; 2],
+    pub start: canon::ObjectPose,
+}
+
+pub enum Outcome {
+    Kept(Box<Kept>),
+    /// No frame in contact: nothing to keep.
+    NoContact,
+}
+
+struct FrameRow {
+    hand: [[f64; schemas::HAND_VECTOR]; 2],
+    bps: bps::BpsFrame,
+    labels: [labels::HandLabels; 2],
+}
+
+fn betas10(b: &[f64]) -> [f64; 10] {
+    let mut out = [0.0; 10];
+    for (o, v) in out.iter_mut().zip(b) {
+        *o = *v;
+    }
+    out
+}
+
+/// Runs the stages on one sequence.
+pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<Outcome> {
+    let frames = raw.frames();
+    let options = ForwardOptions::default();
+    let options = ForwardOptions { flat_hand_mean: true, ..options };
+    let models = [&ctx.hands.left, &ctx.hands.right];
+    // 1. hands in the world, 2. into the object frame, 3. clip by contact
+    let object_frame: Vec<[Vec<[f64; 3]>; 2]> = (0..frames)
+        .into_par_iter()
+        .map(|k| {
+            let pose = &raw.object_poses[k];
+            let rt = pose.rotation.transpose();
+            let one = |h: usize| -> crate::formats::Result<Vec<[f64; 3]>> {
+                let out = models[h].forward(&raw.hands[h][k], &options)?;
+                Ok(out.vertices.iter().map(|v| (rt * (Vector3::from(*v) - pose.translation)).into()).collect())
+            };
+            Ok([one(0)?, one(1)?])
+        })
+        .collect::<crate::formats::Result<_>>()?;
+    let min_distances: Vec<[f64; 2]> = (0..frames)
+        .into_par_iter()
+        .map(|k| {
+            let parts = raw.articulation.parts(raw.object_poses[k].articulation);
+            [clip::min_distance(&raw.object, &parts, &object_frame[k][0]), clip::min_distance(&raw.object, &parts, &object_frame[k][1])]
+        })
+        .collect();
+    let Some(range) = clip::clip_range(&min_distances, ctx.params.contact_threshold, ctx.params.clip_margin) else {
+        return Ok(Outcome::NoContact);
+    };
+    // 4. object-centric condition over the clip
+    let poses = &raw.object_poses[range.clone()];
+    let motion = canon::object_motion(poses);
+    // 5. per kept frame: canonical hands, BPS, labels
+    let rows: Vec<FrameRow> = range
+        .clone()
+        .into_par_iter()
+        .map(|k| {
+            let pose = &raw.object_poses[k];
+            let parts = raw.articulation.parts(pose.articulation);
+            let frame_bps = bps::frame(ctx.basis, &raw.object, &parts);
+            let hand = [0, 1].map(|h| {
+                let p = &raw.hands[h][k];
+                let root = match p.global_orient {
+                    Orient::AxisAngle(r) => rodrigues(r),
+                    Orient::Matrix(m) => m,
+                };
+                let fingers: Vec<Matrix3<f64>> = match &p.hand_pose {
+                    Pose::AxisAngle(a) => a.chunks_exact(3).map(|r| rodrigues([r[0], r[1], r[2]])).collect(),
+                    Pose::Matrices(m) => m.clone(),
+                    Pose::Pca(c) => models[h].decode_pca(c).unwrap_or_default().chunks_exact(3).map(|r| rodrigues([r[0], r[1], r[2]])).collect(),
+                };
+                let j0 = Vector3::from(models[h].rest_joints(&p.betas).map(|j| j[0]).unwrap_or([0.0; 3]));
+                let (root_c, transl_c) = canon::canonical_root(pose, &root, &Vector3::from(p.transl), &j0);
+                canon::hand_vector(&transl_c, &root_c, &fingers)
+            });
+            let labels = [0, 1].map(|h| labels::hand_labels(&frame_bps.object_points, &object_frame[k][h], ctx.embedding_distance, ctx.params.contact_sigma));
+            FrameRow { hand, bps: frame_bps, labels }
+        })
+        .collect();
+    let batch = build_batch(raw, &range, &motion, &rows, &min_distances, ctx.params.contact_threshold);
+    let start = raw.object_poses[range.start];
+    let betas = [betas10(&raw.hands[0][range.start].betas), betas10(&raw.hands[1][range.start].betas)];
+    Ok(Outcome::Kept(Box::new(Kept { batch, clip: range, betas, start })))
+}
+
+fn f32_list(width: usize, rows: usize) -> FixedSizeListBuilder<Float32Builder> {
+    FixedSizeListBuilder::with_capacity(Float32Builder::with_capacity(width * rows), width as i32, rows)
+        .with_field(Arc::new(arrow_schema::Field::new("item", arrow_schema::DataType::Float32, false)))
+}
+
+fn u16_list(width: usize, rows: usize) -> FixedSizeListBuilder<UInt16Builder> {
+    FixedSizeListBuilder::with_capacity(UInt16Builder::with_capacity(width * rows), width as i32, rows)
+        .with_field(Arc::new(arrow_schema::Field::new("item", arrow_schema::DataType::UInt16, false)))
+}
+
+fn push_f32(b: &mut FixedSizeListBuilder<Float32Builder>, values: impl IntoIterator<Item = f64>) {
+    for v in values {
+        b.values().append_value(v as f32);
+    }
+    b.append(true);
+}
+
+fn build_batch(raw: &RawSequence, range: &std::ops::Range<usize>, motion: &[canon::Motion], rows: &[FrameRow], min_distances: &[[f64; 2]], threshold: f64) -> RecordBatch {
+    let n = rows.len();
+    let mut id = StringBuilder::with_capacity(n, n * raw.info.id.len());
+    let (mut frame, mut source_frame) = (UInt32Builder::with_capacity(n), UInt32Builder::with_capacity(n));
+    let mut rotation = f32_list(9, n);
+    let mut translation = f32_list(3, n);
+    let mut articulation = Float32Builder::with_capacity(n);
+    let mut angular = f32_list(6, n);
+    let mut linear = f32_list(3, n);
+    let mut articulation_velocity = Float32Builder::with_capacity(n);
+    let mut center = f32_list(3, n);
+    let mut bps_col = f32_list(3 * schemas::BPS_POINTS, n);
+    let mut hand = f32_list(2 * schemas::HAND_VECTOR, n);
+    let mut contact = f32_list(2 * schemas::BPS_POINTS, n);
+    let mut nearest = u16_list(2 * schemas::BPS_POINTS, n);
+    let mut distance = f32_list(2 * schemas::BPS_POINTS, n);
+    let mut correspondence = u16_list(2 * schemas::HAND_VERTICES, n);
+    let mut weight = f32_list(2 * schemas::HAND_VERTICES, n);
+    let mut min_distance = f32_list(2, n);
+    let mut in_contact = FixedSizeListBuilder::with_capacity(BooleanBuilder::with_capacity(2 * n), 2, n)
+        .with_field(Arc::new(arrow_schema::Field::new("item", arrow_schema::DataType::Boolean, false)));
+    for (l, (row, k)) in rows.iter().zip(range.clone()).enumerate() {
+        let pose = &raw.object_poses[k];
+        id.append_value(&raw.info.id);
+        frame.append_value(l as u32);
+        source_frame.append_value(k as u32);
+        push_f32(&mut rotation, (0..3).flat_map(|r| (0..3).map(move |c| (r, c))).map(|(r, c)| pose.rotation[(r, c)]));
+        push_f32(&mut translation, pose.translation.iter().copied());
+        articulation.append_value(pose.articulation as f32);
+        push_f32(&mut angular, motion[l].angular_velocity);
+        push_f32(&mut linear, motion[l].linear_velocity);
+        articulation_velocity.append_value(motion[l].articulation_velocity as f32);
+        push_f32(&mut center, row.bps.center);
+        push_f32(&mut bps_col, row.bps.deltas.iter().flatten().copied());
+        push_f32(&mut hand, row.hand.iter().flatten().copied());
+        push_f32(&mut contact, row.labels.iter().flat_map(|x| x.contact.iter().map(|&v| f64::from(v))));
+        for h in &row.labels {
+            nearest.values().append_slice(&h.nearest_vertex);
+            correspondence.values().append_slice(&h.correspondence);
+        }
+        nearest.append(true);
+        correspondence.append(true);
+        push_f32(&mut distance, row.labels.iter().flat_map(|x| x.distance.iter().map(|&v| f64::from(v))));
+        push_f32(&mut weight, row.labels.iter().flat_map(|x| x.correspondence_weight.iter().map(|&v| f64::from(v))));
+        push_f32(&mut min_distance, min_distances[k]);
+        for d in min_distances[k] {
+            in_contact.values().append_value(d < threshold);
+        }
+        in_contact.append(true);
+    }
+    let schema = Arc::new(col::schema());
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(id.finish()),
+        Arc::new(frame.finish()),
+        Arc::new(source_frame.finish()),
+        Arc::new(rotation.finish()),
+        Arc::new(translation.finish()),
+        Arc::new(articulation.finish()),
+        Arc::new(angular.finish()),
+        Arc::new(linear.finish()),
+        Arc::new(articulation_velocity.finish()),
+        Arc::new(center.finish()),
+        Arc::new(bps_col.finish()),
+        Arc::new(hand.finish()),
+        Arc::new(contact.finish()),
+        Arc::new(nearest.finish()),
+        Arc::new(distance.finish()),
+        Arc::new(correspondence.finish()),
+        Arc::new(weight.finish()),
+        Arc::new(min_distance.finish()),
+        Arc::new(in_contact.finish()),
+    ];
+    RecordBatch::try_new(schema, columns).expect("frames batch matches its schema")
+}

@@ -1,0 +1,182 @@
+//! Rolling Parquet shards, `frames/dataset=D/split=S/part-NNNNN.parquet`, whole sequences
+//! per shard and per row group. A shard is written under a temporary name and renamed
+//! when complete, with its SHA-256 taken from the bytes on disk.
+
+use crate::formats::{Error, Result};
+use arrow_array::RecordBatch;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, Encoding, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// A finished shard, as the manifest lists it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardRecord {
+    /// Relative to the output folder.
+    pub path: String,
+    pub rows: u64,
+    pub bytes: u64,
+    pub sha256: String,
+    pub sequences: Vec<String>,
+}
+
+/// Where a sequence's rows are.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Location {
+    pub shard: String,
+    pub row_group: u32,
+    pub first_row: u64,
+}
+
+pub fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+    move |error| Error::Io { path: path.to_owned(), error }
+}
+
+fn parquet_err(e: parquet::errors::ParquetError) -> Error {
+    Error::malformed("parquet", e.to_string())
+}
+
+/// SHA-256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    use std::io::Read;
+    let mut file = File::open(path).map_err(io(path))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = file.read(&mut buf).map_err(io(path))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Writes `bytes` to `path` atomically (temporary file, fsync, rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+    }
+    let temp = path.with_extension("partial");
+    let mut f = File::create(&temp).map_err(io(&temp))?;
+    f.write_all(bytes).map_err(io(&temp))?;
+    f.sync_all().map_err(io(&temp))?;
+    std::fs::rename(&temp, path).map_err(io(path))
+}
+
+/// The writer settings of every frames shard: zstd, float lists BYTE_STREAM_SPLIT without
+/// dictionary, statistics on scalars, provenance in the key-value metadata.
+pub fn frames_properties(metadata: &[(String, String)], row_group_bytes: usize) -> WriterProperties {
+    let mut b = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3")))
+        .set_created_by(format!("manidext {}", env!("CARGO_PKG_VERSION")))
+        .set_max_row_group_row_count(None)
+        .set_max_row_group_bytes(Some(row_group_bytes))
+        .set_key_value_metadata(Some(metadata.iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()));
+    for name in schemas::tables::frames::FLOAT_LISTS {
+        let path = ColumnPath::from(vec![(*name).to_owned(), "list".into(), "item".into()]);
+        b = b.set_column_dictionary_enabled(path.clone(), false).set_column_encoding(path, Encoding::BYTE_STREAM_SPLIT);
+    }
+    for name in [schemas::tables::frames::ARTICULATION, schemas::tables::frames::ARTICULATION_VELOCITY] {
+        let path = ColumnPath::from(vec![name.to_owned()]);
+        b = b.set_column_dictionary_enabled(path.clone(), false).set_column_encoding(path, Encoding::BYTE_STREAM_SPLIT);
+    }
+    b.build()
+}
+
+struct OpenShard {
+    relative: String,
+    temp: PathBuf,
+    writer: ArrowWriter<File>,
+    rows: u64,
+    sequences: Vec<String>,
+}
+
+/// The shard writer of one prep run.
+pub struct Sink {
+    out: PathBuf,
+    target_bytes: u64,
+    row_group_bytes: usize,
+    metadata: Vec<(String, String)>,
+    open: BTreeMap<(String, String), OpenShard>,
+    next_index: BTreeMap<(String, String), u32>,
+    pub finished: Vec<ShardRecord>,
+}
+
+impl Sink {
+    /// `next_index`: shard numbers already used per (dataset, split) (resume).
+    pub fn new(out: &Path, target_bytes: u64, row_group_bytes: usize, metadata: Vec<(String, String)>, next_index: BTreeMap<(String, String), u32>) -> Sink {
+        Sink { out: out.to_owned(), target_bytes, row_group_bytes, metadata, open: BTreeMap::new(), next_index, finished: Vec::new() }
+    }
+
+    /// Appends a whole sequence; returns where its rows are and, when the shard filled
+    /// up, the finished shard.
+    pub fn write(&mut self, dataset: &str, split: &str, sequence: &str, batch: &RecordBatch) -> Result<(Location, Option<ShardRecord>)> {
+        let key = (dataset.to_owned(), split.to_owned());
+        if !self.open.contains_key(&key) {
+            let index = self.next_index.entry(key.clone()).or_insert(0);
+            let relative = format!("frames/dataset={dataset}/split={split}/part-{index:05}.parquet");
+            *index += 1;
+            let path = self.out.join(&relative);
+            let dir = path.parent().expect("shard has a folder");
+            std::fs::create_dir_all(dir).map_err(io(dir))?;
+            let temp = path.with_extension("parquet.partial");
+            let file = File::create(&temp).map_err(io(&temp))?;
+            let props = frames_properties(&self.metadata, self.row_group_bytes);
+            let writer = ArrowWriter::try_new(file, Arc::new(schemas::tables::frames::schema()), Some(props)).map_err(parquet_err)?;
+            self.open.insert(key.clone(), OpenShard { relative, temp, writer, rows: 0, sequences: Vec::new() });
+        }
+        let shard = self.open.get_mut(&key).expect("opened above");
+        // a sequence never spans row groups: close the group first if it would overflow
+        if shard.writer.in_progress_size() > 0 && shard.writer.in_progress_size() + batch.get_array_memory_size() / 4 > self.row_group_bytes {
+            shard.writer.flush().map_err(parquet_err)?;
+        }
+        let location = Location { shard: shard.relative.clone(), row_group: shard.writer.flushed_row_groups().len() as u32, first_row: shard.rows };
+        shard.writer.write(batch).map_err(parquet_err)?;
+        shard.rows += batch.num_rows() as u64;
+        shard.sequences.push(sequence.to_owned());
+        let full = shard.writer.bytes_written() as u64 + shard.writer.in_progress_size() as u64 >= self.target_bytes;
+        let done = if full { Some(self.close(&key)?) } else { None };
+        Ok((location, done))
+    }
+
+    fn close(&mut self, key: &(String, String)) -> Result<ShardRecord> {
+        let shard = self.open.remove(key).expect("open shard");
+        let file = shard.writer.into_inner().map_err(parquet_err)?;
+        file.sync_all().map_err(io(&shard.temp))?;
+        drop(file);
+        let path = self.out.join(&shard.relative);
+        std::fs::rename(&shard.temp, &path).map_err(io(&path))?;
+        let record = ShardRecord {
+            bytes: std::fs::metadata(&path).map_err(io(&path))?.len(),
+            sha256: sha256_file(&path)?,
+            path: shard.relative,
+            rows: shard.rows,
+            sequences: shard.sequences,
+        };
+        self.finished.push(record.clone());
+        Ok(record)
+    }
+
+    /// Closes every open shard (in a fixed order).
+    pub fn finish(&mut self) -> Result<Vec<ShardRecord>> {
+        let keys: Vec<_> = self.open.keys().cloned().collect();
+        keys.iter().map(|k| self.close(k)).collect()
+    }
+
+    /// Removes the temporary files of unfinished shards (after an error).
+    pub fn abandon(&mut self) {
+        for (_, shard) in std::mem::take(&mut self.open) {
+            drop(shard.writer);
+            let _ = std::fs::remove_file(&shard.temp);
+        }
+    }
+}

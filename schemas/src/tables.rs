@@ -1,0 +1,194 @@
+//! The prep output tables (DESIGN.md, Tables). Every reader and writer takes column
+//! names from here. Two-hand columns are `[left, right]` concatenated (left = 0).
+
+use arrow_schema::{DataType, Field, Schema};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+fn meta(pairs: &[(&str, &str)]) -> HashMap<String, String> {
+    pairs.iter().map(|(k, v)| ((*k).to_owned(), (*v).to_owned())).collect()
+}
+
+fn fixed(name: &str, item: DataType, width: usize, unit: &str, layout: &str) -> Field {
+    let item = Arc::new(Field::new("item", item, false));
+    Field::new(name, DataType::FixedSizeList(item, width as i32), false).with_metadata(meta(&[("unit", unit), ("layout", layout)]))
+}
+
+fn scalar(name: &str, ty: DataType, unit: &str) -> Field {
+    Field::new(name, ty, false).with_metadata(meta(&[("unit", unit)]))
+}
+
+/// `frames/dataset=D/split=S/part-NNNNN.parquet`: one row per kept frame.
+pub mod frames {
+    use super::*;
+    use crate::{BPS_POINTS, HAND_VECTOR, HAND_VERTICES};
+
+    pub const SEQUENCE_ID: &str = "sequence_id";
+    pub const FRAME: &str = "frame";
+    pub const SOURCE_FRAME: &str = "source_frame";
+    pub const OBJECT_ROTATION: &str = "object_rotation";
+    pub const OBJECT_TRANSLATION: &str = "object_translation";
+    pub const ARTICULATION: &str = "articulation";
+    pub const ANGULAR_VELOCITY: &str = "angular_velocity";
+    pub const LINEAR_VELOCITY: &str = "linear_velocity";
+    pub const ARTICULATION_VELOCITY: &str = "articulation_velocity";
+    pub const BPS_CENTER: &str = "bps_center";
+    pub const BPS: &str = "bps";
+    pub const HAND: &str = "hand";
+    pub const CONTACT: &str = "contact";
+    pub const NEAREST_VERTEX: &str = "nearest_vertex";
+    pub const DISTANCE: &str = "distance";
+    pub const CORRESPONDENCE: &str = "correspondence";
+    pub const CORRESPONDENCE_WEIGHT: &str = "correspondence_weight";
+    pub const MIN_DISTANCE: &str = "min_distance";
+    pub const IN_CONTACT: &str = "in_contact";
+
+    /// Float columns stored as lists (BYTE_STREAM_SPLIT, no dictionary in the writer).
+    pub const FLOAT_LISTS: &[&str] = &[
+        OBJECT_ROTATION,
+        OBJECT_TRANSLATION,
+        ANGULAR_VELOCITY,
+        LINEAR_VELOCITY,
+        BPS_CENTER,
+        BPS,
+        HAND,
+        CONTACT,
+        DISTANCE,
+        CORRESPONDENCE_WEIGHT,
+        MIN_DISTANCE,
+    ];
+
+    pub fn schema() -> Schema {
+        let f32t = DataType::Float32;
+        let two = |n: usize| 2 * n;
+        Schema::new(vec![
+            scalar(SEQUENCE_ID, DataType::Utf8, "id"),
+            scalar(FRAME, DataType::UInt32, "frame index within the clip"),
+            scalar(SOURCE_FRAME, DataType::UInt32, "frame index in the source file"),
+            fixed(OBJECT_ROTATION, f32t.clone(), 9, "1", "world rotation of the base part, 3x3 row-major"),
+            fixed(OBJECT_TRANSLATION, f32t.clone(), 3, "m", "world translation"),
+            scalar(ARTICULATION, f32t.clone(), "rad"),
+            fixed(ANGULAR_VELOCITY, f32t.clone(), 6, "1/frame", "6D of R_{l-1}^T R_l: first two columns"),
+            fixed(LINEAR_VELOCITY, f32t.clone(), 3, "m/frame", "R_{l-1}^T (D_l - D_{l-1})"),
+            scalar(ARTICULATION_VELOCITY, f32t.clone(), "rad/frame"),
+            fixed(BPS_CENTER, f32t.clone(), 3, "m", "minimum enclosing sphere centre, object frame"),
+            fixed(BPS, f32t.clone(), 3 * BPS_POINTS, "m", "512x3 row-major: nearest object vertex - basis point"),
+            fixed(HAND, f32t.clone(), two(HAND_VECTOR), "m, 6D", "hand=[left,right]; 99 = transl 3 | root 6D | 15 x 6D (object frame)"),
+            fixed(CONTACT, f32t.clone(), two(BPS_POINTS), "probability", "hand=[left,right]; 512 object points"),
+            fixed(NEAREST_VERTEX, DataType::UInt16, two(BPS_POINTS), "vertex id", "hand=[left,right]; 512 object points"),
+            fixed(DISTANCE, f32t.clone(), two(BPS_POINTS), "m", "hand=[left,right]; 512 object points"),
+            fixed(CORRESPONDENCE, DataType::UInt16, two(HAND_VERTICES), "object point id", "hand=[left,right]; 778 hand vertices"),
+            fixed(CORRESPONDENCE_WEIGHT, f32t.clone(), two(HAND_VERTICES), "weight", "hand=[left,right]; 778 hand vertices"),
+            fixed(MIN_DISTANCE, f32t, 2, "m", "hand=[left,right]"),
+            fixed(IN_CONTACT, DataType::Boolean, 2, "flag", "hand=[left,right]"),
+        ])
+    }
+}
+
+/// `sequences.parquet`: one row per kept sequence.
+pub mod sequences {
+    use super::*;
+
+    pub const SEQUENCE_ID: &str = "sequence_id";
+    pub const DATASET: &str = "dataset";
+    pub const SUBJECT: &str = "subject";
+    pub const OBJECT: &str = "object";
+    pub const ACTION: &str = "action";
+    pub const SPLIT: &str = "split";
+    pub const FPS: &str = "fps";
+    pub const SOURCE_FPS: &str = "source_fps";
+    pub const RAW_FRAMES: &str = "raw_frames";
+    pub const CLIP_START: &str = "clip_start";
+    pub const CLIP_END: &str = "clip_end";
+    pub const FRAMES: &str = "frames";
+    pub const BETAS: &str = "betas";
+    pub const START_ROTATION: &str = "start_rotation";
+    pub const START_TRANSLATION: &str = "start_translation";
+    pub const START_ARTICULATION: &str = "start_articulation";
+    pub const SOURCE_FILES: &str = "source_files";
+    pub const SHARD: &str = "shard";
+    pub const ROW_GROUP: &str = "row_group";
+    pub const FIRST_ROW: &str = "first_row";
+
+    pub fn schema() -> Schema {
+        let f32t = DataType::Float32;
+        Schema::new(vec![
+            scalar(SEQUENCE_ID, DataType::Utf8, "id"),
+            scalar(DATASET, DataType::Utf8, "name"),
+            scalar(SUBJECT, DataType::Utf8, "name"),
+            scalar(OBJECT, DataType::Utf8, "name"),
+            scalar(ACTION, DataType::Utf8, "name"),
+            scalar(SPLIT, DataType::Utf8, "train|test"),
+            scalar(FPS, DataType::Float32, "1/s"),
+            scalar(SOURCE_FPS, DataType::Float32, "1/s"),
+            scalar(RAW_FRAMES, DataType::UInt32, "frames"),
+            scalar(CLIP_START, DataType::UInt32, "source frame, inclusive"),
+            scalar(CLIP_END, DataType::UInt32, "source frame, exclusive"),
+            scalar(FRAMES, DataType::UInt32, "frames"),
+            fixed(BETAS, f32t.clone(), 20, "1", "hand=[left,right]; 10 MANO betas (first frame's when per-frame)"),
+            fixed(START_ROTATION, f32t.clone(), 9, "1", "world rotation at clip start, 3x3 row-major"),
+            fixed(START_TRANSLATION, f32t.clone(), 3, "m", "world translation at clip start"),
+            scalar(START_ARTICULATION, f32t, "rad"),
+            Field::new(SOURCE_FILES, DataType::List(Arc::new(Field::new("item", DataType::Utf8, false))), false),
+            scalar(SHARD, DataType::Utf8, "path relative to the output"),
+            scalar(ROW_GROUP, DataType::UInt32, "row group in the shard"),
+            scalar(FIRST_ROW, DataType::UInt64, "row in the shard"),
+        ])
+    }
+}
+
+/// `objects.parquet`: one row per object.
+pub mod objects {
+    use super::*;
+
+    pub const OBJECT_ID: &str = "object_id";
+    pub const DATASET: &str = "dataset";
+    pub const VERTICES: &str = "vertices";
+    pub const FACES: &str = "faces";
+    pub const PART_LABELS: &str = "part_labels";
+    pub const AXIS: &str = "axis";
+
+    pub fn schema() -> Schema {
+        let list = |name: &str, ty: DataType, layout: &str| {
+            Field::new(name, DataType::List(Arc::new(Field::new("item", ty, false))), false).with_metadata(meta(&[("layout", layout)]))
+        };
+        Schema::new(vec![
+            scalar(OBJECT_ID, DataType::Utf8, "name"),
+            scalar(DATASET, DataType::Utf8, "name"),
+            list(VERTICES, DataType::Float32, "n x 3 row-major, metres, part frames (= object frame at articulation 0)"),
+            list(FACES, DataType::UInt32, "m x 3 row-major vertex ids"),
+            list(PART_LABELS, DataType::UInt8, "part of each vertex: 0 base, 1 articulated"),
+            Field::new(AXIS, DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), 3), true)
+                .with_metadata(meta(&[("layout", "articulation axis, base frame; null when rigid")])),
+        ])
+    }
+}
+
+/// `bps_basis.parquet`: one row per dataset.
+pub mod bps_basis {
+    use super::*;
+
+    pub const DATASET: &str = "dataset";
+    pub const RADIUS: &str = "radius";
+    pub const SEED: &str = "seed";
+    pub const HASH: &str = "hash";
+    pub const POINTS: &str = "points";
+
+    pub fn schema() -> Schema {
+        Schema::new(vec![
+            scalar(DATASET, DataType::Utf8, "name"),
+            scalar(RADIUS, DataType::Float32, "m"),
+            scalar(SEED, DataType::UInt64, "seed"),
+            scalar(HASH, DataType::Utf8, "sha256 of the f32 points"),
+            fixed(POINTS, DataType::Float32, 3 * crate::BPS_POINTS, "m", "512x3 row-major, centred on the origin"),
+        ])
+    }
+}
+
+/// Parquet key-value metadata keys written into every shard.
+pub mod keys {
+    pub const SCHEMA_VERSION: &str = "manidext.schema_version";
+    pub const CONFIG_HASH: &str = "manidext.config_hash";
+    pub const EMBEDDING_HASH: &str = "manidext.embedding_hash";
+    pub const BPS_HASH: &str = "manidext.bps_basis_hash";
+}
