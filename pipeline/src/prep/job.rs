@@ -150,9 +150,13 @@ fn embedding_for(config: &PrepConfig, hands: &HandModels, out: &Path, note: &mut
     note("computing the hand embedding (geodesics + Adam); it is cached in the output for later runs");
     let surface = Surface::new(&template.v_template, &template.faces).map_err(|e| Error::malformed("geodesic", e.to_string()))?;
     let geodesic = surface.all_pairs().map_err(|e| Error::malformed("geodesic", e.to_string()))?;
-    let embedding = embed::optimise(&geodesic, template.num_vertices(), &config.embedding_config, 1000, |_, _| {})
+    let mut embedding = embed::optimise(&geodesic, template.num_vertices(), &config.embedding_config, 1000, |_, _| {})
         .map_err(|e| Error::malformed("embedding", e.to_string()))?;
     write_embedding(&cached, &embedding, &config.embedding_config, &model_hash)?;
+    // use exactly what is stored (f32), so that a run reading the cache gives the same bits
+    for v in &mut embedding.values {
+        *v = f64::from(*v as f32);
+    }
     Ok(embedding)
 }
 

@@ -1,0 +1,283 @@
+//! `manidext prep` end to end on the embedded ARCTIC sample: outputs checked against the
+//! facts the sample script recorded, byte-identical reruns, resume after a kill, and bad
+//! input with and without --keep-going.
+
+use parquet::file::reader::{FileReader, SerializedFileReader};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn manidext() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_manidext"))
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("manidext-prep-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A config for `root` with a short embedding optimisation (the tests check prep, not
+/// the embedding) and a given shard size.
+fn config(dir: &Path, root: &Path, shard_mb: f64) -> PathBuf {
+    let text = format!(
+        "out = {out:?}\nhand_model = {hand:?}\nshard_target_mb = {shard_mb}\n[embedding_config]\ndim = 16\nsigma = 0.01\nlearning_rate = 0.01\nsteps = 150\nseed = 0\nbeta1 = 0.9\nbeta2 = 0.999\nepsilon = 1e-8\n[[dataset]]\nname = \"arctic\"\nroot = {root:?}\nbps_radius = 0.3\n",
+        out = dir.join("out"),
+        hand = repo().join("data/hand_model"),
+    );
+    let path = dir.join("prep.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn run(args: &[&str]) -> std::process::Output {
+    let out = manidext().args(args).output().unwrap();
+    eprintln!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn facts() -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(repo().join("data/sample_facts.json")).unwrap()).unwrap()
+}
+
+fn manifest(out: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap()
+}
+
+fn sha256(path: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(std::fs::read(path).unwrap()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Every output file with its hash (manifest excluded: it records the output path).
+fn snapshot(out: &Path) -> Vec<(String, String)> {
+    let mut files = Vec::new();
+    let mut stack = vec![out.to_owned()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if !p.ends_with("manifest.json") && !p.ends_with(".prep-journal.json") {
+                files.push((p.strip_prefix(out).unwrap().to_string_lossy().into_owned(), sha256(&p)));
+            }
+        }
+    }
+    files.sort();
+    files
+}
+
+fn sample_root() -> PathBuf {
+    repo().join("data/sample/arctic_data/data")
+}
+
+#[test]
+fn prep_sample_matches_the_recorded_contact_frames() {
+    let dir = temp("sample");
+    let cfg = config(&dir, &sample_root(), 256.0);
+    let out = run(&["prep", "--config", cfg.to_str().unwrap()]);
+    assert!(out.status.success());
+    let out_dir = dir.join("out");
+    let m = manifest(&out_dir);
+    // each kept sequence is its first..last contact frame, as the sample script found them
+    let facts = facts();
+    let mut expected_frames = 0u64;
+    for seq in facts["arctic"].as_array().unwrap() {
+        expected_frames += seq["last_contact"].as_u64().unwrap() - seq["first_contact"].as_u64().unwrap() + 1;
+    }
+    assert_eq!(m["frames"].as_u64().unwrap(), expected_frames);
+    assert_eq!(m["sequences"].as_u64().unwrap(), 3);
+    let mut rows = 0;
+    for shard in m["shards"].as_array().unwrap() {
+        let path = out_dir.join(shard["path"].as_str().unwrap());
+        assert_eq!(sha256(&path), shard["sha256"].as_str().unwrap(), "checksum of {}", path.display());
+        let reader = SerializedFileReader::new(std::fs::File::open(&path).unwrap()).unwrap();
+        let meta = reader.metadata();
+        rows += meta.file_metadata().num_rows() as u64;
+        let kv: Vec<String> = meta.file_metadata().key_value_metadata().unwrap().iter().map(|k| k.key.clone()).collect();
+        for key in ["manidext.schema_version", "manidext.config_hash", "manidext.embedding_hash", "manidext.bps_basis_hash"] {
+            assert!(kv.iter().any(|k| k == key), "{key} missing from {}", path.display());
+        }
+    }
+    assert_eq!(rows, expected_frames);
+    assert!(m["inputs"].as_array().unwrap().len() >= 6);
+    assert!(out_dir.join("sequences.parquet").is_file() && out_dir.join("objects.parquet").is_file() && out_dir.join("bps_basis.parquet").is_file());
+    assert!(!out_dir.join("frames/dataset=arctic/split=test").read_dir().unwrap().any(|e| e.unwrap().path().extension().unwrap() == "partial"));
+    assert!(out_dir.join("frames/dataset=arctic/split=test/part-00000.parquet").is_file(), "s10 is the test split");
+}
+
+#[test]
+fn output_is_byte_identical_across_runs_and_thread_counts() {
+    let dir = temp("identical");
+    let cfg = config(&dir, &sample_root(), 0.4);
+    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", dir.join("a").to_str().unwrap()]).status.success());
+    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "2", "--out", dir.join("b").to_str().unwrap()]).status.success());
+    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "2", "--out", dir.join("c").to_str().unwrap()]).status.success());
+    let (a, b, c) = (snapshot(&dir.join("a")), snapshot(&dir.join("b")), snapshot(&dir.join("c")));
+    assert!(a.len() >= 6, "{a:?}");
+    assert_eq!(a, b, "--jobs 1 vs --jobs 2");
+    assert_eq!(b, c, "two runs");
+    assert_eq!(manifest(&dir.join("a"))["shards"], manifest(&dir.join("b"))["shards"]);
+}
+
+/// The sample replicated `copies` times under new sequence names (symlinks).
+fn replicated(dir: &Path, copies: usize) -> PathBuf {
+    let root = dir.join("arctic");
+    std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta")).or_else(|_| {
+        std::fs::create_dir_all(&root)?;
+        std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta"))
+    }).unwrap();
+    for subject in ["s01", "s10"] {
+        let target = root.join("raw_seqs").join(subject);
+        std::fs::create_dir_all(&target).unwrap();
+        for entry in std::fs::read_dir(sample_root().join("raw_seqs").join(subject)).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_str().unwrap().to_owned();
+            let (stem, rest) = name.split_once('.').unwrap();
+            let (base, number) = stem.rsplit_once('_').unwrap();
+            for k in 0..copies {
+                let n: usize = number.parse::<usize>().unwrap() + 10 * k;
+                std::os::unix::fs::symlink(&path, target.join(format!("{base}_{n:02}.{rest}"))).unwrap();
+            }
+        }
+    }
+    root
+}
+
+#[test]
+fn resume_after_a_kill_gives_the_uninterrupted_output() {
+    let dir = temp("resume");
+    let root = replicated(&dir, 6);
+    let cfg = config(&dir, &root, 0.5);
+    let whole = dir.join("whole");
+    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", whole.to_str().unwrap()]).status.success());
+    // same embedding for the interrupted run, so that only prep itself is timed
+    let killed = dir.join("killed");
+    std::fs::create_dir_all(&killed).unwrap();
+    std::fs::copy(whole.join("hand_embedding.parquet"), killed.join("hand_embedding.parquet")).unwrap();
+    let mut child = manidext().args(["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap()]).spawn().unwrap();
+    let journal = killed.join(".prep-journal.json");
+    let start = std::time::Instant::now();
+    let mut interrupted = false;
+    while start.elapsed().as_secs() < 60 {
+        if let Ok(text) = std::fs::read(&journal) {
+            let j: serde_json::Value = serde_json::from_slice(&text).unwrap_or_default();
+            if j["shards"].as_array().is_some_and(|s| !s.is_empty()) {
+                child.kill().unwrap();
+                interrupted = true;
+                break;
+            }
+        }
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let _ = child.wait();
+    assert!(interrupted, "the run finished before it could be interrupted");
+    assert!(!killed.join("manifest.json").exists(), "no manifest after a kill");
+    let out = run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap(), "--resume"]);
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("resumed with"), "resume kept the finished shards");
+    assert_eq!(snapshot(&killed), snapshot(&whole));
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let target = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &target);
+        } else {
+            std::fs::copy(&p, &target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn bad_sequences_stop_the_run_or_are_skipped_with_keep_going() {
+    let dir = temp("bad");
+    let root = dir.join("arctic");
+    copy_dir(&sample_root(), &root);
+    let raw = root.join("raw_seqs/s01");
+    let original_mano = std::fs::read(raw.join("box_use_01.mano.npy")).unwrap();
+    let original_object = std::fs::read(raw.join("box_use_01.object.npy")).unwrap();
+    // truncated object file
+    std::fs::write(raw.join("box_use_02.mano.npy"), &original_mano).unwrap();
+    std::fs::write(raw.join("box_use_02.object.npy"), &original_object[..original_object.len() - 100]).unwrap();
+    // NaN in the object trajectory (f32 payload: overwrite the last value)
+    let mut nan = original_object.clone();
+    let n = nan.len();
+    nan[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(raw.join("box_use_03.mano.npy"), &original_mano).unwrap();
+    std::fs::write(raw.join("box_use_03.object.npy"), &nan).unwrap();
+    // frame counts that disagree: another sequence's (90-frame) object file
+    std::fs::write(raw.join("box_use_04.mano.npy"), &original_mano).unwrap();
+    std::fs::copy(raw.join("ketchup_grab_01.object.npy"), raw.join("box_use_04.object.npy")).unwrap();
+    // missing template
+    std::fs::write(raw.join("teapot_use_01.mano.npy"), &original_mano).unwrap();
+    std::fs::write(raw.join("teapot_use_01.object.npy"), &original_object).unwrap();
+    // an unknown pickle global in the hand file (np.save writes protocol 4: the module
+    // and name are SHORT_BINUNICODE strings before STACK_GLOBAL)
+    let text = original_mano.clone();
+    let needle = b"\x8c\x16numpy._core.multiarray\x94\x8c\x0c_reconstruct";
+    let at = text.windows(needle.len()).position(|w| w == needle).expect("a STACK_GLOBAL of numpy");
+    let mut evil = text[..at].to_vec();
+    evil.extend_from_slice(b"\x8c\x16multiprocessing.shared\x94\x8c\x0ccheck_output");
+    evil.extend_from_slice(&text[at + needle.len()..]);
+    std::fs::write(raw.join("box_use_05.mano.npy"), &evil).unwrap();
+    std::fs::write(raw.join("box_use_05.object.npy"), &original_object).unwrap();
+
+    let cfg = config(&dir, &root, 256.0);
+    let out_dir = dir.join("out");
+    let stop = run(&["prep", "--config", cfg.to_str().unwrap()]);
+    assert!(!stop.status.success());
+    let err = String::from_utf8_lossy(&stop.stderr);
+    assert!(err.contains("box_use_01.object.npy") || err.contains("box_use_02.object.npy"), "{err}");
+    assert!(!out_dir.join("manifest.json").exists());
+    let partials = walk(&out_dir).into_iter().filter(|p| p.extension().is_some_and(|e| e == "partial")).count();
+    assert_eq!(partials, 0, "nothing half-written");
+
+    let keep = run(&["prep", "--config", cfg.to_str().unwrap(), "--keep-going"]);
+    assert_eq!(keep.status.code(), Some(3));
+    let m = manifest(&out_dir);
+    let skipped: Vec<(String, String)> =
+        m["skipped"].as_array().unwrap().iter().map(|s| (s["id"].as_str().unwrap().to_owned(), s["reason"].as_str().unwrap().to_owned())).collect();
+    let reason = |id: &str| skipped.iter().find(|s| s.0 == id).map(|s| s.1.clone()).unwrap_or_else(|| panic!("{id} not skipped: {skipped:?}"));
+    assert!(reason("arctic/s01/box_use_02").contains("box_use_02.object.npy"));
+    assert!(reason("arctic/s01/box_use_03").contains("finite"));
+    assert!(reason("arctic/s01/box_use_04").contains("frames"));
+    assert!(reason("arctic/s01/teapot_use_01").contains("teapot"));
+    assert!(reason("arctic/s01/box_use_05").contains("multiprocessing.shared.check_output"));
+    assert_eq!(m["sequences"].as_u64().unwrap(), 3, "the good sequences completed");
+
+    // an empty folder is an error that says what is missing
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let cfg = config(&dir, &empty, 256.0);
+    let out = run(&["prep", "--config", cfg.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("raw_seqs"));
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_owned()];
+    while let Some(d) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else { continue };
+        for e in entries {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
