@@ -52,7 +52,11 @@ fn run_prep(args: PrepArgs) -> Result<ExitCode> {
     if let Some(j) = args.jobs {
         config.jobs = j;
     }
-    let options = RunOptions { resume: args.resume, keep_going: args.keep_going, shard: args.shard.as_deref().map(parse_shard).transpose()? };
+    let options = RunOptions {
+        resume: args.resume,
+        keep_going: args.keep_going,
+        shard: args.shard.as_deref().map(parse_shard).transpose()?,
+    };
     let interactive = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let started = Instant::now();
@@ -66,7 +70,8 @@ fn run_prep(args: PrepArgs) -> Result<ExitCode> {
                 bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
                 bar.set_length(sequences as u64);
                 bar.set_style(
-                    ProgressStyle::with_template("prep {bar:30} {pos}/{len} sequences  {msg}  ({elapsed} / eta {eta})").expect("template"),
+                    ProgressStyle::with_template("prep {bar:30} {pos}/{len} sequences  {msg}  ({elapsed} / eta {eta})")
+                        .expect("template"),
                 );
             }
         }
@@ -78,7 +83,10 @@ fn run_prep(args: PrepArgs) -> Result<ExitCode> {
             bar.set_position(done as u64);
             bar.set_message(format!("{frames_done} frames, {rate:.0} frames/s"));
             if !interactive {
-                eprintln!("prep: [{done}/{total}] {id}: {frames} frames{}, {rate:.0} frames/s", if kept { "" } else { " (skipped)" });
+                eprintln!(
+                    "prep: [{done}/{total}] {id}: {frames} frames{}, {rate:.0} frames/s",
+                    if kept { "" } else { " (skipped)" }
+                );
             }
         }
     })?;

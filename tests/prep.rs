@@ -98,25 +98,87 @@ fn prep_sample_matches_the_recorded_contact_frames() {
         let reader = SerializedFileReader::new(std::fs::File::open(&path).unwrap()).unwrap();
         let meta = reader.metadata();
         rows += meta.file_metadata().num_rows() as u64;
-        let kv: Vec<String> = meta.file_metadata().key_value_metadata().unwrap().iter().map(|k| k.key.clone()).collect();
-        for key in ["manidext.schema_version", "manidext.config_hash", "manidext.embedding_hash", "manidext.bps_basis_hash"] {
+        let kv: Vec<String> =
+            meta.file_metadata().key_value_metadata().unwrap().iter().map(|k| k.key.clone()).collect();
+        for key in
+            ["manidext.schema_version", "manidext.config_hash", "manidext.embedding_hash", "manidext.bps_basis_hash"]
+        {
             assert!(kv.iter().any(|k| k == key), "{key} missing from {}", path.display());
         }
     }
     assert_eq!(rows, expected_frames);
     assert!(m["inputs"].as_array().unwrap().len() >= 6);
-    assert!(out_dir.join("sequences.parquet").is_file() && out_dir.join("objects.parquet").is_file() && out_dir.join("bps_basis.parquet").is_file());
-    assert!(!out_dir.join("frames/dataset=arctic/split=test").read_dir().unwrap().any(|e| e.unwrap().path().extension().unwrap() == "partial"));
+    assert!(
+        out_dir.join("sequences.parquet").is_file()
+            && out_dir.join("objects.parquet").is_file()
+            && out_dir.join("bps_basis.parquet").is_file()
+    );
+    assert!(
+        !out_dir.join("frames/dataset=arctic/split=test").read_dir().unwrap().any(|e| e
+            .unwrap()
+            .path()
+            .extension()
+            .unwrap()
+            == "partial")
+    );
     assert!(out_dir.join("frames/dataset=arctic/split=test/part-00000.parquet").is_file(), "s10 is the test split");
+
+    // sequences.parquet points at each sequence's shard, row group and first row
+    let reader = SerializedFileReader::new(std::fs::File::open(out_dir.join("sequences.parquet")).unwrap()).unwrap();
+    let mut checked = 0;
+    for row in reader.get_row_iter(None).unwrap() {
+        let row = row.unwrap();
+        let get =
+            |name: &str| row.get_column_iter().find(|(n, _)| n.as_str() == name).map(|(_, f)| f.to_string()).unwrap();
+        let id = get("sequence_id").trim_matches('"').to_owned();
+        let shard = get("shard").trim_matches('"').to_owned();
+        let row_group: usize = get("row_group").parse().unwrap();
+        let first_row: u64 = get("first_row").parse().unwrap();
+        let frames: u64 = get("frames").parse().unwrap();
+        let clip_start: u64 = get("clip_start").parse().unwrap();
+        let seq = facts["arctic"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| id.ends_with(s["file"].as_str().unwrap().trim_start_matches("raw_seqs/")))
+            .unwrap();
+        assert_eq!(clip_start, seq["first_contact"].as_u64().unwrap(), "{id}");
+        let shard_reader = SerializedFileReader::new(std::fs::File::open(out_dir.join(&shard)).unwrap()).unwrap();
+        let rows_before: i64 = (0..row_group).map(|g| shard_reader.metadata().row_group(g).num_rows()).sum();
+        assert!(rows_before as u64 <= first_row, "{id}: row group starts before the sequence");
+        let group = shard_reader.get_row_group(row_group).unwrap();
+        let offset = (first_row - rows_before as u64) as usize;
+        let mut rows = group.get_row_iter(None).unwrap().skip(offset);
+        let first = rows.next().unwrap().unwrap();
+        let first_id = first.get_column_iter().find(|(n, _)| n.as_str() == "sequence_id").unwrap().1.to_string();
+        assert_eq!(first_id.trim_matches('"'), id);
+        let source_frame = first.get_column_iter().find(|(n, _)| n.as_str() == "source_frame").unwrap().1.to_string();
+        assert_eq!(source_frame.parse::<u64>().unwrap(), clip_start);
+        assert!(frames > 0);
+        checked += 1;
+    }
+    assert_eq!(checked, 3);
 }
 
 #[test]
 fn output_is_byte_identical_across_runs_and_thread_counts() {
     let dir = temp("identical");
     let cfg = config(&dir, &sample_root(), 0.4);
-    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", dir.join("a").to_str().unwrap()]).status.success());
-    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "2", "--out", dir.join("b").to_str().unwrap()]).status.success());
-    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "2", "--out", dir.join("c").to_str().unwrap()]).status.success());
+    assert!(
+        run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", dir.join("a").to_str().unwrap()])
+            .status
+            .success()
+    );
+    assert!(
+        run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "2", "--out", dir.join("b").to_str().unwrap()])
+            .status
+            .success()
+    );
+    assert!(
+        run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "2", "--out", dir.join("c").to_str().unwrap()])
+            .status
+            .success()
+    );
     let (a, b, c) = (snapshot(&dir.join("a")), snapshot(&dir.join("b")), snapshot(&dir.join("c")));
     assert!(a.len() >= 6, "{a:?}");
     assert_eq!(a, b, "--jobs 1 vs --jobs 2");
@@ -127,10 +189,12 @@ fn output_is_byte_identical_across_runs_and_thread_counts() {
 /// The sample replicated `copies` times under new sequence names (symlinks).
 fn replicated(dir: &Path, copies: usize) -> PathBuf {
     let root = dir.join("arctic");
-    std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta")).or_else(|_| {
-        std::fs::create_dir_all(&root)?;
-        std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta"))
-    }).unwrap();
+    std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta"))
+        .or_else(|_| {
+            std::fs::create_dir_all(&root)?;
+            std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta"))
+        })
+        .unwrap();
     for subject in ["s01", "s10"] {
         let target = root.join("raw_seqs").join(subject);
         std::fs::create_dir_all(&target).unwrap();
@@ -154,12 +218,19 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
     let root = replicated(&dir, 6);
     let cfg = config(&dir, &root, 0.5);
     let whole = dir.join("whole");
-    assert!(run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", whole.to_str().unwrap()]).status.success());
+    assert!(
+        run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", whole.to_str().unwrap()])
+            .status
+            .success()
+    );
     // same embedding for the interrupted run, so that only prep itself is timed
     let killed = dir.join("killed");
     std::fs::create_dir_all(&killed).unwrap();
     std::fs::copy(whole.join("hand_embedding.parquet"), killed.join("hand_embedding.parquet")).unwrap();
-    let mut child = manidext().args(["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap()]).spawn().unwrap();
+    let mut child = manidext()
+        .args(["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap()])
+        .spawn()
+        .unwrap();
     let journal = killed.join(".prep-journal.json");
     let start = std::time::Instant::now();
     let mut interrupted = false;
@@ -180,7 +251,8 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
     let _ = child.wait();
     assert!(interrupted, "the run finished before it could be interrupted");
     assert!(!killed.join("manifest.json").exists(), "no manifest after a kill");
-    let out = run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap(), "--resume"]);
+    let out =
+        run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap(), "--resume"]);
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stdout).contains("resumed with"), "resume kept the finished shards");
     assert_eq!(snapshot(&killed), snapshot(&whole));
@@ -246,9 +318,19 @@ fn bad_sequences_stop_the_run_or_are_skipped_with_keep_going() {
     let keep = run(&["prep", "--config", cfg.to_str().unwrap(), "--keep-going"]);
     assert_eq!(keep.status.code(), Some(3));
     let m = manifest(&out_dir);
-    let skipped: Vec<(String, String)> =
-        m["skipped"].as_array().unwrap().iter().map(|s| (s["id"].as_str().unwrap().to_owned(), s["reason"].as_str().unwrap().to_owned())).collect();
-    let reason = |id: &str| skipped.iter().find(|s| s.0 == id).map(|s| s.1.clone()).unwrap_or_else(|| panic!("{id} not skipped: {skipped:?}"));
+    let skipped: Vec<(String, String)> = m["skipped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| (s["id"].as_str().unwrap().to_owned(), s["reason"].as_str().unwrap().to_owned()))
+        .collect();
+    let reason = |id: &str| {
+        skipped
+            .iter()
+            .find(|s| s.0 == id)
+            .map(|s| s.1.clone())
+            .unwrap_or_else(|| panic!("{id} not skipped: {skipped:?}"))
+    };
     assert!(reason("arctic/s01/box_use_02").contains("box_use_02.object.npy"));
     assert!(reason("arctic/s01/box_use_03").contains("finite"));
     assert!(reason("arctic/s01/box_use_04").contains("frames"));

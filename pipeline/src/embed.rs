@@ -457,8 +457,9 @@ pub fn read_parquet(path: &std::path::Path) -> Result<(Embedding, EmbedConfig, S
         .key_value_metadata()
         .map(|v| v.iter().map(|kv| (kv.key.clone(), kv.value.clone().unwrap_or_default())).collect())
         .unwrap_or_default();
-    let config: EmbedConfig = serde_json::from_str(kv.get(table::META_CONFIG).ok_or_else(|| bad("no config metadata".into()))?)
-        .map_err(|e| bad(format!("config metadata: {e}")))?;
+    let config: EmbedConfig =
+        serde_json::from_str(kv.get(table::META_CONFIG).ok_or_else(|| bad("no config metadata".into()))?)
+            .map_err(|e| bad(format!("config metadata: {e}")))?;
     let model_hash = kv.get(table::META_HAND_MODEL_HASH).cloned().ok_or_else(|| bad("no hand-model hash".into()))?;
     let final_loss = kv.get(table::META_FINAL_LOSS).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
     let mut values = Vec::new();
@@ -466,9 +467,16 @@ pub fn read_parquet(path: &std::path::Path) -> Result<(Embedding, EmbedConfig, S
     for batch in builder.build().map_err(|e| bad(e.to_string()))? {
         let batch = batch.map_err(|e| bad(e.to_string()))?;
         let list = batch.column_by_name(table::EMBEDDING).ok_or_else(|| bad("no embedding column".into()))?;
-        let list = list.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(|| bad("embedding is not a fixed-size list".into()))?;
+        let list = list
+            .as_any()
+            .downcast_ref::<FixedSizeListArray>()
+            .ok_or_else(|| bad("embedding is not a fixed-size list".into()))?;
         dim = list.value_length() as usize;
-        let v = list.values().as_any().downcast_ref::<Float32Array>().ok_or_else(|| bad("embedding values are not f32".into()))?;
+        let v = list
+            .values()
+            .as_any()
+            .downcast_ref::<Float32Array>()
+            .ok_or_else(|| bad("embedding values are not f32".into()))?;
         if v.null_count() > 0 {
             return Err(bad("null embedding values".into()));
         }

@@ -11,7 +11,8 @@ fn meta(pairs: &[(&str, &str)]) -> HashMap<String, String> {
 
 fn fixed(name: &str, item: DataType, width: usize, unit: &str, layout: &str) -> Field {
     let item = Arc::new(Field::new("item", item, false));
-    Field::new(name, DataType::FixedSizeList(item, width as i32), false).with_metadata(meta(&[("unit", unit), ("layout", layout)]))
+    Field::new(name, DataType::FixedSizeList(item, width as i32), false)
+        .with_metadata(meta(&[("unit", unit), ("layout", layout)]))
 }
 
 fn scalar(name: &str, ty: DataType, unit: &str) -> Field {
@@ -73,12 +74,36 @@ pub mod frames {
             scalar(ARTICULATION_VELOCITY, f32t.clone(), "rad/frame"),
             fixed(BPS_CENTER, f32t.clone(), 3, "m", "minimum enclosing sphere centre, object frame"),
             fixed(BPS, f32t.clone(), 3 * BPS_POINTS, "m", "512x3 row-major: nearest object vertex - basis point"),
-            fixed(HAND, f32t.clone(), two(HAND_VECTOR), "m, 6D", "hand=[left,right]; 99 = transl 3 | root 6D | 15 x 6D (object frame)"),
+            fixed(
+                HAND,
+                f32t.clone(),
+                two(HAND_VECTOR),
+                "m, 6D",
+                "hand=[left,right]; 99 = transl 3 | root 6D | 15 x 6D (object frame)",
+            ),
             fixed(CONTACT, f32t.clone(), two(BPS_POINTS), "probability", "hand=[left,right]; 512 object points"),
-            fixed(NEAREST_VERTEX, DataType::UInt16, two(BPS_POINTS), "vertex id", "hand=[left,right]; 512 object points"),
+            fixed(
+                NEAREST_VERTEX,
+                DataType::UInt16,
+                two(BPS_POINTS),
+                "vertex id",
+                "hand=[left,right]; 512 object points",
+            ),
             fixed(DISTANCE, f32t.clone(), two(BPS_POINTS), "m", "hand=[left,right]; 512 object points"),
-            fixed(CORRESPONDENCE, DataType::UInt16, two(HAND_VERTICES), "object point id", "hand=[left,right]; 778 hand vertices"),
-            fixed(CORRESPONDENCE_WEIGHT, f32t.clone(), two(HAND_VERTICES), "weight", "hand=[left,right]; 778 hand vertices"),
+            fixed(
+                CORRESPONDENCE,
+                DataType::UInt16,
+                two(HAND_VERTICES),
+                "object point id",
+                "hand=[left,right]; 778 hand vertices",
+            ),
+            fixed(
+                CORRESPONDENCE_WEIGHT,
+                f32t.clone(),
+                two(HAND_VERTICES),
+                "weight",
+                "hand=[left,right]; 778 hand vertices",
+            ),
             fixed(MIN_DISTANCE, f32t, 2, "m", "hand=[left,right]"),
             fixed(IN_CONTACT, DataType::Boolean, 2, "flag", "hand=[left,right]"),
         ])
@@ -150,12 +175,17 @@ pub mod objects {
 
     pub fn schema() -> Schema {
         let list = |name: &str, ty: DataType, layout: &str| {
-            Field::new(name, DataType::List(Arc::new(Field::new("item", ty, false))), false).with_metadata(meta(&[("layout", layout)]))
+            Field::new(name, DataType::List(Arc::new(Field::new("item", ty, false))), false)
+                .with_metadata(meta(&[("layout", layout)]))
         };
         Schema::new(vec![
             scalar(OBJECT_ID, DataType::Utf8, "name"),
             scalar(DATASET, DataType::Utf8, "name"),
-            list(VERTICES, DataType::Float32, "n x 3 row-major, metres, part frames (= object frame at articulation 0)"),
+            list(
+                VERTICES,
+                DataType::Float32,
+                "n x 3 row-major, metres, part frames (= object frame at articulation 0)",
+            ),
             list(FACES, DataType::UInt32, "m x 3 row-major vertex ids"),
             list(PART_LABELS, DataType::UInt8, "part of each vertex: 0 base, 1 articulated"),
             Field::new(AXIS, DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), 3), true)

@@ -6,7 +6,7 @@
 
 use super::{Articulation, RawSequence, SequenceInfo, finite};
 use crate::formats::{self, Error, Result, mesh};
-use crate::hand::{HandParams, Orient, Pose, ManoModel, HandModels};
+use crate::hand::{HandModels, HandParams, ManoModel, Orient, Pose};
 use crate::stages::canon::ObjectPose;
 use crate::stages::object::ObjectModel;
 use nalgebra::Vector3;
@@ -40,9 +40,10 @@ impl Arctic {
     /// `root` may be `arctic_data/data` or a folder above it that holds `arctic_data/data`.
     pub fn new(root: &Path, test_subjects: &[String]) -> Result<Arctic> {
         let candidates = [root.to_owned(), root.join("data"), root.join("arctic_data/data")];
-        let root = candidates.iter().find(|c| c.join("raw_seqs").is_dir()).cloned().ok_or_else(|| {
-            bad(root, "no raw_seqs/ folder here (expected ARCTIC's arctic_data/data layout)".into())
-        })?;
+        let root =
+            candidates.iter().find(|c| c.join("raw_seqs").is_dir()).cloned().ok_or_else(|| {
+                bad(root, "no raw_seqs/ folder here (expected ARCTIC's arctic_data/data layout)".into())
+            })?;
         Ok(Arctic { root, test_subjects: test_subjects.to_vec(), objects: Mutex::new(HashMap::new()) })
     }
 
@@ -66,7 +67,7 @@ impl Arctic {
                 let [_, action, object] = parts[..] else {
                     return Err(bad(&path, format!("{name}: expected <object>_<grab|use>_NN.mano.npy")));
                 };
-                let split = if self.test_subjects.iter().any(|s| *s == subject_name) { "test" } else { "train" };
+                let split = if self.test_subjects.contains(&subject_name) { "test" } else { "train" };
                 out.push(SequenceRef {
                     info: SequenceInfo {
                         id: format!("arctic/{subject_name}/{stem}"),
@@ -103,12 +104,22 @@ impl Arctic {
         let m = mesh::load(&obj)?;
         let parts_path = dir.join("parts.json");
         let text = std::fs::read(&parts_path).map_err(|error| Error::Io { path: parts_path.clone(), error })?;
-        let parts: Vec<u8> = serde_json::from_slice(&text).map_err(|e| bad(&parts_path, format!("not a list of 0/1: {e}")))?;
+        let parts: Vec<u8> =
+            serde_json::from_slice(&text).map_err(|e| bad(&parts_path, format!("not a list of 0/1: {e}")))?;
         if parts.len() != m.vertices.len() || parts.iter().any(|&p| p > 1) {
-            return Err(bad(&parts_path, format!("{} labels for {} vertices (expected one 0/1 per vertex)", parts.len(), m.vertices.len())));
+            return Err(bad(
+                &parts_path,
+                format!("{} labels for {} vertices (expected one 0/1 per vertex)", parts.len(), m.vertices.len()),
+            ));
         }
         let vertices = m.vertices.iter().map(|v| v.map(|c| c / 1000.0)).collect();
-        let model = Arc::new(ObjectModel::new(name, vertices, m.faces, parts.iter().map(|&p| u8::from(p == 0)).collect(), Some([0.0, 0.0, -1.0])));
+        let model = Arc::new(ObjectModel::new(
+            name,
+            vertices,
+            m.faces,
+            parts.iter().map(|&p| u8::from(p == 0)).collect(),
+            Some([0.0, 0.0, -1.0]),
+        ));
         self.objects.lock().expect("object cache").insert(name.to_owned(), model.clone());
         Ok(model)
     }
@@ -141,7 +152,10 @@ impl Arctic {
             let shape = hand.get("shape").and_then(|a| a.as_array_f64()).map_err(in_file)?;
             for (field, t) in [("rot", &rot), ("pose", &pose), ("trans", &trans)] {
                 if t.shape[0] != frames {
-                    return Err(bad(&seq.mano, format!("{side}.{field} has {} frames, {} has {frames}", t.shape[0], seq.object.display())));
+                    return Err(bad(
+                        &seq.mano,
+                        format!("{side}.{field} has {} frames, {} has {frames}", t.shape[0], seq.object.display()),
+                    ));
                 }
                 finite(&t.data, &seq.mano, &format!("{side}.{field}"))?;
             }
@@ -158,7 +172,17 @@ impl Arctic {
                 }
             };
             finite(&shape.data, &seq.mano, &format!("{side}.shape"))?;
-            tracks[h] = (0..frames).map(|k| to_flat_mean(model, &rot.row(k), pose.row(k), &trans.row(k), if per_frame { shape.row(k) } else { &shape.data })).collect();
+            tracks[h] = (0..frames)
+                .map(|k| {
+                    to_flat_mean(
+                        model,
+                        rot.row(k),
+                        pose.row(k),
+                        trans.row(k),
+                        if per_frame { shape.row(k) } else { &shape.data },
+                    )
+                })
+                .collect();
         }
         Ok(RawSequence { info: seq.info.clone(), object, articulation: ARTICULATION, object_poses, hands: tracks })
     }

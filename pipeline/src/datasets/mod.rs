@@ -31,7 +31,10 @@ pub struct SequenceInfo {
 pub enum Articulation {
     Rigid,
     /// Rotation by the angle about `axis` through `pivot`.
-    Revolute { axis: [f64; 3], pivot: [f64; 3] },
+    Revolute {
+        axis: [f64; 3],
+        pivot: [f64; 3],
+    },
 }
 
 impl Articulation {
@@ -71,6 +74,11 @@ impl RawSequence {
 pub(crate) fn finite(values: &[f64], file: &std::path::Path, field: &str) -> Result<()> {
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
-        Some(i) => Err(Error::Unexpected { path: field.to_owned(), expected: "finite values".into(), found: format!("{} at element {i}", values[i]) }.in_file(file)),
+        Some(i) => Err(Error::Unexpected {
+            path: field.to_owned(),
+            expected: "finite values".into(),
+            found: format!("{} at element {i}", values[i]),
+        }
+        .in_file(file)),
     }
 }

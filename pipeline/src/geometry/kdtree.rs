@@ -10,9 +10,28 @@ pub struct KdTree {
 }
 
 #[derive(Clone, Copy, Debug)]
-enum Node {
+struct Node {
+    /// Bounding box of the node's points: far queries prune on it, not just on the split.
+    lower: [f64; 3],
+    upper: [f64; 3],
+    kind: Kind,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Kind {
     Leaf { start: u32, end: u32 },
-    Split { axis: u8, value: f64, left: u32, right: u32 },
+    Split { left: u32, right: u32 },
+}
+
+fn box_distance2(node: &Node, q: &[f64; 3]) -> f64 {
+    let mut d = 0.0;
+    for ((lo, hi), x) in node.lower.iter().zip(&node.upper).zip(q) {
+        let excess = (lo - x).max(x - hi);
+        if excess > 0.0 {
+            d += excess * excess;
+        }
+    }
+    d
 }
 
 const LEAF: usize = 8;
@@ -41,10 +60,6 @@ impl KdTree {
 
     fn build(&mut self, start: usize, end: usize) -> u32 {
         let id = self.nodes.len() as u32;
-        if end - start <= LEAF {
-            self.nodes.push(Node::Leaf { start: start as u32, end: end as u32 });
-            return id;
-        }
         let mut lo = [f64::INFINITY; 3];
         let mut hi = [f64::NEG_INFINITY; 3];
         for p in &self.points[start..end] {
@@ -52,6 +67,10 @@ impl KdTree {
                 lo[a] = lo[a].min(p[a]);
                 hi[a] = hi[a].max(p[a]);
             }
+        }
+        if end - start <= LEAF {
+            self.nodes.push(Node { lower: lo, upper: hi, kind: Kind::Leaf { start: start as u32, end: end as u32 } });
+            return id;
         }
         let axis = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).expect("three axes");
         let mid = (start + end) / 2;
@@ -64,11 +83,10 @@ impl KdTree {
         let index: Vec<u32> = order.iter().map(|&k| self.index[k]).collect();
         self.points[start..end].copy_from_slice(&points);
         self.index[start..end].copy_from_slice(&index);
-        let value = self.points[mid][axis];
-        self.nodes.push(Node::Split { axis: axis as u8, value, left: 0, right: 0 });
+        self.nodes.push(Node { lower: lo, upper: hi, kind: Kind::Split { left: 0, right: 0 } });
         let left = self.build(start, mid);
         let right = self.build(mid, end);
-        self.nodes[id as usize] = Node::Split { axis: axis as u8, value, left, right };
+        self.nodes[id as usize].kind = Kind::Split { left, right };
         id
     }
 
@@ -82,9 +100,19 @@ impl KdTree {
         Some((best.0 as usize, best.1))
     }
 
+    /// The nearest point no farther than `sqrt(bound2)`, if any (ties: lower index).
+    pub fn nearest_within(&self, q: &[f64; 3], bound2: f64) -> Option<(usize, f64)> {
+        if self.points.is_empty() {
+            return None;
+        }
+        let mut best = (u32::MAX, bound2);
+        self.search(0, q, &mut best);
+        (best.0 != u32::MAX).then_some((best.0 as usize, best.1))
+    }
+
     fn search(&self, node: u32, q: &[f64; 3], best: &mut (u32, f64)) {
-        match self.nodes[node as usize] {
-            Node::Leaf { start, end } => {
+        match self.nodes[node as usize].kind {
+            Kind::Leaf { start, end } => {
                 for k in start as usize..end as usize {
                     let d = dist2(&self.points[k], q);
                     if d < best.1 || (d == best.1 && self.index[k] < best.0) {
@@ -92,12 +120,16 @@ impl KdTree {
                     }
                 }
             }
-            Node::Split { axis, value, left, right } => {
-                let delta = q[axis as usize] - value;
-                let (near, far) = if delta < 0.0 { (left, right) } else { (right, left) };
-                self.search(near, q, best);
+            Kind::Split { left, right } => {
+                let (dl, dr) =
+                    (box_distance2(&self.nodes[left as usize], q), box_distance2(&self.nodes[right as usize], q));
+                let ((near, dn), (far, df)) =
+                    if dl <= dr { ((left, dl), (right, dr)) } else { ((right, dr), (left, dl)) };
                 // `<=` keeps equal-distance points with lower indices reachable
-                if delta * delta <= best.1 {
+                if dn <= best.1 {
+                    self.search(near, q, best);
+                }
+                if df <= best.1 {
                     self.search(far, q, best);
                 }
             }
@@ -129,5 +161,13 @@ mod tests {
             assert_eq!((i, d), (bi, bd));
         }
         assert!(KdTree::new(&[]).nearest(&[0.0; 3]).is_none());
+        // bounded queries find the same point when it is inside the bound, nothing otherwise
+        for _ in 0..500 {
+            let q = [next(), next() + 0.03, next()];
+            let (i, d) = tree.nearest(&q).unwrap();
+            assert_eq!(tree.nearest_within(&q, d * 1.0001 + 1e-12), Some((i, d)));
+            assert_eq!(tree.nearest_within(&q, d), Some((i, d)));
+            assert_eq!(tree.nearest_within(&q, d * 0.9999), None);
+        }
     }
 }

@@ -440,25 +440,78 @@ impl ManoModel {
 
     /// Poses one hand.
     pub fn forward(&self, params: &HandParams, options: &ForwardOptions) -> Result<HandOutput> {
+        let mut out = self.forward_chunk(std::slice::from_ref(params), options)?;
+        Ok(out.pop().expect("one frame in, one out"))
+    }
+
+    /// Poses many frames in parallel (rayon); results in input order. Frames go in
+    /// chunks whose pose correctives are one matrix product, so `posedirs` (the largest
+    /// array, 2.5 MB for MANO) is streamed once per chunk instead of once per frame.
+    pub fn forward_batch(&self, params: &[HandParams], options: &ForwardOptions) -> Result<Vec<HandOutput>> {
+        let chunks: Vec<Vec<HandOutput>> =
+            params.par_chunks(CHUNK).map(|chunk| self.forward_chunk(chunk, options)).collect::<Result<_>>()?;
+        Ok(chunks.into_iter().flatten().collect())
+    }
+
+    fn forward_chunk(&self, params: &[HandParams], options: &ForwardOptions) -> Result<Vec<HandOutput>> {
         let v_count = self.num_vertices();
         if let Some(&tip) = options.fingertip_vertices.iter().find(|&&t| t >= v_count) {
             return Err(Error::malformed("mano", format!("fingertip vertex {tip} outside the {v_count}-vertex mesh")));
         }
-        let v_shaped = self.blend_shapes(&params.betas)?;
-        let rest = self.regress_joints(&v_shaped);
-        let rotations = self.joint_rotations(params, options)?;
-
-        // Pose feature (R_j − I), j = 1..15, row-major: 135 values.
-        let mut pose_feature = [0.0; POSE_BASIS];
-        for j in 1..NUM_JOINTS {
-            let delta = rotations[j] - Matrix3::identity();
-            for r in 0..3 {
-                for c in 0..3 {
-                    pose_feature[(j - 1) * 9 + r * 3 + c] = delta[(r, c)];
+        let mut shaped = Vec::with_capacity(params.len());
+        let mut features = Vec::with_capacity(params.len());
+        for p in params {
+            let v_shaped = self.blend_shapes(&p.betas)?;
+            let rest = self.regress_joints(&v_shaped);
+            let rotations = self.joint_rotations(p, options)?;
+            // Pose feature (R_j − I), j = 1..15, row-major: 135 values.
+            let mut pose_feature = [0.0; POSE_BASIS];
+            for j in 1..NUM_JOINTS {
+                let delta = rotations[j] - Matrix3::identity();
+                for r in 0..3 {
+                    for c in 0..3 {
+                        pose_feature[(j - 1) * 9 + r * 3 + c] = delta[(r, c)];
+                    }
                 }
             }
+            shaped.push((v_shaped, rest, rotations));
+            features.push(pose_feature);
         }
+        // Pose offsets for the whole chunk: each posedirs row once, against every frame.
+        let mut offsets = vec![0.0; params.len() * v_count * 3];
+        for row in 0..v_count * 3 {
+            let dirs = &self.posedirs[row * POSE_BASIS..(row + 1) * POSE_BASIS];
+            for (f, feature) in features.iter().enumerate() {
+                offsets[f * v_count * 3 + row] = dot(dirs, feature);
+            }
+        }
+        Ok(shaped
+            .into_iter()
+            .zip(params)
+            .enumerate()
+            .map(|(f, ((v_shaped, rest, rotations), p))| {
+                self.skin(
+                    &v_shaped,
+                    &rest,
+                    &rotations,
+                    &offsets[f * v_count * 3..(f + 1) * v_count * 3],
+                    p.transl,
+                    options,
+                )
+            })
+            .collect())
+    }
 
+    /// Forward kinematics and skinning of one frame, given its pose offsets.
+    fn skin(
+        &self,
+        v_shaped: &[[f64; 3]],
+        rest: &[[f64; 3]; NUM_JOINTS],
+        rotations: &[Matrix3<f64>; NUM_JOINTS],
+        offsets: &[f64],
+        transl: [f64; 3],
+        options: &ForwardOptions,
+    ) -> HandOutput {
         // Forward kinematics: world rotation and translation of each joint frame.
         let mut world_rot = [Matrix3::identity(); NUM_JOINTS];
         let mut world_pos = [Vector3::zeros(); NUM_JOINTS];
@@ -478,15 +531,11 @@ impl ManoModel {
         // Skinning transforms A_j = [G_R | G_t − G_R · J_j].
         let skin_t: Vec<Vector3<f64>> =
             (0..NUM_JOINTS).map(|j| world_pos[j] - world_rot[j] * Vector3::from(rest[j])).collect();
-        let transl = Vector3::from(params.transl);
-
-        let mut vertices = Vec::with_capacity(v_count);
+        let transl = Vector3::from(transl);
+        let mut vertices = Vec::with_capacity(v_shaped.len());
         for (vertex, shaped) in v_shaped.iter().enumerate() {
-            let mut posed = Vector3::from(*shaped);
-            for c in 0..3 {
-                let dirs = &self.posedirs[(vertex * 3 + c) * POSE_BASIS..(vertex * 3 + c + 1) * POSE_BASIS];
-                posed[c] += dot(dirs, &pose_feature);
-            }
+            let posed = Vector3::from(*shaped)
+                + Vector3::new(offsets[vertex * 3], offsets[vertex * 3 + 1], offsets[vertex * 3 + 2]);
             let mut rot = Matrix3::zeros();
             let mut t = Vector3::zeros();
             for (j, &w) in self.weights[vertex].iter().enumerate() {
@@ -500,14 +549,12 @@ impl ManoModel {
         }
         let mut joints: Vec<[f64; 3]> = world_pos.iter().map(|p| (p + transl).into()).collect();
         joints.extend(options.fingertip_vertices.iter().map(|&tip| vertices[tip]));
-        Ok(HandOutput { vertices, joints })
-    }
-
-    /// Poses many frames in parallel (rayon); results in input order.
-    pub fn forward_batch(&self, params: &[HandParams], options: &ForwardOptions) -> Result<Vec<HandOutput>> {
-        params.par_iter().map(|p| self.forward(p, options)).collect()
+        HandOutput { vertices, joints }
     }
 }
+
+/// Frames per pose-corrective matrix product in [`ManoModel::forward_batch`].
+const CHUNK: usize = 16;
 
 /// Both hands of a model folder.
 #[derive(Clone, Debug)]

@@ -138,7 +138,10 @@ fn embedding_for(config: &PrepConfig, hands: &HandModels, out: &Path, note: &mut
         let (embedding, stored_config, stored_hash) = embed::read_parquet(&source)?;
         let usable = stored_hash == model_hash && embedding.vertices == template.num_vertices();
         if config.embedding.is_some() && !usable {
-            return Err(Error::malformed("embedding", format!("{} was made for another hand template", source.display())));
+            return Err(Error::malformed(
+                "embedding",
+                format!("{} was made for another hand template", source.display()),
+            ));
         }
         if usable && (config.embedding.is_some() || stored_config == config.embedding_config) {
             if source != cached {
@@ -148,7 +151,8 @@ fn embedding_for(config: &PrepConfig, hands: &HandModels, out: &Path, note: &mut
         }
     }
     note("computing the hand embedding (geodesics + Adam); it is cached in the output for later runs");
-    let surface = Surface::new(&template.v_template, &template.faces).map_err(|e| Error::malformed("geodesic", e.to_string()))?;
+    let surface =
+        Surface::new(&template.v_template, &template.faces).map_err(|e| Error::malformed("geodesic", e.to_string()))?;
     let geodesic = surface.all_pairs().map_err(|e| Error::malformed("geodesic", e.to_string()))?;
     let mut embedding = embed::optimise(&geodesic, template.num_vertices(), &config.embedding_config, 1000, |_, _| {})
         .map_err(|e| Error::malformed("embedding", e.to_string()))?;
@@ -184,7 +188,11 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     let embedding = embedding_for(config, &hands, &out, &mut |m| progress(Progress::Note(m)))?;
     let embedding_hash = embed::embedding_hash(&embedding);
     let distances = labels::embedding_distances(&embedding.values, embedding.vertices, embedding.dim);
-    let params = StageParams { contact_threshold: config.contact_threshold, clip_margin: config.clip_margin, contact_sigma: config.contact_sigma };
+    let params = StageParams {
+        contact_threshold: config.contact_threshold,
+        clip_margin: config.clip_margin,
+        contact_sigma: config.contact_sigma,
+    };
 
     // sources and their sequences, in a fixed order
     let mut sources = Vec::new();
@@ -197,7 +205,9 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                 let seqs = a.discover()?;
                 Source::Arctic(a, seqs)
             }
-            other => return Err(Error::malformed("config", format!("dataset {other:?} is not implemented (arctic is)"))),
+            other => {
+                return Err(Error::malformed("config", format!("dataset {other:?} is not implemented (arctic is)")));
+            }
         };
         let Source::Arctic(_, seqs) = &source;
         for s in seqs {
@@ -208,16 +218,22 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
         bases.push(Basis::new(schemas::BPS_POINTS, dataset.bps_radius, config.bps_seed));
         sources.push(source);
     }
-    let bps_hashes: BTreeMap<String, String> = config.datasets.iter().zip(&bases).map(|(d, b)| (d.name.clone(), b.hash())).collect();
+    let bps_hashes: BTreeMap<String, String> =
+        config.datasets.iter().zip(&bases).map(|(d, b)| (d.name.clone(), b.hash())).collect();
 
     // resume: keep verified shards, redo the rest
     let mut journal = Journal { config_hash: config_hash.clone(), ..Journal::default() };
     let journal_path = out.join(JOURNAL);
     if options.resume && journal_path.is_file() {
         let text = std::fs::read(&journal_path).map_err(io(&journal_path))?;
-        let old: Journal = serde_json::from_slice(&text).map_err(|e| Error::malformed("journal", e.to_string()).in_file(&journal_path))?;
+        let old: Journal = serde_json::from_slice(&text)
+            .map_err(|e| Error::malformed("journal", e.to_string()).in_file(&journal_path))?;
         if old.config_hash != config_hash {
-            return Err(Error::malformed("resume", "the configuration changed since the interrupted run; start without --resume").in_file(&journal_path));
+            return Err(Error::malformed(
+                "resume",
+                "the configuration changed since the interrupted run; start without --resume",
+            )
+            .in_file(&journal_path));
         }
         for shard in old.shards {
             let path = out.join(&shard.path);
@@ -228,12 +244,17 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
         }
         // sequences without contact stay skipped; failed ones are tried again
         journal.skipped = old.skipped.into_iter().filter(|s| s.reason == NO_CONTACT).collect();
-        journal.inputs = old.inputs.into_iter().filter(|i| journal.sequences.iter().any(|s| s.source_files.contains(&i.path))).collect();
+        journal.inputs = old
+            .inputs
+            .into_iter()
+            .filter(|i| journal.sequences.iter().any(|s| s.source_files.contains(&i.path)))
+            .collect();
     }
     // leftovers of a crashed run are never taken for output
     remove_partials(&out.join("frames"))?;
     let resumed_shards = journal.shards.len();
-    let done: BTreeSet<String> = journal.sequences.iter().map(|s| s.id.clone()).chain(journal.skipped.iter().map(|s| s.id.clone())).collect();
+    let done: BTreeSet<String> =
+        journal.sequences.iter().map(|s| s.id.clone()).chain(journal.skipped.iter().map(|s| s.id.clone())).collect();
     let mut next_index: BTreeMap<(String, String), u32> = BTreeMap::new();
     for shard in &journal.shards {
         if let Some(seq) = journal.sequences.iter().find(|s| s.location.shard == shard.path) {
@@ -256,8 +277,12 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     let target = (config.shard_target_mb * 1024.0 * 1024.0) as u64;
     let row_group = ((config.row_group_mb * 1024.0 * 1024.0) as usize).max(1);
     let mut sink = Sink::new(&out, target.max(1), row_group, metadata, next_index);
-    let threads = if config.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { config.jobs };
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| Error::malformed("threads", e.to_string()))?;
+    let threads =
+        if config.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { config.jobs };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Error::malformed("threads", e.to_string()))?;
     let in_flight = threads + 1;
 
     let result = std::thread::scope(|scope| -> Result<()> {
@@ -297,7 +322,12 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                     let (outcome, frames) = match raw {
                         Ok(raw) => {
                             let frames = raw.frames() as u64;
-                            let ctx = Context { hands, basis: &bases[todo_ref[slot].dataset], embedding_distance: distances, params };
+                            let ctx = Context {
+                                hands,
+                                basis: &bases[todo_ref[slot].dataset],
+                                embedding_distance: distances,
+                                params,
+                            };
                             (process(&raw, &ctx), frames)
                         }
                         Err(e) => (Err(e), 0),
@@ -355,11 +385,18 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                             location,
                         });
                         for f in &w.info.source_files {
-                            journal.inputs.push(InputFile { path: relative(f), bytes: std::fs::metadata(f).map_err(io(f))?.len(), sha256: sha256_file(f)? });
+                            journal.inputs.push(InputFile {
+                                path: relative(f),
+                                bytes: std::fs::metadata(f).map_err(io(f))?.len(),
+                                sha256: sha256_file(f)?,
+                            });
                         }
                         if let Some(shard) = closed {
                             journal.shards.push(shard);
-                            write_atomic(&journal_path, &serde_json::to_vec_pretty(&journal).expect("journal serialises"))?;
+                            write_atomic(
+                                &journal_path,
+                                &serde_json::to_vec_pretty(&journal).expect("journal serialises"),
+                            )?;
                         }
                         progress(Progress::Sequence { id: &w.info.id, frames, kept: true });
                     }
@@ -409,7 +446,10 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     }
     super::tables::write_sequences(&out.join("sequences.parquet"), &sequences)?;
     super::tables::write_objects(&out.join("objects.parquet"), &objects)?;
-    super::tables::write_bps(&out.join("bps_basis.parquet"), &config.datasets.iter().map(|d| d.name.clone()).zip(bases.iter().cloned()).collect::<Vec<_>>())?;
+    super::tables::write_bps(
+        &out.join("bps_basis.parquet"),
+        &config.datasets.iter().map(|d| d.name.clone()).zip(bases.iter().cloned()).collect::<Vec<_>>(),
+    )?;
     let mut shards = journal.shards.clone();
     shards.sort_by(|a, b| a.path.cmp(&b.path));
     let mut inputs = journal.inputs.clone();

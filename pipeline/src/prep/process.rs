@@ -6,7 +6,9 @@ use crate::datasets::RawSequence;
 use crate::hand::{ForwardOptions, HandModels, Orient, Pose, rodrigues};
 use crate::stages::bps::{self, Basis};
 use crate::stages::{canon, clip, labels};
-use arrow_array::builder::{BooleanBuilder, FixedSizeListBuilder, Float32Builder, StringBuilder, UInt16Builder, UInt32Builder};
+use arrow_array::builder::{
+    BooleanBuilder, FixedSizeListBuilder, Float32Builder, StringBuilder, UInt16Builder, UInt32Builder,
+};
 use arrow_array::{ArrayRef, RecordBatch};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -65,23 +67,27 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
     let options = ForwardOptions { flat_hand_mean: true, ..options };
     let models = [&ctx.hands.left, &ctx.hands.right];
     // 1. hands in the world, 2. into the object frame, 3. clip by contact
+    let [left, right] = [0, 1].map(|h| models[h].forward_batch(&raw.hands[h], &options));
+    let (left, right) = (left?, right?);
     let object_frame: Vec<[Vec<[f64; 3]>; 2]> = (0..frames)
         .into_par_iter()
         .map(|k| {
             let pose = &raw.object_poses[k];
             let rt = pose.rotation.transpose();
-            let one = |h: usize| -> crate::formats::Result<Vec<[f64; 3]>> {
-                let out = models[h].forward(&raw.hands[h][k], &options)?;
-                Ok(out.vertices.iter().map(|v| (rt * (Vector3::from(*v) - pose.translation)).into()).collect())
+            let to_object = |out: &crate::hand::HandOutput| -> Vec<[f64; 3]> {
+                out.vertices.iter().map(|v| (rt * (Vector3::from(*v) - pose.translation)).into()).collect()
             };
-            Ok([one(0)?, one(1)?])
+            [to_object(&left[k]), to_object(&right[k])]
         })
-        .collect::<crate::formats::Result<_>>()?;
+        .collect();
     let min_distances: Vec<[f64; 2]> = (0..frames)
         .into_par_iter()
         .map(|k| {
             let parts = raw.articulation.parts(raw.object_poses[k].articulation);
-            [clip::min_distance(&raw.object, &parts, &object_frame[k][0]), clip::min_distance(&raw.object, &parts, &object_frame[k][1])]
+            [
+                clip::min_distance(&raw.object, &parts, &object_frame[k][0]),
+                clip::min_distance(&raw.object, &parts, &object_frame[k][1]),
+            ]
         })
         .collect();
     let Some(range) = clip::clip_range(&min_distances, ctx.params.contact_threshold, ctx.params.clip_margin) else {
@@ -90,37 +96,80 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
     // 4. object-centric condition over the clip
     let poses = &raw.object_poses[range.clone()];
     let motion = canon::object_motion(poses);
-    // 5. per kept frame: canonical hands, BPS, labels
-    let rows: Vec<FrameRow> = range
-        .clone()
-        .into_par_iter()
-        .map(|k| {
-            let pose = &raw.object_poses[k];
-            let parts = raw.articulation.parts(pose.articulation);
-            let frame_bps = bps::frame(ctx.basis, &raw.object, &parts);
-            let hand = [0, 1].map(|h| {
-                let p = &raw.hands[h][k];
-                let root = match p.global_orient {
-                    Orient::AxisAngle(r) => rodrigues(r),
-                    Orient::Matrix(m) => m,
-                };
-                let fingers: Vec<Matrix3<f64>> = match &p.hand_pose {
-                    Pose::AxisAngle(a) => a.chunks_exact(3).map(|r| rodrigues([r[0], r[1], r[2]])).collect(),
-                    Pose::Matrices(m) => m.clone(),
-                    Pose::Pca(c) => models[h].decode_pca(c).unwrap_or_default().chunks_exact(3).map(|r| rodrigues([r[0], r[1], r[2]])).collect(),
-                };
-                let j0 = Vector3::from(models[h].rest_joints(&p.betas).map(|j| j[0]).unwrap_or([0.0; 3]));
-                let (root_c, transl_c) = canon::canonical_root(pose, &root, &Vector3::from(p.transl), &j0);
-                canon::hand_vector(&transl_c, &root_c, &fingers)
-            });
-            let labels = [0, 1].map(|h| labels::hand_labels(&frame_bps.object_points, &object_frame[k][h], ctx.embedding_distance, ctx.params.contact_sigma));
-            FrameRow { hand, bps: frame_bps, labels }
+    // 5. BPS once per distinct articulation (rigid objects: once per sequence)
+    let mut angles: Vec<u64> = range.clone().map(|k| raw.object_poses[k].articulation.to_bits()).collect();
+    angles.sort_unstable();
+    angles.dedup();
+    let bps_frames: std::collections::HashMap<u64, bps::BpsFrame> = angles
+        .par_iter()
+        .map(|&bits| (bits, bps::frame(ctx.basis, &raw.object, &raw.articulation.parts(f64::from_bits(bits)))))
+        .collect();
+    // 6. per kept frame: canonical hands and labels; chunks run in parallel, frames
+    // within a chunk in order so that each starts its searches from the previous answer
+    let kept: Vec<usize> = range.clone().collect();
+    let chunks: Vec<Vec<FrameRow>> = kept
+        .par_chunks(8)
+        .map(|chunk| {
+            let mut previous: Option<[Vec<u16>; 2]> = None;
+            chunk
+                .iter()
+                .map(|&k| {
+                    let row = frame_row(raw, ctx, &bps_frames, &models, k, previous.as_ref(), &object_frame);
+                    previous = Some([row.labels[0].nearest_vertex.clone(), row.labels[1].nearest_vertex.clone()]);
+                    row
+                })
+                .collect()
         })
         .collect();
+    let rows: Vec<FrameRow> = chunks.into_iter().flatten().collect();
     let batch = build_batch(raw, &range, &motion, &rows, &min_distances, ctx.params.contact_threshold);
     let start = raw.object_poses[range.start];
     let betas = [betas10(&raw.hands[0][range.start].betas), betas10(&raw.hands[1][range.start].betas)];
     Ok(Outcome::Kept(Box::new(Kept { batch, clip: range, betas, start })))
+}
+
+/// Canonical hands, BPS and labels of frame `k`.
+fn frame_row(
+    raw: &RawSequence,
+    ctx: &Context<'_>,
+    bps_frames: &std::collections::HashMap<u64, bps::BpsFrame>,
+    models: &[&crate::hand::ManoModel; 2],
+    k: usize,
+    hint: Option<&[Vec<u16>; 2]>,
+    object_frame: &[[Vec<[f64; 3]>; 2]],
+) -> FrameRow {
+    let pose = &raw.object_poses[k];
+    let frame_bps = bps_frames[&pose.articulation.to_bits()].clone();
+    let hand = [0, 1].map(|h| {
+        let p = &raw.hands[h][k];
+        let root = match p.global_orient {
+            Orient::AxisAngle(r) => rodrigues(r),
+            Orient::Matrix(m) => m,
+        };
+        let fingers: Vec<Matrix3<f64>> = match &p.hand_pose {
+            Pose::AxisAngle(a) => a.chunks_exact(3).map(|r| rodrigues([r[0], r[1], r[2]])).collect(),
+            Pose::Matrices(m) => m.clone(),
+            Pose::Pca(c) => models[h]
+                .decode_pca(c)
+                .expect("PCA checked by the forward pass")
+                .chunks_exact(3)
+                .map(|r| rodrigues([r[0], r[1], r[2]]))
+                .collect(),
+        };
+        let j0 = Vector3::from(models[h].rest_joints(&p.betas).expect("betas checked by the forward pass")[0]);
+        let (root_c, transl_c) = canon::canonical_root(pose, &root, &Vector3::from(p.transl), &j0);
+        canon::hand_vector(&transl_c, &root_c, &fingers)
+    });
+    let labels = [0, 1].map(|h| {
+        labels::hand_labels_with_hint(
+            &frame_bps.object_points,
+            &object_frame[k][h],
+            ctx.embedding_distance,
+            ctx.params.contact_sigma,
+            hint.map(|x| x[h].as_slice()),
+        )
+    });
+    FrameRow { hand, bps: frame_bps, labels }
 }
 
 fn f32_list(width: usize, rows: usize) -> FixedSizeListBuilder<Float32Builder> {
@@ -140,7 +189,14 @@ fn push_f32(b: &mut FixedSizeListBuilder<Float32Builder>, values: impl IntoItera
     b.append(true);
 }
 
-fn build_batch(raw: &RawSequence, range: &std::ops::Range<usize>, motion: &[canon::Motion], rows: &[FrameRow], min_distances: &[[f64; 2]], threshold: f64) -> RecordBatch {
+fn build_batch(
+    raw: &RawSequence,
+    range: &std::ops::Range<usize>,
+    motion: &[canon::Motion],
+    rows: &[FrameRow],
+    min_distances: &[[f64; 2]],
+    threshold: f64,
+) -> RecordBatch {
     let n = rows.len();
     let mut id = StringBuilder::with_capacity(n, n * raw.info.id.len());
     let (mut frame, mut source_frame) = (UInt32Builder::with_capacity(n), UInt32Builder::with_capacity(n));

@@ -113,13 +113,33 @@ pub struct Sink {
 
 impl Sink {
     /// `next_index`: shard numbers already used per (dataset, split) (resume).
-    pub fn new(out: &Path, target_bytes: u64, row_group_bytes: usize, metadata: Vec<(String, String)>, next_index: BTreeMap<(String, String), u32>) -> Sink {
-        Sink { out: out.to_owned(), target_bytes, row_group_bytes, metadata, open: BTreeMap::new(), next_index, finished: Vec::new() }
+    pub fn new(
+        out: &Path,
+        target_bytes: u64,
+        row_group_bytes: usize,
+        metadata: Vec<(String, String)>,
+        next_index: BTreeMap<(String, String), u32>,
+    ) -> Sink {
+        Sink {
+            out: out.to_owned(),
+            target_bytes,
+            row_group_bytes,
+            metadata,
+            open: BTreeMap::new(),
+            next_index,
+            finished: Vec::new(),
+        }
     }
 
     /// Appends a whole sequence; returns where its rows are and, when the shard filled
     /// up, the finished shard.
-    pub fn write(&mut self, dataset: &str, split: &str, sequence: &str, batch: &RecordBatch) -> Result<(Location, Option<ShardRecord>)> {
+    pub fn write(
+        &mut self,
+        dataset: &str,
+        split: &str,
+        sequence: &str,
+        batch: &RecordBatch,
+    ) -> Result<(Location, Option<ShardRecord>)> {
         let key = (dataset.to_owned(), split.to_owned());
         if !self.open.contains_key(&key) {
             let index = self.next_index.entry(key.clone()).or_insert(0);
@@ -131,15 +151,22 @@ impl Sink {
             let temp = path.with_extension("parquet.partial");
             let file = File::create(&temp).map_err(io(&temp))?;
             let props = frames_properties(&self.metadata, self.row_group_bytes);
-            let writer = ArrowWriter::try_new(file, Arc::new(schemas::tables::frames::schema()), Some(props)).map_err(parquet_err)?;
+            let writer = ArrowWriter::try_new(file, Arc::new(schemas::tables::frames::schema()), Some(props))
+                .map_err(parquet_err)?;
             self.open.insert(key.clone(), OpenShard { relative, temp, writer, rows: 0, sequences: Vec::new() });
         }
         let shard = self.open.get_mut(&key).expect("opened above");
         // a sequence never spans row groups: close the group first if it would overflow
-        if shard.writer.in_progress_size() > 0 && shard.writer.in_progress_size() + batch.get_array_memory_size() / 4 > self.row_group_bytes {
+        if shard.writer.in_progress_size() > 0
+            && shard.writer.in_progress_size() + batch.get_array_memory_size() / 4 > self.row_group_bytes
+        {
             shard.writer.flush().map_err(parquet_err)?;
         }
-        let location = Location { shard: shard.relative.clone(), row_group: shard.writer.flushed_row_groups().len() as u32, first_row: shard.rows };
+        let location = Location {
+            shard: shard.relative.clone(),
+            row_group: shard.writer.flushed_row_groups().len() as u32,
+            first_row: shard.rows,
+        };
         shard.writer.write(batch).map_err(parquet_err)?;
         shard.rows += batch.num_rows() as u64;
         shard.sequences.push(sequence.to_owned());

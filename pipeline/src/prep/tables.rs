@@ -6,7 +6,9 @@ use super::sink::write_atomic;
 use crate::formats::{Error, Result};
 use crate::stages::bps::Basis;
 use crate::stages::object::ObjectModel;
-use arrow_array::builder::{FixedSizeListBuilder, Float32Builder, ListBuilder, StringBuilder, UInt8Builder, UInt32Builder};
+use arrow_array::builder::{
+    FixedSizeListBuilder, Float32Builder, ListBuilder, StringBuilder, UInt8Builder, UInt32Builder,
+};
 use arrow_array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
@@ -21,7 +23,8 @@ fn write(path: &Path, batch: RecordBatch) -> Result<()> {
         .set_created_by(format!("manidext {}", env!("CARGO_PKG_VERSION")))
         .build();
     let mut bytes = Vec::new();
-    let mut writer = ArrowWriter::try_new(&mut bytes, batch.schema(), Some(props)).map_err(|e| Error::malformed("parquet", e.to_string()))?;
+    let mut writer = ArrowWriter::try_new(&mut bytes, batch.schema(), Some(props))
+        .map_err(|e| Error::malformed("parquet", e.to_string()))?;
     writer.write(&batch).map_err(|e| Error::malformed("parquet", e.to_string()))?;
     writer.close().map_err(|e| Error::malformed("parquet", e.to_string()))?;
     write_atomic(path, &bytes).map_err(|e| match e {
@@ -35,7 +38,8 @@ fn field(name: &str, ty: arrow_schema::DataType) -> Arc<arrow_schema::Field> {
 }
 
 fn fixed_f32(values: impl Iterator<Item = Vec<f64>>, width: usize, rows: usize) -> ArrayRef {
-    let mut b = FixedSizeListBuilder::with_capacity(Float32Builder::new(), width as i32, rows).with_field(field("item", arrow_schema::DataType::Float32));
+    let mut b = FixedSizeListBuilder::with_capacity(Float32Builder::new(), width as i32, rows)
+        .with_field(field("item", arrow_schema::DataType::Float32));
     for row in values {
         for v in row {
             b.values().append_value(v as f32);
@@ -47,9 +51,15 @@ fn fixed_f32(values: impl Iterator<Item = Vec<f64>>, width: usize, rows: usize) 
 
 pub fn write_sequences(path: &Path, rows: &[SequenceRecord]) -> Result<()> {
     let n = rows.len();
-    let s = |f: &dyn Fn(&SequenceRecord) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
-    let u = |f: &dyn Fn(&SequenceRecord) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
-    let fl = |f: &dyn Fn(&SequenceRecord) -> f64| -> ArrayRef { Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| f(r) as f32))) };
+    let s = |f: &dyn Fn(&SequenceRecord) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(rows.iter().map(f)))
+    };
+    let u = |f: &dyn Fn(&SequenceRecord) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(f)))
+    };
+    let fl = |f: &dyn Fn(&SequenceRecord) -> f64| -> ArrayRef {
+        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| f(r) as f32)))
+    };
     let mut files = ListBuilder::new(StringBuilder::new()).with_field(field("item", arrow_schema::DataType::Utf8));
     for r in rows {
         for f in &r.source_files {
@@ -79,17 +89,20 @@ pub fn write_sequences(path: &Path, rows: &[SequenceRecord]) -> Result<()> {
         u(&|r| r.location.row_group),
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.location.first_row))),
     ];
-    let batch = RecordBatch::try_new(Arc::new(schemas::tables::sequences::schema()), columns).map_err(|e| Error::malformed("sequences", e.to_string()))?;
+    let batch = RecordBatch::try_new(Arc::new(schemas::tables::sequences::schema()), columns)
+        .map_err(|e| Error::malformed("sequences", e.to_string()))?;
     write(path, batch)
 }
 
 pub fn write_objects(path: &Path, objects: &BTreeMap<(String, String), Arc<ObjectModel>>) -> Result<()> {
     let mut ids = StringBuilder::new();
     let mut datasets = StringBuilder::new();
-    let mut vertices = ListBuilder::new(Float32Builder::new()).with_field(field("item", arrow_schema::DataType::Float32));
+    let mut vertices =
+        ListBuilder::new(Float32Builder::new()).with_field(field("item", arrow_schema::DataType::Float32));
     let mut faces = ListBuilder::new(UInt32Builder::new()).with_field(field("item", arrow_schema::DataType::UInt32));
     let mut labels = ListBuilder::new(UInt8Builder::new()).with_field(field("item", arrow_schema::DataType::UInt8));
-    let mut axis = FixedSizeListBuilder::new(Float32Builder::new(), 3).with_field(field("item", arrow_schema::DataType::Float32));
+    let mut axis =
+        FixedSizeListBuilder::new(Float32Builder::new(), 3).with_field(field("item", arrow_schema::DataType::Float32));
     for ((dataset, name), o) in objects {
         ids.append_value(name);
         datasets.append_value(dataset);
@@ -126,7 +139,8 @@ pub fn write_objects(path: &Path, objects: &BTreeMap<(String, String), Arc<Objec
         Arc::new(labels.finish()),
         Arc::new(axis.finish()),
     ];
-    let batch = RecordBatch::try_new(Arc::new(schemas::tables::objects::schema()), columns).map_err(|e| Error::malformed("objects", e.to_string()))?;
+    let batch = RecordBatch::try_new(Arc::new(schemas::tables::objects::schema()), columns)
+        .map_err(|e| Error::malformed("objects", e.to_string()))?;
     write(path, batch)
 }
 
@@ -136,8 +150,13 @@ pub fn write_bps(path: &Path, bases: &[(String, Basis)]) -> Result<()> {
         Arc::new(Float32Array::from_iter_values(bases.iter().map(|(_, b)| b.radius as f32))),
         Arc::new(UInt64Array::from_iter_values(bases.iter().map(|(_, b)| b.seed))),
         Arc::new(StringArray::from_iter_values(bases.iter().map(|(_, b)| b.hash()))),
-        fixed_f32(bases.iter().map(|(_, b)| b.points.iter().flatten().copied().collect()), 3 * schemas::BPS_POINTS, bases.len()),
+        fixed_f32(
+            bases.iter().map(|(_, b)| b.points.iter().flatten().copied().collect()),
+            3 * schemas::BPS_POINTS,
+            bases.len(),
+        ),
     ];
-    let batch = RecordBatch::try_new(Arc::new(schemas::tables::bps_basis::schema()), columns).map_err(|e| Error::malformed("bps_basis", e.to_string()))?;
+    let batch = RecordBatch::try_new(Arc::new(schemas::tables::bps_basis::schema()), columns)
+        .map_err(|e| Error::malformed("bps_basis", e.to_string()))?;
     write(path, batch)
 }

@@ -9,7 +9,7 @@ use crate::posing::Rigid;
 
 /// Minimum hand-to-object vertex distance (m) of one hand (vertices in the object frame).
 pub fn min_distance(object: &ObjectModel, parts: &[Rigid], hand_vertices: &[[f64; 3]]) -> f64 {
-    hand_vertices.iter().map(|v| object.nearest(parts, v).1).fold(f64::INFINITY, f64::min).sqrt()
+    object.min_distance2(parts, hand_vertices).sqrt()
 }
 
 /// The kept frame range `start..end`, or `None` when no frame is in contact.

@@ -48,28 +48,59 @@ pub fn hand_labels(
     embedding_distance: &[f32],
     sigma: f64,
 ) -> HandLabels {
+    hand_labels_with_hint(object_points, hand_vertices, embedding_distance, sigma, None)
+}
+
+/// [`hand_labels`], starting each search from a hinted vertex (the previous frame's
+/// answer): the search bound is that vertex's distance, so it prunes early. The result
+/// is the same with or without a hint.
+pub fn hand_labels_with_hint(
+    object_points: &[[f64; 3]],
+    hand_vertices: &[[f64; 3]],
+    embedding_distance: &[f32],
+    sigma: f64,
+    hint: Option<&[u16]>,
+) -> HandLabels {
     let v = hand_vertices.len();
     let tree = KdTree::new(hand_vertices);
     let mut nearest_vertex = Vec::with_capacity(object_points.len());
     let mut distance = Vec::with_capacity(object_points.len());
     let mut contact = Vec::with_capacity(object_points.len());
-    for o in object_points {
-        let (i, d2) = tree.nearest(o).expect("hand has vertices");
+    for (q, o) in object_points.iter().enumerate() {
+        let found = match hint.and_then(|h| h.get(q)).map(|&i| i as usize).filter(|&i| i < v) {
+            Some(i) => {
+                let p = hand_vertices[i];
+                let bound = (p[0] - o[0]).powi(2) + (p[1] - o[1]).powi(2) + (p[2] - o[2]).powi(2);
+                tree.nearest_within(o, bound)
+            }
+            None => tree.nearest(o),
+        };
+        let (i, d2) = found.expect("hand has vertices");
         let d = d2.sqrt();
         nearest_vertex.push(i as u16);
         distance.push(d as f32);
         contact.push(contact_probability(d, sigma) as f32);
     }
-    let touching: Vec<usize> = (0..object_points.len()).filter(|&j| contact[j] > 0.5).collect();
+    // Object points in contact, one per distinct nearest hand vertex (the lowest index:
+    // the argmin over j depends on j only through nearest_vertex[j], ties go to the lowest j).
+    let mut first_for_vertex = vec![u16::MAX; v];
+    let mut candidates: Vec<(usize, usize)> = Vec::new(); // (vertex, object point)
+    for j in 0..object_points.len() {
+        let n = nearest_vertex[j] as usize;
+        if contact[j] > 0.5 && first_for_vertex[n] == u16::MAX {
+            first_for_vertex[n] = j as u16;
+            candidates.push((n, j));
+        }
+    }
     let mut correspondence = vec![0u16; v];
     let mut correspondence_weight = vec![0f32; v];
-    if !touching.is_empty() {
+    if !candidates.is_empty() {
         for i in 0..v {
             let row = &embedding_distance[i * v..(i + 1) * v];
-            let (mut best, mut best_d) = (touching[0], f32::INFINITY);
-            for &j in &touching {
-                let d = row[nearest_vertex[j] as usize];
-                if d < best_d {
+            let (mut best, mut best_d) = (usize::MAX, f32::INFINITY);
+            for &(n, j) in &candidates {
+                let d = row[n];
+                if d < best_d || (d == best_d && j < best) {
                     best = j;
                     best_d = d;
                 }

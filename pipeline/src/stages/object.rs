@@ -12,6 +12,16 @@ use nalgebra::{Matrix3, Vector3};
 pub struct Part {
     pub vertex_ids: Vec<u32>,
     pub tree: KdTree,
+    /// Axis-aligned bounds of the part's vertices (part frame).
+    pub lower: [f64; 3],
+    pub upper: [f64; 3],
+}
+
+impl Part {
+    /// Squared distance from `q` (part frame) to the part's bounding box.
+    pub fn box_distance2(&self, q: &[f64; 3]) -> f64 {
+        (0..3).map(|a| (self.lower[a] - q[a]).max(q[a] - self.upper[a]).max(0.0).powi(2)).sum()
+    }
 }
 
 /// An object with its template vertices (metres, part frames) split into parts.
@@ -42,7 +52,15 @@ impl ObjectModel {
                 let vertex_ids: Vec<u32> =
                     (0..vertices.len() as u32).filter(|&v| part_of_vertex[v as usize] as usize == p).collect();
                 let points: Vec<[f64; 3]> = vertex_ids.iter().map(|&v| vertices[v as usize]).collect();
-                Part { vertex_ids, tree: KdTree::new(&points) }
+                let mut lower = [f64::INFINITY; 3];
+                let mut upper = [f64::NEG_INFINITY; 3];
+                for p in &points {
+                    for a in 0..3 {
+                        lower[a] = lower[a].min(p[a]);
+                        upper[a] = upper[a].max(p[a]);
+                    }
+                }
+                Part { vertex_ids, tree: KdTree::new(&points), lower, upper }
             })
             .collect();
         ObjectModel { name: name.to_owned(), vertices, faces, part_of_vertex, parts, axis }
@@ -58,11 +76,38 @@ impl ObjectModel {
         let mut best = (u32::MAX, f64::INFINITY);
         for (part, transform) in self.parts.iter().zip(parts) {
             // into the part frame: Rᵀ (q − t)
-            let local = transform.rotation.transpose() * (Vector3::from(*q) - transform.translation);
-            if let Some((k, d)) = part.tree.nearest(&local.into()) {
+            let local: [f64; 3] = (transform.rotation.transpose() * (Vector3::from(*q) - transform.translation)).into();
+            // a later part only matters where it is at least as close (equal: lower id wins)
+            if let Some((k, d)) = part.tree.nearest_within(&local, best.1) {
                 let id = part.vertex_ids[k];
                 if d < best.1 || (d == best.1 && id < best.0) {
                     best = (id, d);
+                }
+            }
+        }
+        best
+    }
+
+    /// The smallest distance² between any of `points` (object frame) and the object's
+    /// vertices. Points are visited in order of their distance to each part's bounding
+    /// box, and the visit stops once that lower bound reaches the best distance found.
+    pub fn min_distance2(&self, parts: &[Rigid], points: &[[f64; 3]]) -> f64 {
+        let mut best = f64::INFINITY;
+        let mut order: Vec<(f64, [f64; 3])> = Vec::with_capacity(points.len());
+        for (part, transform) in self.parts.iter().zip(parts) {
+            let rt = transform.rotation.transpose();
+            order.clear();
+            order.extend(points.iter().map(|p| {
+                let local: [f64; 3] = (rt * (Vector3::from(*p) - transform.translation)).into();
+                (part.box_distance2(&local), local)
+            }));
+            order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            for (lower_bound, local) in &order {
+                if *lower_bound >= best {
+                    break;
+                }
+                if let Some((_, d)) = part.tree.nearest_within(local, best) {
+                    best = d;
                 }
             }
         }
