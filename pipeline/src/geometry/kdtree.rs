@@ -74,15 +74,14 @@ impl KdTree {
         }
         let axis = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).expect("three axes");
         let mid = (start + end) / 2;
-        // partial sort by the axis (index order breaks ties: deterministic)
-        let mut order: Vec<usize> = (start..end).collect();
-        order.sort_by(|&x, &y| {
-            self.points[x][axis].total_cmp(&self.points[y][axis]).then(self.index[x].cmp(&self.index[y]))
-        });
-        let points: Vec<[f64; 3]> = order.iter().map(|&k| self.points[k]).collect();
-        let index: Vec<u32> = order.iter().map(|&k| self.index[k]).collect();
-        self.points[start..end].copy_from_slice(&points);
-        self.index[start..end].copy_from_slice(&index);
+        // median split by the axis (index order breaks ties: deterministic), O(n) per level
+        let mut pairs: Vec<([f64; 3], u32)> =
+            self.points[start..end].iter().copied().zip(self.index[start..end].iter().copied()).collect();
+        pairs.select_nth_unstable_by(mid - start, |x, y| x.0[axis].total_cmp(&y.0[axis]).then(x.1.cmp(&y.1)));
+        for (k, (p, i)) in pairs.into_iter().enumerate() {
+            self.points[start + k] = p;
+            self.index[start + k] = i;
+        }
         self.nodes.push(Node { lower: lo, upper: hi, kind: Kind::Split { left: 0, right: 0 } });
         let left = self.build(start, mid);
         let right = self.build(mid, end);
