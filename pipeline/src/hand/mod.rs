@@ -458,11 +458,18 @@ impl ManoModel {
         if let Some(&tip) = options.fingertip_vertices.iter().find(|&&t| t >= v_count) {
             return Err(Error::malformed("mano", format!("fingertip vertex {tip} outside the {v_count}-vertex mesh")));
         }
-        let mut shaped = Vec::with_capacity(params.len());
+        let mut shaped: Vec<Shaped> = Vec::with_capacity(params.len());
         let mut features = Vec::with_capacity(params.len());
-        for p in params {
-            let v_shaped = self.blend_shapes(&p.betas)?;
-            let rest = self.regress_joints(&v_shaped);
+        for (f, p) in params.iter().enumerate() {
+            // consecutive frames usually share their betas: shape once
+            let (v_shaped, rest) = match shaped.last() {
+                Some((v, r, _)) if params[f - 1].betas == p.betas => (v.clone(), *r),
+                _ => {
+                    let v = self.blend_shapes(&p.betas)?;
+                    let r = self.regress_joints(&v);
+                    (std::sync::Arc::new(v), r)
+                }
+            };
             let rotations = self.joint_rotations(p, options)?;
             // Pose feature (R_j − I), j = 1..15, row-major: 135 values.
             let mut pose_feature = [0.0; POSE_BASIS];
@@ -552,6 +559,10 @@ impl ManoModel {
         HandOutput { vertices, joints }
     }
 }
+
+/// A frame before posing: shaped vertices (shared between frames with equal betas),
+/// rest joints and joint rotations.
+type Shaped = (std::sync::Arc<Vec<[f64; 3]>>, [[f64; 3]; NUM_JOINTS], [Matrix3<f64>; NUM_JOINTS]);
 
 /// Frames per pose-corrective matrix product in [`ManoModel::forward_batch`].
 const CHUNK: usize = 16;

@@ -107,6 +107,21 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
     // 6. per kept frame: canonical hands and labels; chunks run in parallel, frames
     // within a chunk in order so that each starts its searches from the previous answer
     let kept: Vec<usize> = range.clone().collect();
+    // J0(β) per frame and hand, shaped once per distinct betas
+    let wrists: [Vec<Vector3<f64>>; 2] = [0, 1].map(|h| {
+        let mut out: Vec<Vector3<f64>> = Vec::with_capacity(frames);
+        for k in 0..frames {
+            let j0 = match out.last() {
+                Some(&previous) if raw.hands[h][k - 1].betas == raw.hands[h][k].betas => previous,
+                _ => Vector3::from(
+                    models[h].rest_joints(&raw.hands[h][k].betas).expect("betas checked by the forward pass")[0],
+                ),
+            };
+            out.push(j0);
+        }
+        out
+    });
+    let shared = Shared { bps_frames, models, wrists, object_frame };
     let chunks: Vec<Vec<FrameRow>> = kept
         .par_chunks(8)
         .map(|chunk| {
@@ -114,7 +129,7 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
             chunk
                 .iter()
                 .map(|&k| {
-                    let row = frame_row(raw, ctx, &bps_frames, &models, k, previous.as_ref(), &object_frame);
+                    let row = frame_row(raw, ctx, &shared, k, previous.as_ref());
                     previous = Some([row.labels[0].nearest_vertex.clone(), row.labels[1].nearest_vertex.clone()]);
                     row
                 })
@@ -128,16 +143,25 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
     Ok(Outcome::Kept(Box::new(Kept { batch, clip: range, betas, start })))
 }
 
+/// What every frame of a sequence shares.
+struct Shared<'a> {
+    bps_frames: std::collections::HashMap<u64, bps::BpsFrame>,
+    models: [&'a crate::hand::ManoModel; 2],
+    /// J0(β) per hand and frame.
+    wrists: [Vec<Vector3<f64>>; 2],
+    /// Hand vertices in the object frame, per frame and hand.
+    object_frame: Vec<[Vec<[f64; 3]>; 2]>,
+}
+
 /// Canonical hands, BPS and labels of frame `k`.
 fn frame_row(
     raw: &RawSequence,
     ctx: &Context<'_>,
-    bps_frames: &std::collections::HashMap<u64, bps::BpsFrame>,
-    models: &[&crate::hand::ManoModel; 2],
+    shared: &Shared<'_>,
     k: usize,
     hint: Option<&[Vec<u16>; 2]>,
-    object_frame: &[[Vec<[f64; 3]>; 2]],
 ) -> FrameRow {
+    let Shared { bps_frames, models, wrists, object_frame } = shared;
     let pose = &raw.object_poses[k];
     let frame_bps = bps_frames[&pose.articulation.to_bits()].clone();
     let hand = [0, 1].map(|h| {
@@ -156,7 +180,7 @@ fn frame_row(
                 .map(|r| rodrigues([r[0], r[1], r[2]]))
                 .collect(),
         };
-        let j0 = Vector3::from(models[h].rest_joints(&p.betas).expect("betas checked by the forward pass")[0]);
+        let j0 = wrists[h][k];
         let (root_c, transl_c) = canon::canonical_root(pose, &root, &Vector3::from(p.transl), &j0);
         canon::hand_vector(&transl_c, &root_c, &fingers)
     });
