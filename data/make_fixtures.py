@@ -38,6 +38,7 @@ import scipy.sparse
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from writers import Storage, Tensor, mano_py2_layout, py2_dump, stand_in_class, torch_save  # noqa: E402
+import numpy_mano  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "pipeline", "tests", "fixtures")
@@ -180,38 +181,13 @@ faces = np.array([[i, (i + 1) % V, (i + 2) % V] for i in range(0, V - 2, 2)], dt
 tips = [5, 10, 15, 20, 25]
 
 
-def rodrigues(r):
-    angle = np.linalg.norm(r)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = r / angle
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+mano = numpy_mano.Mano({"v_template": v_template, "shapedirs": shapedirs, "posedirs": posedirs, "J_regressor": j_dense,
+                        "weights": weights, "hands_components": hands_components, "hands_mean": hands_mean}, PARENTS, tips)
 
 
 def lbs(betas, global_orient, hand_pose, transl, flat_hand_mean, n_comps=None):
-    """smplx.lbs for MANO, in numpy (float64)."""
-    if n_comps is not None:
-        hand_pose = hand_pose @ hands_components[:n_comps]
-    full_pose = np.concatenate([global_orient, hand_pose + (0 if flat_hand_mean else hands_mean)])
-    v_shaped = v_template + shapedirs @ betas
-    J = j_dense @ v_shaped
-    R = np.stack([rodrigues(full_pose[3 * i:3 * i + 3]) for i in range(16)])
-    pose_feature = (R[1:] - np.eye(3)).reshape(-1)
-    v_posed = v_shaped + (posedirs.reshape(V * 3, 135) @ pose_feature).reshape(V, 3)
-    G = np.zeros((16, 4, 4))
-    for i in range(16):
-        local = np.eye(4)
-        local[:3, :3] = R[i]
-        local[:3, 3] = J[i] - (J[PARENTS[i]] if i > 0 else 0)
-        G[i] = local if i == 0 else G[PARENTS[i]] @ local
-    joints = G[:, :3, 3].copy()
-    A = G.copy()
-    A[:, :3, 3] -= np.einsum("jab,jb->ja", G[:, :3, :3], J)
-    T = np.einsum("vj,jab->vab", weights, A)
-    verts = np.einsum("vab,vb->va", T[:, :3, :3], v_posed) + T[:, :3, 3]
-    joints = np.concatenate([joints, verts[tips]])
-    return verts + transl, joints + transl
+    """smplx.lbs for MANO, in numpy (float64): see numpy_mano.py."""
+    return mano.forward(betas, global_orient, hand_pose, transl, flat_hand_mean, n_comps)
 
 
 cases = []

@@ -4,20 +4,16 @@
 //! The model is synthetic (random arrays of MANO's shapes and sparsity): throughput
 //! depends only on the sizes, and the real MANO is not shipped.
 
+use pipeline::geometry::rng::SplitMix64;
 use pipeline::hand::{ForwardOptions, HandParams, MANO_PARENTS, ManoModel, Orient, Pose, Side};
 use std::time::Instant;
 
-/// Deterministic pseudo-random numbers in [-1, 1) (SplitMix64).
-struct Rng(u64);
+/// Deterministic pseudo-random numbers in [-1, 1).
+struct Rng(SplitMix64);
 
 impl Rng {
     fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+        self.0.next_53() / (1u64 << 52) as f64 - 1.0
     }
 }
 
@@ -51,7 +47,7 @@ fn synthetic_model(rng: &mut Rng) -> ManoModel {
 }
 
 fn main() {
-    let mut rng = Rng(2026);
+    let mut rng = Rng(SplitMix64::new(2026));
     let model = synthetic_model(&mut rng);
     let frames: Vec<HandParams> = (0..4000)
         .map(|_| HandParams {

@@ -84,15 +84,8 @@ const CHUNKS: usize = 16;
 
 /// SplitMix64 → standard normals (Box–Muller): a seeded N(0, 1) initialisation.
 fn normal_init(count: usize, seed: u64) -> Vec<f64> {
-    let mut state = seed ^ 0x5DEE_CE66_D1A4_F87B;
-    let mut uniform = move || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    };
+    let mut rng = crate::geometry::rng::SplitMix64::new(seed ^ 0x5DEE_CE66_D1A4_F87B);
+    let mut uniform = move || (rng.next_53() + 0.5) / (1u64 << 53) as f64;
     let mut out = Vec::with_capacity(count + 1);
     while out.len() < count {
         let (u1, u2) = (uniform(), uniform());

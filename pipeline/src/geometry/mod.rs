@@ -4,5 +4,6 @@
 
 pub mod geodesic;
 pub mod kdtree;
+pub mod rng;
 pub mod rotation;
 pub mod sphere;

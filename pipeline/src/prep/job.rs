@@ -235,11 +235,17 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
             )
             .in_file(&journal_path));
         }
+        // shards are numbered per (dataset, split): keep each stream's verified prefix only,
+        // so that the numbers of redone shards never collide with kept ones
+        let mut broken: BTreeSet<String> = BTreeSet::new();
         for shard in old.shards {
+            let stream = shard.path.rsplit_once('/').map_or(String::new(), |(dir, _)| dir.to_owned());
             let path = out.join(&shard.path);
-            if path.is_file() && sha256_file(&path)? == shard.sha256 {
+            if !broken.contains(&stream) && path.is_file() && sha256_file(&path)? == shard.sha256 {
                 journal.sequences.extend(old.sequences.iter().filter(|s| s.location.shard == shard.path).cloned());
                 journal.shards.push(shard);
+            } else {
+                broken.insert(stream);
             }
         }
         // sequences without contact stay skipped; failed ones are tried again

@@ -20,15 +20,8 @@ pub struct Basis {
 impl Basis {
     /// Rejection sampling from the cube with SplitMix64: uniform in the ball.
     pub fn new(count: usize, radius: f64, seed: u64) -> Basis {
-        let mut state = seed ^ 0xB5_B5_B5_B5_B5_B5_B5_B5;
-        let mut uniform = move || {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        let mut rng = crate::geometry::rng::SplitMix64::new(seed ^ 0xB5_B5_B5_B5_B5_B5_B5_B5);
+        let mut uniform = move || rng.next_53() / (1u64 << 53) as f64 * 2.0 - 1.0;
         let mut points = Vec::with_capacity(count);
         while points.len() < count {
             let p = [uniform(), uniform(), uniform()];

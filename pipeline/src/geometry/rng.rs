@@ -1,0 +1,25 @@
+//! SplitMix64: the one seeded generator behind every random choice in prep and the
+//! embedding (BPS basis, embedding initialisation), so that outputs are pure functions
+//! of their seeds on every platform.
+
+#[derive(Clone, Debug)]
+pub struct SplitMix64(u64);
+
+impl SplitMix64 {
+    pub fn new(seed: u64) -> Self {
+        SplitMix64(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// The top 53 bits as an integer in [0, 2^53).
+    pub fn next_53(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64
+    }
+}
