@@ -89,24 +89,29 @@ impl ObjectModel {
     }
 
     /// The smallest distance² between any of `points` (object frame) and the object's
-    /// vertices. Points are visited in order of their distance to each part's bounding
-    /// box, and the visit stops once that lower bound reaches the best distance found.
+    /// vertices. Per part, the point closest to the part's bounding box is queried first;
+    /// every other point is queried only when its box distance (a lower bound) is below
+    /// the best distance found so far.
     pub fn min_distance2(&self, parts: &[Rigid], points: &[[f64; 3]]) -> f64 {
         let mut best = f64::INFINITY;
-        let mut order: Vec<(f64, [f64; 3])> = Vec::with_capacity(points.len());
+        let mut local: Vec<(f64, [f64; 3])> = Vec::with_capacity(points.len());
         for (part, transform) in self.parts.iter().zip(parts) {
             let rt = transform.rotation.transpose();
-            order.clear();
-            order.extend(points.iter().map(|p| {
-                let local: [f64; 3] = (rt * (Vector3::from(*p) - transform.translation)).into();
-                (part.box_distance2(&local), local)
+            local.clear();
+            local.extend(points.iter().map(|p| {
+                let q: [f64; 3] = (rt * (Vector3::from(*p) - transform.translation)).into();
+                (part.box_distance2(&q), q)
             }));
-            order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-            for (lower_bound, local) in &order {
-                if *lower_bound >= best {
-                    break;
-                }
-                if let Some((_, d)) = part.tree.nearest_within(local, best) {
+            if let Some(first) = local.iter().min_by(|a, b| a.0.total_cmp(&b.0))
+                && first.0 < best
+                && let Some((_, d)) = part.tree.nearest_within(&first.1, best)
+            {
+                best = d;
+            }
+            for (lower_bound, q) in &local {
+                if *lower_bound < best
+                    && let Some((_, d)) = part.tree.nearest_within(q, best)
+                {
                     best = d;
                 }
             }
