@@ -59,13 +59,15 @@ fn run_prep(args: PrepArgs) -> Result<ExitCode> {
     };
     let interactive = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
-    let started = Instant::now();
+    // frames/s counts from the first sequence, not from the embedding computation before it
+    let mut started = Instant::now();
     let mut frames_done = 0u64;
     let mut done = 0usize;
     let mut total = 0usize;
     let summary = job::run(&config, &options, &mut |event| match event {
         Progress::Start { sequences, .. } => {
             total = sequences;
+            started = Instant::now();
             if interactive {
                 bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
                 bar.set_length(sequences as u64);
