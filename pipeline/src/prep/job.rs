@@ -334,7 +334,17 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                                 embedding_distance: distances,
                                 params,
                             };
-                            (process(&raw, &ctx), frames)
+                            // a bug must not take the run down silently: it becomes this sequence's error
+                            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| process(&raw, &ctx)))
+                                .unwrap_or_else(|panic| {
+                                    let message = panic
+                                        .downcast_ref::<&str>()
+                                        .map(|s| s.to_string())
+                                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                                        .unwrap_or_default();
+                                    Err(Error::malformed("prep", format!("internal error while processing: {message}")))
+                                });
+                            (result, frames)
                         }
                         Err(e) => (Err(e), 0),
                     };
@@ -428,6 +438,9 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
         let _ = worker.join();
         match failure {
             Some(e) => Err(e),
+            None if next < todo.len() => {
+                Err(Error::malformed("prep", format!("the workers stopped after {next} of {} sequences", todo.len())))
+            }
             None => Ok(()),
         }
     });

@@ -100,10 +100,15 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
     let mut angles: Vec<u64> = range.clone().map(|k| raw.object_poses[k].articulation.to_bits()).collect();
     angles.sort_unstable();
     angles.dedup();
-    let bps_frames: std::collections::HashMap<u64, bps::BpsFrame> = angles
-        .par_iter()
-        .map(|&bits| (bits, bps::frame(ctx.basis, &raw.object, &raw.articulation.parts(f64::from_bits(bits)))))
-        .collect();
+    // (in angle order, each search bounded by the previous angle's answer)
+    let mut bps_frames: std::collections::HashMap<u64, bps::BpsFrame> = std::collections::HashMap::new();
+    let mut previous: Option<Vec<u32>> = None;
+    for &bits in &angles {
+        let parts = raw.articulation.parts(f64::from_bits(bits));
+        let frame = bps::frame_with_hint(ctx.basis, &raw.object, &parts, previous.as_deref());
+        previous = Some(frame.nearest.clone());
+        bps_frames.insert(bits, frame);
+    }
     // 6. per kept frame: canonical hands and labels; chunks run in parallel, frames
     // within a chunk in order so that each starts its searches from the previous answer
     let kept: Vec<usize> = range.clone().collect();

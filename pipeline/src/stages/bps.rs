@@ -57,15 +57,26 @@ pub struct BpsFrame {
 
 /// BPS for one frame given the part transforms (object frame).
 pub fn frame(basis: &Basis, object: &ObjectModel, parts: &[Rigid]) -> BpsFrame {
+    frame_with_hint(basis, object, parts, None)
+}
+
+/// [`frame`], starting each search from a hinted vertex (another frame's answer): the
+/// search is bounded by that vertex's distance. The result is the same.
+pub fn frame_with_hint(basis: &Basis, object: &ObjectModel, parts: &[Rigid], hint: Option<&[u32]>) -> BpsFrame {
     let posed = object.posed(parts);
     let sphere = minimum_enclosing_sphere(&posed);
     let c = sphere.center;
     let mut deltas = Vec::with_capacity(basis.points.len());
     let mut nearest = Vec::with_capacity(basis.points.len());
     let mut object_points = Vec::with_capacity(basis.points.len());
-    for b in &basis.points {
+    for (q, b) in basis.points.iter().enumerate() {
         let p = [b[0] + c.x, b[1] + c.y, b[2] + c.z];
-        let (id, _) = object.nearest(parts, &p);
+        let bound = match hint.and_then(|h| h.get(q)).map(|&i| i as usize).filter(|&i| i < posed.len()) {
+            // widened a little: the search measures in the part frame, with other rounding
+            Some(i) => (0..3).map(|a| (posed[i][a] - p[a]).powi(2)).sum::<f64>() * (1.0 + 1e-9) + 1e-18,
+            None => f64::INFINITY,
+        };
+        let (id, _) = object.nearest_within(parts, &p, bound);
         let o = posed[id as usize];
         deltas.push([o[0] - p[0], o[1] - p[1], o[2] - p[2]]);
         nearest.push(id);

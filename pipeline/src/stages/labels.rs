@@ -29,7 +29,8 @@ pub struct HandLabels {
     pub correspondence_weight: Vec<f32>,
 }
 
-/// Pairwise embedding distances ‖E_a − E_b‖ (V × V), computed once per embedding.
+/// Pairwise embedding distances ‖E_a − E_b‖ (V × V, symmetric bit for bit), computed
+/// once per embedding.
 pub fn embedding_distances(values: &[f64], vertices: usize, dim: usize) -> Vec<f32> {
     let mut out = vec![0f32; vertices * vertices];
     for a in 0..vertices {
@@ -71,7 +72,7 @@ pub fn hand_labels_with_hint(
             Some(i) => {
                 let p = hand_vertices[i];
                 let bound = (p[0] - o[0]).powi(2) + (p[1] - o[1]).powi(2) + (p[2] - o[2]).powi(2);
-                tree.nearest_within(o, bound)
+                tree.nearest_within(o, bound * (1.0 + 1e-9) + 1e-18)
             }
             None => tree.nearest(o),
         };
@@ -92,21 +93,27 @@ pub fn hand_labels_with_hint(
             candidates.push((n, j));
         }
     }
+    // The distance matrix is symmetric, so candidate n's row holds ‖E_i − E_n‖ for every
+    // i contiguously: candidates outside, vertices inside (vectorises). Candidates come in
+    // increasing j and only a strictly smaller distance replaces, so ties keep the lowest j.
+    let mut best_point = vec![usize::MAX; v];
+    let mut best_distance = vec![f32::INFINITY; v];
+    for &(n, j) in &candidates {
+        let row = &embedding_distance[n * v..(n + 1) * v];
+        for ((d, bd), bp) in row.iter().zip(best_distance.iter_mut()).zip(best_point.iter_mut()) {
+            if *d < *bd {
+                *bd = *d;
+                *bp = j;
+            }
+        }
+    }
     let mut correspondence = vec![0u16; v];
     let mut correspondence_weight = vec![0f32; v];
     if !candidates.is_empty() {
         for i in 0..v {
-            let row = &embedding_distance[i * v..(i + 1) * v];
-            let (mut best, mut best_d) = (usize::MAX, f32::INFINITY);
-            for &(n, j) in &candidates {
-                let d = row[n];
-                if d < best_d || (d == best_d && j < best) {
-                    best = j;
-                    best_d = d;
-                }
-            }
-            correspondence[i] = best as u16;
-            correspondence_weight[i] = ((-f64::from(best_d)).exp() * f64::from(contact[best])) as f32;
+            let j = best_point[i];
+            correspondence[i] = j as u16;
+            correspondence_weight[i] = ((-f64::from(best_distance[i])).exp() * f64::from(contact[j])) as f32;
         }
     }
     HandLabels { nearest_vertex, distance, contact, correspondence, correspondence_weight }

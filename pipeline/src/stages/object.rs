@@ -73,7 +73,13 @@ impl ObjectModel {
 
     /// Nearest object vertex (id, distance²) to `q` (object frame). Ties: lower id.
     pub fn nearest(&self, parts: &[Rigid], q: &[f64; 3]) -> (u32, f64) {
-        let mut best = (u32::MAX, f64::INFINITY);
+        self.nearest_within(parts, q, f64::INFINITY)
+    }
+
+    /// [`nearest`](Self::nearest) when some vertex is known to lie within `sqrt(bound2)`
+    /// (the search prunes with it; the answer is the same).
+    pub fn nearest_within(&self, parts: &[Rigid], q: &[f64; 3], bound2: f64) -> (u32, f64) {
+        let mut best = (u32::MAX, bound2);
         for (part, transform) in self.parts.iter().zip(parts) {
             // into the part frame: Rᵀ (q − t)
             let local: [f64; 3] = (transform.rotation.transpose() * (Vector3::from(*q) - transform.translation)).into();
