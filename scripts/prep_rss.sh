@@ -35,10 +35,11 @@ end=$(date +%s.%N)
 frames=$(python3 -c "import json;print(json.load(open('$work/many/manifest.json'))['frames'])")
 echo "peak RSS, sample (3 sequences): ${one} KiB"
 echo "peak RSS, sample x${copies} ($((3 * copies)) sequences, ${frames} frames out): ${many} KiB ($(python3 -c "print(round($end-$start,2))") s)"
-# the writer holds one open row group per (dataset, split): with smaller row groups
-# the bound is lower
-sed -e 's/^row_group_mb = .*/row_group_mb = 8.0/' -e 's/^shard_target_mb = .*/shard_target_mb = 32.0/' \
+# the writer buffers one open row group per (dataset, split) (row_group_mb of Arrow data):
+# memory stops growing once it is full; smaller row groups lower the plateau
+
+sed -e 's/^row_group_mb = .*/row_group_mb = 16.0/' -e 's/^shard_target_mb = .*/shard_target_mb = 32.0/' \
     -e "s|^root = .*|root = \"$root\"|" -e "s|^hand_model = .*|hand_model = \"$PWD/data/hand_model\"|" \
     data/configs/sample.toml > "$work/small.toml"
 small=$(rss $bin prep --config "$work/small.toml" --out "$work/small" --embedding "$work/one/hand_embedding.parquet")
-echo "peak RSS, sample x${copies} with 8 MB row groups, 32 MB shards: ${small} KiB"
+echo "peak RSS, sample x${copies} with 16 MB row groups, 32 MB shards: ${small} KiB"

@@ -65,6 +65,13 @@ impl Sphere {
 
 /// The minimum enclosing sphere of `points` (empty input: radius 0 at the origin).
 pub fn minimum_enclosing_sphere(points: &[[f64; 3]]) -> Sphere {
+    minimum_enclosing_sphere_with_hint(points, &[])
+}
+
+/// The same sphere, with the points at `first` (a previous frame's support points, say)
+/// taken first: when they nearly define the answer, the incremental algorithm seldom
+/// restarts. The order changes only the rounding of the result, not the sphere.
+pub fn minimum_enclosing_sphere_with_hint(points: &[[f64; 3]], first: &[usize]) -> Sphere {
     let mut p: Vec<Vector3<f64>> = points.iter().map(|&q| Vector3::from(q)).collect();
     if p.is_empty() {
         return Sphere { center: Vector3::zeros(), radius: 0.0 };
@@ -76,6 +83,13 @@ pub fn minimum_enclosing_sphere(points: &[[f64; 3]]) -> Sphere {
         state ^= state >> 7;
         state ^= state << 17;
         p.swap(i, (state % (i as u64 + 1)) as usize);
+    }
+    let hinted: Vec<Vector3<f64>> =
+        first.iter().filter(|&&i| i < points.len()).map(|&i| Vector3::from(points[i])).collect();
+    if !hinted.is_empty() {
+        let mut front = hinted;
+        front.extend(p);
+        p = front;
     }
     let mut s = Sphere::of_one(&p[0]);
     for i in 1..p.len() {

@@ -102,11 +102,11 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
     angles.dedup();
     // (in angle order, each search bounded by the previous angle's answer)
     let mut bps_frames: std::collections::HashMap<u64, bps::BpsFrame> = std::collections::HashMap::new();
-    let mut previous: Option<Vec<u32>> = None;
+    let mut previous: Option<bps::BpsFrame> = None;
     for &bits in &angles {
         let parts = raw.articulation.parts(f64::from_bits(bits));
-        let frame = bps::frame_with_hint(ctx.basis, &raw.object, &parts, previous.as_deref());
-        previous = Some(frame.nearest.clone());
+        let frame = bps::frame_with_hint(ctx.basis, &raw.object, &parts, previous.as_ref());
+        previous = Some(frame.clone());
         bps_frames.insert(bits, frame);
     }
     // 6. per kept frame: canonical hands and labels; chunks run in parallel, frames

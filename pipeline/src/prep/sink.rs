@@ -74,12 +74,13 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// The writer settings of every frames shard: zstd, float lists BYTE_STREAM_SPLIT without
 /// dictionary, statistics on scalars, provenance in the key-value metadata.
-pub fn frames_properties(metadata: &[(String, String)], row_group_bytes: usize) -> WriterProperties {
+pub fn frames_properties(metadata: &[(String, String)]) -> WriterProperties {
     let mut b = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3")))
         .set_created_by(format!("manidext {}", env!("CARGO_PKG_VERSION")))
+        // row groups are closed by the sink, at sequence boundaries only
         .set_max_row_group_row_count(None)
-        .set_max_row_group_bytes(Some(row_group_bytes))
+        .set_max_row_group_bytes(None)
         .set_key_value_metadata(Some(metadata.iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()));
     for name in schemas::tables::frames::FLOAT_LISTS {
         let path = ColumnPath::from(vec![(*name).to_owned(), "list".into(), "item".into()]);
@@ -98,6 +99,8 @@ struct OpenShard {
     writer: ArrowWriter<File>,
     rows: u64,
     sequences: Vec<String>,
+    /// Arrow bytes written into the open row group (the writer buffers it until flushed).
+    group_bytes: usize,
 }
 
 /// The shard writer of one prep run.
@@ -150,17 +153,22 @@ impl Sink {
             std::fs::create_dir_all(dir).map_err(io(dir))?;
             let temp = path.with_extension("parquet.partial");
             let file = File::create(&temp).map_err(io(&temp))?;
-            let props = frames_properties(&self.metadata, self.row_group_bytes);
+            let props = frames_properties(&self.metadata);
             let writer = ArrowWriter::try_new(file, Arc::new(schemas::tables::frames::schema()), Some(props))
                 .map_err(parquet_err)?;
-            self.open.insert(key.clone(), OpenShard { relative, temp, writer, rows: 0, sequences: Vec::new() });
+            self.open.insert(
+                key.clone(),
+                OpenShard { relative, temp, writer, rows: 0, sequences: Vec::new(), group_bytes: 0 },
+            );
         }
         let shard = self.open.get_mut(&key).expect("opened above");
-        // a sequence never spans row groups: close the group first if it would overflow
-        if shard.writer.in_progress_size() > 0
-            && shard.writer.in_progress_size() + batch.get_array_memory_size() / 4 > self.row_group_bytes
-        {
+        // a sequence never spans row groups: close the group first if it would overflow.
+        // Counted in Arrow bytes, which bounds the writer's buffer (its own encoded-size
+        // estimate is several times smaller than the memory it holds).
+        let size = batch.get_array_memory_size();
+        if shard.group_bytes > 0 && shard.group_bytes + size > self.row_group_bytes {
             shard.writer.flush().map_err(parquet_err)?;
+            shard.group_bytes = 0;
         }
         let location = Location {
             shard: shard.relative.clone(),
@@ -168,6 +176,7 @@ impl Sink {
             first_row: shard.rows,
         };
         shard.writer.write(batch).map_err(parquet_err)?;
+        shard.group_bytes += size;
         shard.rows += batch.num_rows() as u64;
         shard.sequences.push(sequence.to_owned());
         let full = shard.writer.bytes_written() as u64 + shard.writer.in_progress_size() as u64 >= self.target_bytes;

@@ -5,7 +5,7 @@
 //! of the contact maps are `o_q = p_q + X_q`.
 
 use super::object::ObjectModel;
-use crate::geometry::sphere::minimum_enclosing_sphere;
+use crate::geometry::sphere::{minimum_enclosing_sphere, minimum_enclosing_sphere_with_hint};
 use crate::posing::Rigid;
 use sha2::{Digest, Sha256};
 
@@ -60,11 +60,37 @@ pub fn frame(basis: &Basis, object: &ObjectModel, parts: &[Rigid]) -> BpsFrame {
     frame_with_hint(basis, object, parts, None)
 }
 
-/// [`frame`], starting each search from a hinted vertex (another frame's answer): the
-/// search is bounded by that vertex's distance. The result is the same.
-pub fn frame_with_hint(basis: &Basis, object: &ObjectModel, parts: &[Rigid], hint: Option<&[u32]>) -> BpsFrame {
+/// [`frame`], helped by another frame's result: the enclosing sphere starts from the
+/// points farthest from that frame's centre, and each nearest-vertex search is bounded
+/// by the distance to that frame's answer. The nearest vertices are the same; the centre
+/// may differ from [`frame`]'s in the last bits.
+pub fn frame_with_hint(basis: &Basis, object: &ObjectModel, parts: &[Rigid], previous: Option<&BpsFrame>) -> BpsFrame {
     let posed = object.posed(parts);
-    let sphere = minimum_enclosing_sphere(&posed);
+    let sphere = match previous {
+        Some(prev) => {
+            let mut far: Vec<(f64, usize)> = posed
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    (
+                        -((p[0] - prev.center[0]).powi(2)
+                            + (p[1] - prev.center[1]).powi(2)
+                            + (p[2] - prev.center[2]).powi(2)),
+                        i,
+                    )
+                })
+                .collect();
+            let k = far.len().min(8);
+            if k > 0 && k < far.len() {
+                far.select_nth_unstable_by(k, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            }
+            let mut first: Vec<usize> = far[..k].iter().map(|&(_, i)| i).collect();
+            first.sort_unstable();
+            minimum_enclosing_sphere_with_hint(&posed, &first)
+        }
+        None => minimum_enclosing_sphere(&posed),
+    };
+    let hint = previous.map(|p| p.nearest.as_slice());
     let c = sphere.center;
     let mut deltas = Vec::with_capacity(basis.points.len());
     let mut nearest = Vec::with_capacity(basis.points.len());
