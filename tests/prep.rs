@@ -363,3 +363,38 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+#[test]
+fn shard_subsets_partition_the_sequences() {
+    let dir = temp("shards");
+    let cfg = config(&dir, &sample_root(), 256.0);
+    let mut seen: Vec<String> = Vec::new();
+    for i in 0..2 {
+        let out = dir.join(format!("part{i}"));
+        assert!(
+            run(&[
+                "prep",
+                "--config",
+                cfg.to_str().unwrap(),
+                "--shard",
+                &format!("{i}/2"),
+                "--out",
+                out.to_str().unwrap()
+            ])
+            .status
+            .success()
+        );
+        let m = manifest(&out);
+        assert_eq!(m["shard_of"], format!("{i}/2"));
+        for s in m["shards"].as_array().unwrap() {
+            seen.extend(s["sequences"].as_array().unwrap().iter().map(|x| x.as_str().unwrap().to_owned()));
+        }
+    }
+    seen.sort();
+    assert_eq!(
+        seen,
+        ["arctic/s01/box_use_01", "arctic/s01/ketchup_grab_01", "arctic/s10/box_grab_01"],
+        "each sequence in exactly one subset"
+    );
+    assert!(!run(&["prep", "--config", cfg.to_str().unwrap(), "--shard", "2/2"]).status.success());
+}
