@@ -217,30 +217,18 @@ fn torch_archive_views() {
     assert_eq!(ints.data, vec![-2, -1, 0, 1, 2]);
 }
 
+fn faces3(v: &serde_json::Value) -> Vec<[u32; 3]> {
+    v.as_array().unwrap().iter().map(|f| f64s(f)).map(|f| [f[0] as u32, f[1] as u32, f[2] as u32]).collect()
+}
+
 #[test]
 fn meshes_keep_vertex_order() {
     let facts = expected();
     let obj = mesh::load(&fixture("mesh/quad.obj")).unwrap();
     assert_eq!(obj.vertices, common::rows3(&facts["obj"]["vertices"]));
-    let faces: Vec<[u32; 3]> = facts["obj"]["faces"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| {
-            let f = f64s(f);
-            [f[0] as u32, f[1] as u32, f[2] as u32]
-        })
-        .collect();
+    let faces = faces3(&facts["obj"]["faces"]);
     assert_eq!(obj.faces, faces);
-    let ply_faces: Vec<[u32; 3]> = facts["ply"]["faces"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| {
-            let f = f64s(f);
-            [f[0] as u32, f[1] as u32, f[2] as u32]
-        })
-        .collect();
+    let ply_faces = faces3(&facts["ply"]["faces"]);
     for file in ["mesh/tet_ascii.ply", "mesh/tet_le.ply", "mesh/tet_be.ply"] {
         let ply = mesh::load(&fixture(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
         assert_eq!(ply.vertices, common::rows3(&facts["ply"]["vertices"]), "{file}");

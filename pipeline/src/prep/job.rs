@@ -297,8 +297,8 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
         for _ in 0..in_flight {
             ticket_tx.send(()).expect("fresh channel");
         }
-        let (raw_tx, raw_rx) = sync_channel::<(usize, Result<RawSequence>)>(in_flight);
-        let (out_tx, out_rx) = sync_channel::<(usize, Result<Outcome>, u64)>(in_flight);
+        let (raw_tx, raw_rx) = sync_channel::<(usize, Result<(RawSequence, Vec<InputFile>)>)>(in_flight);
+        let (out_tx, out_rx) = sync_channel::<(usize, Result<Outcome>, u64, Vec<InputFile>)>(in_flight);
         let sources = &sources;
         let hands = &hands;
         let todo_ref = &todo;
@@ -310,7 +310,8 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                 let raw = match &sources[w.dataset] {
                     Source::Arctic(a, seqs) => {
                         let r = seqs.iter().find(|s| s.info.id == w.info.id).expect("discovered");
-                        a.load(r, hands)
+                        // inputs are hashed here, off the serial writer
+                        a.load(r, hands).and_then(|raw| Ok((raw, input_files(&w.info.source_files)?)))
                     }
                 };
                 if raw_tx.send((slot, raw)).is_err() {
@@ -324,9 +325,9 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
         let worker = scope.spawn(move || {
             pool.install(|| {
                 use rayon::iter::{ParallelBridge, ParallelIterator};
-                raw_rx.into_iter().par_bridge().for_each(|(slot, raw)| {
-                    let (outcome, frames) = match raw {
-                        Ok(raw) => {
+                raw_rx.into_iter().par_bridge().for_each(|(slot, loaded)| {
+                    let (outcome, frames, inputs) = match loaded {
+                        Ok((raw, inputs)) => {
                             let frames = raw.frames() as u64;
                             let ctx = Context {
                                 hands,
@@ -344,22 +345,22 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                                         .unwrap_or_default();
                                     Err(Error::malformed("prep", format!("internal error while processing: {message}")))
                                 });
-                            (result, frames)
+                            (result, frames, inputs)
                         }
-                        Err(e) => (Err(e), 0),
+                        Err(e) => (Err(e), 0, Vec::new()),
                     };
-                    let _ = out_tx.send((slot, outcome, frames));
+                    let _ = out_tx.send((slot, outcome, frames, inputs));
                 });
             });
         });
         // the writer: strictly in order
-        let mut pending: HashMap<usize, (Result<Outcome>, u64)> = HashMap::new();
+        let mut pending: HashMap<usize, (Result<Outcome>, u64, Vec<InputFile>)> = HashMap::new();
         let mut next = 0usize;
         let mut failure = None;
         while next < todo.len() {
-            let Ok((slot, outcome, frames)) = out_rx.recv() else { break };
-            pending.insert(slot, (outcome, frames));
-            while let Some((outcome, frames)) = pending.remove(&next) {
+            let Ok((slot, outcome, frames, inputs)) = out_rx.recv() else { break };
+            pending.insert(slot, (outcome, frames, inputs));
+            while let Some((outcome, frames, inputs)) = pending.remove(&next) {
                 let w = todo[next];
                 next += 1;
                 let _ = ticket_tx.send(());
@@ -400,13 +401,7 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                             source_files: w.info.source_files.iter().map(|p| relative(p)).collect(),
                             location,
                         });
-                        for f in &w.info.source_files {
-                            journal.inputs.push(InputFile {
-                                path: relative(f),
-                                bytes: std::fs::metadata(f).map_err(io(f))?.len(),
-                                sha256: sha256_file(f)?,
-                            });
-                        }
+                        journal.inputs.extend(inputs);
                         if let Some(shard) = closed {
                             journal.shards.push(shard);
                             write_atomic(
@@ -494,6 +489,20 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     summary.bytes = manifest.shards.iter().map(|s| s.bytes).sum();
     summary.seconds = started.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+/// Size and SHA-256 of each source file, for the manifest.
+fn input_files(files: &[PathBuf]) -> Result<Vec<InputFile>> {
+    files
+        .iter()
+        .map(|f| {
+            Ok(InputFile {
+                path: relative(f),
+                bytes: std::fs::metadata(f).map_err(io(f))?.len(),
+                sha256: sha256_file(f)?,
+            })
+        })
+        .collect()
 }
 
 /// Deletes `*.partial` files below `dir` (a crashed run's unfinished shards).
