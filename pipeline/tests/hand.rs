@@ -189,9 +189,21 @@ fn joints_follow_forward_kinematics() {
     for (k, &tip) in options.fingertip_vertices.iter().enumerate() {
         assert_eq!(out.joints[16 + k], out.vertices[tip]);
     }
-    // batched = one by one
-    let batch = model.forward_batch(&vec![params.clone(); 5], &options).unwrap();
-    assert!(batch.iter().all(|b| *b == out));
+    // batched = one by one, bit for bit: frames that differ, more than one chunk of
+    // pose-corrective lanes, a partial last chunk, betas changing midway
+    let frames: Vec<HandParams> = (0..37)
+        .map(|f| HandParams {
+            betas: if f < 20 { betas.clone() } else { vec![0.5, 0.1] },
+            hand_pose: Pose::AxisAngle(pose.iter().map(|p| p * (1.0 + f64::from(f) / 10.0)).collect()),
+            ..params.clone()
+        })
+        .collect();
+    let batch = model.forward_batch(&frames, &options).unwrap();
+    assert_eq!(batch.len(), frames.len());
+    for (f, (b, p)) in batch.iter().zip(&frames).enumerate() {
+        assert!(*b == model.forward(p, &options).unwrap(), "frame {f} batched");
+    }
+    assert!(batch[0] == out);
 }
 
 #[test]

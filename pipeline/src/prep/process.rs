@@ -3,6 +3,7 @@
 //! they run in parallel; results do not depend on the thread count.
 
 use crate::datasets::RawSequence;
+use crate::geometry::kdtree::KdTree;
 use crate::hand::{ForwardOptions, HandModels, HandOutput, ManoModel, Orient, Pose, rodrigues};
 use crate::stages::bps::{self, Basis};
 use crate::stages::{canon, clip, labels};
@@ -162,10 +163,12 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
         .par_chunks(8)
         .map(|chunk| {
             let mut previous: Option<[Vec<u16>; 2]> = None;
+            // the chunk's first frame partitions each hand; later frames refit it
+            let mut trees: [Option<KdTree>; 2] = [None, None];
             chunk
                 .iter()
                 .map(|&k| {
-                    let row = frame_row(raw, ctx, &shared, k, previous.as_ref());
+                    let row = frame_row(raw, ctx, &shared, k, previous.as_ref(), &mut trees);
                     previous = Some([row.labels[0].nearest_vertex.clone(), row.labels[1].nearest_vertex.clone()]);
                     row
                 })
@@ -201,6 +204,7 @@ fn frame_row(
     shared: &Shared<'_>,
     k: usize,
     hint: Option<&[Vec<u16>; 2]>,
+    trees: &mut [Option<KdTree>; 2],
 ) -> FrameRow {
     let Shared { bps_frames, models, wrists, object_frame } = shared;
     let pose = &raw.object_poses[k];
@@ -240,9 +244,18 @@ fn frame_row(
                 correspondence_weight: vec![0.0; schemas::HAND_VERTICES],
             };
         }
+        let vertices = &object_frame[k][h];
+        let tree = match &mut trees[h] {
+            Some(tree) => {
+                tree.refit(vertices);
+                tree
+            }
+            slot => slot.insert(KdTree::new(vertices)),
+        };
         labels::hand_labels_with_hint(
             &frame_bps.object_points,
-            &object_frame[k][h],
+            vertices,
+            tree,
             ctx.embedding_distance,
             ctx.params.contact_sigma,
             hint.map(|x| x[h].as_slice()),

@@ -49,21 +49,23 @@ pub fn hand_labels(
     embedding_distance: &[f32],
     sigma: f64,
 ) -> HandLabels {
-    hand_labels_with_hint(object_points, hand_vertices, embedding_distance, sigma, None)
+    hand_labels_with_hint(object_points, hand_vertices, &KdTree::new(hand_vertices), embedding_distance, sigma, None)
 }
 
-/// [`hand_labels`], starting each search from a hinted vertex (the previous frame's
-/// answer): the search bound is that vertex's distance, so it prunes early. The result
-/// is the same with or without a hint.
+/// [`hand_labels`] with the search structure given (`tree` holds `hand_vertices`; one
+/// frame's tree refitted to the next is exact too, see [`KdTree::refit`]), each search
+/// starting from a hinted vertex (the previous frame's answer): the search bound is that
+/// vertex's distance, so it prunes early. The result is the same with or without a hint.
 pub fn hand_labels_with_hint(
     object_points: &[[f64; 3]],
     hand_vertices: &[[f64; 3]],
+    tree: &KdTree,
     embedding_distance: &[f32],
     sigma: f64,
     hint: Option<&[u16]>,
 ) -> HandLabels {
     let v = hand_vertices.len();
-    let tree = KdTree::new(hand_vertices);
+    assert_eq!(tree.len(), v, "the tree holds the hand's vertices");
     let mut nearest_vertex = Vec::with_capacity(object_points.len());
     let mut distance = Vec::with_capacity(object_points.len());
     let mut contact = Vec::with_capacity(object_points.len());
