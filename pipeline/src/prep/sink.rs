@@ -86,6 +86,11 @@ pub fn frames_properties(metadata: &[(String, String)]) -> WriterProperties {
         let path = ColumnPath::from(vec![(*name).to_owned(), "list".into(), "item".into()]);
         b = b.set_column_dictionary_enabled(path.clone(), false).set_column_encoding(path, Encoding::BYTE_STREAM_SPLIT);
     }
+    // vertex indices: a dictionary buys nothing over zstd on them and costs a hash lookup per value
+    for name in [schemas::tables::frames::NEAREST_VERTEX, schemas::tables::frames::CORRESPONDENCE] {
+        let path = ColumnPath::from(vec![(*name).to_owned(), "list".into(), "item".into()]);
+        b = b.set_column_dictionary_enabled(path, false);
+    }
     for name in [schemas::tables::frames::ARTICULATION, schemas::tables::frames::ARTICULATION_VELOCITY] {
         let path = ColumnPath::from(vec![name.to_owned()]);
         b = b.set_column_dictionary_enabled(path.clone(), false).set_column_encoding(path, Encoding::BYTE_STREAM_SPLIT);
