@@ -412,7 +412,7 @@ impl<'a> Machine<'a> {
                         self.le_u32("BINSTRING")? as usize
                     };
                     let bytes = self.take(n, "BINSTRING")?;
-                    self.leaf(Value::Str(bytes.iter().map(|&b| char::from(b)).collect()));
+                    self.leaf(Value::Str(latin1_string(bytes)));
                 }
                 b'B' | b'C' | 0x8e | 0x96 => {
                     let n = match op {
@@ -885,7 +885,38 @@ fn raw_bytes(v: &Value, what: &str) -> Result<Vec<u8>> {
 }
 
 fn latin1_bytes(s: &str) -> Option<Vec<u8>> {
-    s.chars().map(|c| u8::try_from(u32::from(c)).ok()).collect()
+    // code points below 256 are one UTF-8 byte (ASCII) or two with lead 0xC2/0xC3
+    let bytes = s.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        match bytes[i] {
+            b @ 0..0x80 => {
+                out.push(b);
+                i += 1;
+            }
+            lead @ (0xC2 | 0xC3) => {
+                out.push(((lead & 0x03) << 6) | (bytes[i + 1] & 0x3F));
+                i += 2;
+            }
+            _ => return None,
+        }
+    }
+    Some(out)
+}
+
+/// Bytes as the string of their latin1 code points (a py2 `str`), written as UTF-8
+/// directly: the array data of py2 pickles arrives this way, megabytes at a time.
+fn latin1_string(bytes: &[u8]) -> String {
+    let mut out = Vec::with_capacity(bytes.len() + bytes.iter().filter(|&&b| b >= 0x80).count());
+    for &b in bytes {
+        if b < 0x80 {
+            out.push(b);
+        } else {
+            out.extend_from_slice(&[0xC0 | (b >> 6), 0x80 | (b & 0x3F)]);
+        }
+    }
+    String::from_utf8(out).expect("latin1 code points are valid UTF-8")
 }
 
 fn interpret(
@@ -1060,4 +1091,20 @@ pub fn parse_prefix(
     };
     let value = builder.build(root, 0)?;
     Ok((value, used))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latin1_strings_are_their_code_points() {
+        let all: Vec<u8> = (0..=255u8).chain([0, 0x7f, 0x80, 0xff, 0xc3]).collect();
+        let text = latin1_string(&all);
+        assert_eq!(text, all.iter().map(|&b| char::from(b)).collect::<String>());
+        assert_eq!(latin1_bytes(&text), Some(all));
+        assert_eq!(latin1_bytes("Ā"), None, "U+0100 is beyond latin1");
+        assert_eq!(latin1_bytes("a€"), None);
+        assert_eq!(latin1_bytes(""), Some(Vec::new()));
+    }
 }

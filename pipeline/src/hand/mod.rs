@@ -618,9 +618,15 @@ impl HandModels {
                     || Error::malformed("mano", format!("no {stem}.pkl or {stem}.npz in {}", dir.display())),
                 )
             };
-        let left = ManoModel::load(&find("MANO_LEFT")?, &LoadOptions { side: Some(Side::Left), ..options.clone() })?;
-        let right = ManoModel::load(&find("MANO_RIGHT")?, &LoadOptions { side: Some(Side::Right), ..options.clone() })?;
-        Ok(HandModels { left, right })
+        let (left_path, right_path) = (find("MANO_LEFT")?, find("MANO_RIGHT")?);
+        // the two files parse side by side (tens of milliseconds each, before any work can start)
+        let (left, right) = std::thread::scope(|scope| {
+            let left =
+                scope.spawn(|| ManoModel::load(&left_path, &LoadOptions { side: Some(Side::Left), ..options.clone() }));
+            let right = ManoModel::load(&right_path, &LoadOptions { side: Some(Side::Right), ..options.clone() });
+            (left.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)), right)
+        });
+        Ok(HandModels { left: left?, right: right? })
     }
 }
 
