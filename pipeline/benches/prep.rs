@@ -38,6 +38,8 @@ fn main() {
     let params = StageParams { contact_threshold: 0.005, clip_margin: 0, contact_sigma: 0.01 };
     let options = ForwardOptions { flat_hand_mean: true, ..ForwardOptions::default() };
     println!("prep stages on the ARCTIC sample: {} sequences, {frames} frames (rates in frames/s)", seqs.len());
+    const COPIES: usize = 20;
+    let replicated: Vec<RawSequence> = (0..COPIES).flat_map(|_| seqs.iter().cloned()).collect();
     for threads in [1, 2] {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
@@ -63,14 +65,17 @@ fn main() {
             });
             let ctx = Context { hands: &hands, basis: &basis, embedding_distance: &emb, params: &params };
             let e2e = best_of(3, || seqs.iter().map(|s| process(s, &ctx).is_ok()).count());
+            // as the job runs them: many sequences at once (the sample 20 times)
+            let many = best_of(3, || replicated.par_iter().map(|s| process(s, &ctx).is_ok()).count());
             let rate = |t: f64| frames as f64 / t;
             println!(
-                "  {threads} thread(s): hands {:>7.0}  clip {:>7.0}  bps {:>7.0}  labels {:>7.0}  end to end (process, all frames in) {:>7.0}",
+                "  {threads} thread(s): hands {:>7.0}  clip {:>7.0}  bps {:>7.0}  labels {:>7.0}  end to end: one sequence at a time {:>7.0}, {COPIES}x the sample at once {:>7.0}",
                 rate(hands_t),
                 rate(clip_t),
                 rate(bps_t),
                 rate(labels_t),
-                rate(e2e)
+                rate(e2e),
+                rate(many) * COPIES as f64
             );
         });
     }

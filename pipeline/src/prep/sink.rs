@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::fs::File;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -61,7 +62,6 @@ pub fn sha256_file(path: &Path) -> Result<String> {
 
 /// Writes `bytes` to `path` atomically (temporary file, fsync, rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
     }
@@ -98,10 +98,28 @@ pub fn frames_properties(metadata: &[(String, String)]) -> WriterProperties {
     b.build()
 }
 
+/// A file that hashes what is written to it (the shard's checksum without reading it back).
+struct HashingFile {
+    file: File,
+    hash: Sha256,
+}
+
+impl Write for HashingFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.hash.update(&buf[..n]);
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
 struct OpenShard {
     relative: String,
     temp: PathBuf,
-    writer: ArrowWriter<File>,
+    writer: ArrowWriter<HashingFile>,
     rows: u64,
     sequences: Vec<String>,
     /// Arrow bytes written into the open row group (the writer buffers it until flushed).
@@ -157,7 +175,7 @@ impl Sink {
             let dir = path.parent().expect("shard has a folder");
             std::fs::create_dir_all(dir).map_err(io(dir))?;
             let temp = path.with_extension("parquet.partial");
-            let file = File::create(&temp).map_err(io(&temp))?;
+            let file = HashingFile { file: File::create(&temp).map_err(io(&temp))?, hash: Sha256::new() };
             let props = frames_properties(&self.metadata);
             let writer = ArrowWriter::try_new(file, Arc::new(schemas::tables::frames::schema()), Some(props))
                 .map_err(parquet_err)?;
@@ -191,14 +209,14 @@ impl Sink {
 
     fn close(&mut self, key: &(String, String)) -> Result<ShardRecord> {
         let shard = self.open.remove(key).expect("open shard");
-        let file = shard.writer.into_inner().map_err(parquet_err)?;
+        let HashingFile { file, hash } = shard.writer.into_inner().map_err(parquet_err)?;
         file.sync_all().map_err(io(&shard.temp))?;
         drop(file);
         let path = self.out.join(&shard.relative);
         std::fs::rename(&shard.temp, &path).map_err(io(&path))?;
         let record = ShardRecord {
             bytes: std::fs::metadata(&path).map_err(io(&path))?.len(),
-            sha256: sha256_file(&path)?,
+            sha256: hash.finalize().iter().map(|b| format!("{b:02x}")).collect(),
             path: shard.relative,
             rows: shard.rows,
             sequences: shard.sequences,
