@@ -126,6 +126,22 @@ struct OpenShard {
     group_bytes: usize,
 }
 
+/// Finishes a shard: footer, fsync, then the rename that makes it visible.
+fn close_shard(out: &Path, shard: OpenShard) -> Result<ShardRecord> {
+    let HashingFile { file, hash } = shard.writer.into_inner().map_err(parquet_err)?;
+    file.sync_all().map_err(io(&shard.temp))?;
+    drop(file);
+    let path = out.join(&shard.relative);
+    std::fs::rename(&shard.temp, &path).map_err(io(&path))?;
+    Ok(ShardRecord {
+        bytes: std::fs::metadata(&path).map_err(io(&path))?.len(),
+        sha256: hash.finalize().iter().map(|b| format!("{b:02x}")).collect(),
+        path: shard.relative,
+        rows: shard.rows,
+        sequences: shard.sequences,
+    })
+}
+
 /// The shard writer of one prep run.
 pub struct Sink {
     out: PathBuf,
@@ -209,26 +225,23 @@ impl Sink {
 
     fn close(&mut self, key: &(String, String)) -> Result<ShardRecord> {
         let shard = self.open.remove(key).expect("open shard");
-        let HashingFile { file, hash } = shard.writer.into_inner().map_err(parquet_err)?;
-        file.sync_all().map_err(io(&shard.temp))?;
-        drop(file);
-        let path = self.out.join(&shard.relative);
-        std::fs::rename(&shard.temp, &path).map_err(io(&path))?;
-        let record = ShardRecord {
-            bytes: std::fs::metadata(&path).map_err(io(&path))?.len(),
-            sha256: hash.finalize().iter().map(|b| format!("{b:02x}")).collect(),
-            path: shard.relative,
-            rows: shard.rows,
-            sequences: shard.sequences,
-        };
+        let record = close_shard(&self.out, shard)?;
         self.finished.push(record.clone());
         Ok(record)
     }
 
-    /// Closes every open shard (in a fixed order).
+    /// Closes every open shard: side by side (each encodes its last row group), recorded
+    /// in a fixed order.
     pub fn finish(&mut self) -> Result<Vec<ShardRecord>> {
-        let keys: Vec<_> = self.open.keys().cloned().collect();
-        keys.iter().map(|k| self.close(k)).collect()
+        let open: Vec<OpenShard> = std::mem::take(&mut self.open).into_values().collect();
+        let out = &self.out;
+        let closed: Vec<Result<ShardRecord>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = open.into_iter().map(|shard| scope.spawn(move || close_shard(out, shard))).collect();
+            handles.into_iter().map(|h| h.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))).collect()
+        });
+        let records = closed.into_iter().collect::<Result<Vec<_>>>()?;
+        self.finished.extend(records.iter().cloned());
+        Ok(records)
     }
 
     /// Removes the temporary files of unfinished shards (after an error).
