@@ -29,5 +29,5 @@ echo "peak RSS, sample x${copies} ($((3 * copies)) sequences, ${frames} frames o
 sed -e 's/^row_group_mb = .*/row_group_mb = 16.0/' -e 's/^shard_target_mb = .*/shard_target_mb = 32.0/' \
     -e "s|^root = .*|root = \"$root\"|" -e "s|^hand_model = .*|hand_model = \"$PWD/data/hand_model\"|" \
     data/configs/sample.toml > "$work/small.toml"
-small=$(rss $bin prep --config "$work/small.toml" --out "$work/small" --embedding "$work/one/hand_embedding.parquet")
+small=$(rss $bin prep --config "$work/small.toml" --dataset arctic --out "$work/small" --embedding "$work/one/hand_embedding.parquet")
 echo "peak RSS, sample x${copies} with 16 MB row groups, 32 MB shards: ${small} KiB"
