@@ -527,34 +527,38 @@ impl ManoModel {
         // Pose offsets for the whole chunk: each posedirs row once, against every frame.
         let mut offsets = vec![0.0; params.len() * v_count * 3];
         pose_offsets(&self.posedirs, &features, &mut offsets);
-        Ok(shaped
+        let kinematics: Vec<Kinematics> =
+            shaped.iter().map(|(_, rest, rotations)| self.kinematics(rest, rotations)).collect();
+        let transl: Vec<[f64; 3]> = params.iter().map(|p| p.transl).collect();
+        let shaped_vertices: Vec<&[[f64; 3]]> = shaped.iter().map(|s| s.0.as_slice()).collect();
+        let mut vertices = vec![Vec::with_capacity(v_count); params.len()];
+        // lanes of 16 frames keep the 16 joints' lane-wise transforms (24 KB) in L1
+        for start in (0..params.len()).step_by(SKIN_LANES) {
+            let end = (start + SKIN_LANES).min(params.len());
+            skin(
+                &self.weights,
+                &shaped_vertices[start..end],
+                &offsets[start * v_count * 3..end * v_count * 3],
+                &kinematics[start..end],
+                &transl[start..end],
+                &mut vertices[start..end],
+            );
+        }
+        Ok(vertices
             .into_iter()
-            .zip(params)
-            .enumerate()
-            .map(|(f, ((v_shaped, rest, rotations), p))| {
-                self.skin(
-                    &v_shaped,
-                    &rest,
-                    &rotations,
-                    &offsets[f * v_count * 3..(f + 1) * v_count * 3],
-                    p.transl,
-                    options,
-                )
+            .zip(kinematics.iter().zip(&transl))
+            .map(|(vertices, (k, t))| {
+                let t = Vector3::from(*t);
+                let mut joints: Vec<[f64; 3]> = k.world_pos.iter().map(|p| (p + t).into()).collect();
+                joints.extend(options.fingertip_vertices.iter().map(|&tip| vertices[tip]));
+                HandOutput { vertices, joints }
             })
             .collect())
     }
 
-    /// Forward kinematics and skinning of one frame, given its pose offsets.
-    fn skin(
-        &self,
-        v_shaped: &[[f64; 3]],
-        rest: &[[f64; 3]; NUM_JOINTS],
-        rotations: &[Matrix3<f64>; NUM_JOINTS],
-        offsets: &[f64],
-        transl: [f64; 3],
-        options: &ForwardOptions,
-    ) -> HandOutput {
-        // Forward kinematics: world rotation and translation of each joint frame.
+    /// Forward kinematics of one frame: each joint frame's world rotation and position,
+    /// and the skinning transforms `A_j = [G_R | G_t − G_R · J_j]`.
+    fn kinematics(&self, rest: &[[f64; 3]; NUM_JOINTS], rotations: &[Matrix3<f64>; NUM_JOINTS]) -> Kinematics {
         let mut world_rot = [Matrix3::identity(); NUM_JOINTS];
         let mut world_pos = [Vector3::zeros(); NUM_JOINTS];
         for j in 0..NUM_JOINTS {
@@ -570,28 +574,129 @@ impl ManoModel {
                 }
             }
         }
-        // Skinning transforms A_j = [G_R | G_t − G_R · J_j].
-        let skin_t: Vec<Vector3<f64>> =
-            (0..NUM_JOINTS).map(|j| world_pos[j] - world_rot[j] * Vector3::from(rest[j])).collect();
-        let transl = Vector3::from(transl);
-        let mut vertices = Vec::with_capacity(v_shaped.len());
-        for (vertex, shaped) in v_shaped.iter().enumerate() {
-            let posed = Vector3::from(*shaped)
-                + Vector3::new(offsets[vertex * 3], offsets[vertex * 3 + 1], offsets[vertex * 3 + 2]);
-            let mut rot = Matrix3::zeros();
-            let mut t = Vector3::zeros();
-            for (j, &w) in self.weights[vertex].iter().enumerate() {
-                if w != 0.0 {
-                    rot += world_rot[j] * w;
-                    t += skin_t[j] * w;
+        let skin_t = std::array::from_fn(|j| world_pos[j] - world_rot[j] * Vector3::from(rest[j]));
+        Kinematics { world_rot, world_pos, skin_t }
+    }
+}
+
+/// One frame's forward kinematics (see [`ManoModel::kinematics`]).
+struct Kinematics {
+    world_rot: [Matrix3<f64>; NUM_JOINTS],
+    world_pos: [Vector3<f64>; NUM_JOINTS],
+    skin_t: [Vector3<f64>; NUM_JOINTS],
+}
+
+/// Frames skinned together, one per vector lane.
+const SKIN_LANES: usize = 16;
+
+/// Skinning of up to [`SKIN_LANES`] frames: `v = (Σ_j w_vj A_j) · [v_shaped + offset; 1]`
+/// plus `transl`, the frames as vector lanes. Each lane does the same operations in the
+/// same order whatever the number of frames or the instruction set (AVX2 where present),
+/// so one frame posed alone is bit for bit the same as in a batch.
+fn skin(
+    weights: &[[f64; NUM_JOINTS]],
+    shaped: &[&[[f64; 3]]],
+    offsets: &[f64],
+    kinematics: &[Kinematics],
+    transl: &[[f64; 3]],
+    out: &mut [Vec<[f64; 3]>],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        unsafe { skin_avx2(weights, shaped, offsets, kinematics, transl, out) };
+        return;
+    }
+    skin_lanes(weights, shaped, offsets, kinematics, transl, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn skin_avx2(
+    weights: &[[f64; NUM_JOINTS]],
+    shaped: &[&[[f64; 3]]],
+    offsets: &[f64],
+    kinematics: &[Kinematics],
+    transl: &[[f64; 3]],
+    out: &mut [Vec<[f64; 3]>],
+) {
+    skin_lanes(weights, shaped, offsets, kinematics, transl, out);
+}
+
+#[inline(always)]
+fn skin_lanes(
+    weights: &[[f64; NUM_JOINTS]],
+    shaped: &[&[[f64; 3]]],
+    offsets: &[f64],
+    kinematics: &[Kinematics],
+    transl: &[[f64; 3]],
+    out: &mut [Vec<[f64; 3]>],
+) {
+    if shaped.len() <= 4 {
+        skin_n::<4>(weights, shaped, offsets, kinematics, transl, out)
+    } else {
+        skin_n::<SKIN_LANES>(weights, shaped, offsets, kinematics, transl, out)
+    }
+}
+
+#[inline(always)]
+fn skin_n<const N: usize>(
+    weights: &[[f64; NUM_JOINTS]],
+    shaped: &[&[[f64; 3]]],
+    offsets: &[f64],
+    kinematics: &[Kinematics],
+    transl: &[[f64; 3]],
+    out: &mut [Vec<[f64; 3]>],
+) {
+    let (frames, v_count) = (shaped.len(), weights.len());
+    assert!(frames <= N && kinematics.len() == frames && offsets.len() == frames * v_count * 3);
+    // per joint: rotation (row-major) then translation, lane f = frame f (missing frames 0)
+    let mut transforms = [[[0.0f64; N]; 12]; NUM_JOINTS];
+    let mut shift = [[0.0f64; N]; 3];
+    for (f, k) in kinematics.iter().enumerate() {
+        for (j, lanes) in transforms.iter_mut().enumerate() {
+            for r in 0..3 {
+                for c in 0..3 {
+                    lanes[r * 3 + c][f] = k.world_rot[j][(r, c)];
+                }
+                lanes[9 + r][f] = k.skin_t[j][r];
+            }
+        }
+        for r in 0..3 {
+            shift[r][f] = transl[f][r];
+        }
+    }
+    for (vertex, w) in weights.iter().enumerate() {
+        let mut blend = [[0.0f64; N]; 12];
+        for (lanes, &w) in transforms.iter().zip(w) {
+            if w != 0.0 {
+                for (b, a) in blend.iter_mut().zip(lanes) {
+                    for f in 0..N {
+                        b[f] += a[f] * w;
+                    }
                 }
             }
-            let out = rot * posed + t + transl;
-            vertices.push([out.x, out.y, out.z]);
         }
-        let mut joints: Vec<[f64; 3]> = world_pos.iter().map(|p| (p + transl).into()).collect();
-        joints.extend(options.fingertip_vertices.iter().map(|&tip| vertices[tip]));
-        HandOutput { vertices, joints }
+        let mut posed = [[0.0f64; N]; 3];
+        for f in 0..frames {
+            let o = &offsets[(f * v_count + vertex) * 3..(f * v_count + vertex) * 3 + 3];
+            for c in 0..3 {
+                posed[c][f] = shaped[f][vertex][c] + o[c];
+            }
+        }
+        let mut v = [[0.0f64; N]; 3];
+        for r in 0..3 {
+            for f in 0..N {
+                v[r][f] = blend[r * 3][f] * posed[0][f]
+                    + blend[r * 3 + 1][f] * posed[1][f]
+                    + blend[r * 3 + 2][f] * posed[2][f]
+                    + blend[9 + r][f]
+                    + shift[r][f];
+            }
+        }
+        for (f, vertices) in out.iter_mut().enumerate().take(frames) {
+            vertices.push([v[0][f], v[1][f], v[2][f]]);
+        }
     }
 }
 
@@ -633,6 +738,58 @@ impl HandModels {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Skinning gives the same bits on the dispatched (AVX2 where present) and plain paths,
+    /// and a frame's vertices do not depend on the frames beside it in the lanes.
+    #[test]
+    fn skinning_lanes_agree_on_every_path() {
+        let mut state = 9u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        let vertices = 9;
+        let weights: Vec<[f64; NUM_JOINTS]> =
+            (0..vertices).map(|v| std::array::from_fn(|j| if (j + v) % 3 == 0 { next() + 0.5 } else { 0.0 })).collect();
+        let frame = |next: &mut dyn FnMut() -> f64| Kinematics {
+            world_rot: std::array::from_fn(|_| Matrix3::from_fn(|_, _| next())),
+            world_pos: std::array::from_fn(|_| Vector3::from_fn(|_, _| next())),
+            skin_t: std::array::from_fn(|_| Vector3::from_fn(|_, _| next())),
+        };
+        let shaped: Vec<[f64; 3]> = (0..vertices).map(|_| [next(), next(), next()]).collect();
+        let kinematics: Vec<Kinematics> = (0..SKIN_LANES).map(|_| frame(&mut next)).collect();
+        let transl: Vec<[f64; 3]> = (0..SKIN_LANES).map(|_| [next(), next(), next()]).collect();
+        let offsets: Vec<f64> = (0..SKIN_LANES * vertices * 3).map(|_| next() * 0.01).collect();
+        let run = |frames: std::ops::Range<usize>, plain: bool| {
+            let shaped = vec![shaped.as_slice(); frames.len()];
+            let mut out = vec![Vec::new(); frames.len()];
+            let args = (&offsets[frames.start * vertices * 3..frames.end * vertices * 3], &kinematics[frames.clone()]);
+            if plain {
+                skin_lanes(&weights, &shaped, args.0, args.1, &transl[frames], &mut out);
+            } else {
+                skin(&weights, &shaped, args.0, args.1, &transl[frames], &mut out);
+            }
+            out
+        };
+        let all = run(0..SKIN_LANES, false);
+        assert_eq!(all, run(0..SKIN_LANES, true));
+        for f in [0, 4, 15] {
+            assert_eq!(run(f..f + 1, false)[0], all[f], "frame {f} alone");
+            assert_eq!(run(f..f + 1, true)[0], all[f], "frame {f} alone, plain");
+        }
+        assert_eq!(run(3..8, false), all[3..8].to_vec());
+        // vertex 0 of frame 2 by hand: blend of the weighted transforms applied to the posed point
+        let (k, w) = (&kinematics[2], &weights[0]);
+        let p = Vector3::from(shaped[0])
+            + Vector3::new(offsets[2 * vertices * 3], offsets[2 * vertices * 3 + 1], offsets[2 * vertices * 3 + 2]);
+        let mut expected = Vector3::from(transl[2]);
+        for j in 0..NUM_JOINTS {
+            expected += (k.world_rot[j] * p + k.skin_t[j]) * w[j];
+        }
+        for c in 0..3 {
+            assert!((all[2][0][c] - expected[c]).abs() < 1e-12, "vertex by hand");
+        }
+    }
 
     /// Each offset is the k-ordered sum of products, whatever the lane count and whether
     /// the CPU's vector unit (AVX2 where present) or the plain build computes it.
