@@ -6,6 +6,7 @@ mod common;
 use common::f64s;
 use nalgebra::{Matrix3, Vector3};
 use pipeline::formats::{self, mesh};
+use pipeline::geometry::kdtree::KdTree;
 use pipeline::geometry::sphere::minimum_enclosing_sphere;
 use pipeline::hand::{ForwardOptions, HandModels, HandParams, LoadOptions, Orient, Pose, rodrigues};
 use pipeline::posing::Rigid;
@@ -160,6 +161,20 @@ fn labels_match_brute_force() {
     for h in 0..2 {
         let hand = to_object(&s.poses[k], &s.hands[k][h]);
         let l = labels::hand_labels(&frame.object_points, &hand, &emb, sigma);
+        // as prep runs it: the tree of a frame 12 earlier refitted, the previous answer as hint
+        let mut tree = KdTree::new(&to_object(&s.poses[k - 12], &s.hands[k - 12][h]));
+        tree.refit(&hand);
+        let earlier =
+            labels::hand_labels(&frame.object_points, &to_object(&s.poses[k - 1], &s.hands[k - 1][h]), &emb, sigma);
+        let hinted = labels::hand_labels_with_hint(
+            &frame.object_points,
+            &hand,
+            &tree,
+            &emb,
+            sigma,
+            Some(&earlier.nearest_vertex),
+        );
+        assert_eq!(hinted, l, "refitted tree with a hint, hand {h}");
         for (q, o) in frame.object_points.iter().enumerate() {
             let (i, d) = brute_nearest(&hand, o);
             assert_eq!(l.nearest_vertex[q] as usize, i);
