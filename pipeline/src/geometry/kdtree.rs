@@ -129,6 +129,7 @@ impl KdTree {
     pub fn refit(&mut self, points: &[[f64; 3]]) {
         assert_eq!(points.len(), self.len, "refit with another number of points");
         for (slot, &i) in self.index.iter().enumerate() {
+            // padding slots (index u32::MAX) have no point
             if let Some(p) = points.get(i as usize) {
                 for (axis, &x) in self.xyz.iter_mut().zip(p) {
                     axis[slot] = x;
@@ -253,11 +254,8 @@ mod tests {
 
     #[test]
     fn refitted_tree_equals_brute_force_and_a_fresh_tree() {
-        let mut state = 11u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-        };
+        let mut rng = crate::geometry::rng::SplitMix64::new(11);
+        let mut next = || rng.next_53() / (1u64 << 53) as f64 - 0.5;
         let points: Vec<[f64; 3]> = (0..300).map(|_| [next(), next(), next()]).collect();
         let mut tree = KdTree::new(&points);
         // the same points moved: a smooth warp, then a shuffle that breaks every grouping

@@ -535,14 +535,14 @@ impl ManoModel {
         // lanes of 16 frames keep the 16 joints' lane-wise transforms (24 KB) in L1
         for start in (0..params.len()).step_by(SKIN_LANES) {
             let end = (start + SKIN_LANES).min(params.len());
-            skin(
-                &self.weights,
-                &shaped_vertices[start..end],
-                &offsets[start * v_count * 3..end * v_count * 3],
-                &kinematics[start..end],
-                &transl[start..end],
-                &mut vertices[start..end],
-            );
+            let input = SkinInput {
+                weights: &self.weights,
+                shaped: &shaped_vertices[start..end],
+                offsets: &offsets[start * v_count * 3..end * v_count * 3],
+                kinematics: &kinematics[start..end],
+                transl: &transl[start..end],
+            };
+            skin(&input, &mut vertices[start..end]);
         }
         Ok(vertices
             .into_iter()
@@ -589,65 +589,45 @@ struct Kinematics {
 /// Frames skinned together, one per vector lane.
 const SKIN_LANES: usize = 16;
 
+/// What skinning needs of up to [`SKIN_LANES`] frames (index f = frame f).
+struct SkinInput<'a> {
+    weights: &'a [[f64; NUM_JOINTS]],
+    /// Each frame's shaped vertices.
+    shaped: &'a [&'a [[f64; 3]]],
+    /// Each frame's pose offsets, V × 3 per frame.
+    offsets: &'a [f64],
+    kinematics: &'a [Kinematics],
+    transl: &'a [[f64; 3]],
+}
+
 /// Skinning of up to [`SKIN_LANES`] frames: `v = (Σ_j w_vj A_j) · [v_shaped + offset; 1]`
-/// plus `transl`, the frames as vector lanes. Each lane does the same operations in the
-/// same order whatever the number of frames or the instruction set (AVX2 where present),
-/// so one frame posed alone is bit for bit the same as in a batch.
-fn skin(
-    weights: &[[f64; NUM_JOINTS]],
-    shaped: &[&[[f64; 3]]],
-    offsets: &[f64],
-    kinematics: &[Kinematics],
-    transl: &[[f64; 3]],
-    out: &mut [Vec<[f64; 3]>],
-) {
+/// plus `transl`, the frames as vector lanes, appended to `out[f]`. Each lane does the
+/// same operations in the same order whatever the number of frames or the instruction
+/// set (AVX2 where present), so one frame posed alone is bit for bit the same as in a batch.
+fn skin(input: &SkinInput<'_>, out: &mut [Vec<[f64; 3]>]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked just above).
-        unsafe { skin_avx2(weights, shaped, offsets, kinematics, transl, out) };
+        unsafe { skin_avx2(input, out) };
         return;
     }
-    skin_lanes(weights, shaped, offsets, kinematics, transl, out);
+    skin_lanes(input, out);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn skin_avx2(
-    weights: &[[f64; NUM_JOINTS]],
-    shaped: &[&[[f64; 3]]],
-    offsets: &[f64],
-    kinematics: &[Kinematics],
-    transl: &[[f64; 3]],
-    out: &mut [Vec<[f64; 3]>],
-) {
-    skin_lanes(weights, shaped, offsets, kinematics, transl, out);
+fn skin_avx2(input: &SkinInput<'_>, out: &mut [Vec<[f64; 3]>]) {
+    skin_lanes(input, out);
 }
 
 #[inline(always)]
-fn skin_lanes(
-    weights: &[[f64; NUM_JOINTS]],
-    shaped: &[&[[f64; 3]]],
-    offsets: &[f64],
-    kinematics: &[Kinematics],
-    transl: &[[f64; 3]],
-    out: &mut [Vec<[f64; 3]>],
-) {
-    if shaped.len() <= 4 {
-        skin_n::<4>(weights, shaped, offsets, kinematics, transl, out)
-    } else {
-        skin_n::<SKIN_LANES>(weights, shaped, offsets, kinematics, transl, out)
-    }
+fn skin_lanes(input: &SkinInput<'_>, out: &mut [Vec<[f64; 3]>]) {
+    if input.shaped.len() <= 4 { skin_n::<4>(input, out) } else { skin_n::<SKIN_LANES>(input, out) }
 }
 
 #[inline(always)]
-fn skin_n<const N: usize>(
-    weights: &[[f64; NUM_JOINTS]],
-    shaped: &[&[[f64; 3]]],
-    offsets: &[f64],
-    kinematics: &[Kinematics],
-    transl: &[[f64; 3]],
-    out: &mut [Vec<[f64; 3]>],
-) {
+fn skin_n<const N: usize>(input: &SkinInput<'_>, out: &mut [Vec<[f64; 3]>]) {
+    let SkinInput { weights, shaped, offsets, kinematics, transl } = *input;
     let (frames, v_count) = (shaped.len(), weights.len());
     assert!(frames <= N && kinematics.len() == frames && offsets.len() == frames * v_count * 3);
     // per joint: rotation (row-major) then translation, lane f = frame f (missing frames 0)
@@ -743,11 +723,8 @@ mod tests {
     /// and a frame's vertices do not depend on the frames beside it in the lanes.
     #[test]
     fn skinning_lanes_agree_on_every_path() {
-        let mut state = 9u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-        };
+        let mut rng = crate::geometry::rng::SplitMix64::new(9);
+        let mut next = || rng.next_53() / (1u64 << 53) as f64 - 0.5;
         let vertices = 9;
         let weights: Vec<[f64; NUM_JOINTS]> =
             (0..vertices).map(|v| std::array::from_fn(|j| if (j + v) % 3 == 0 { next() + 0.5 } else { 0.0 })).collect();
@@ -763,11 +740,17 @@ mod tests {
         let run = |frames: std::ops::Range<usize>, plain: bool| {
             let shaped = vec![shaped.as_slice(); frames.len()];
             let mut out = vec![Vec::new(); frames.len()];
-            let args = (&offsets[frames.start * vertices * 3..frames.end * vertices * 3], &kinematics[frames.clone()]);
+            let input = SkinInput {
+                weights: &weights,
+                shaped: &shaped,
+                offsets: &offsets[frames.start * vertices * 3..frames.end * vertices * 3],
+                kinematics: &kinematics[frames.clone()],
+                transl: &transl[frames],
+            };
             if plain {
-                skin_lanes(&weights, &shaped, args.0, args.1, &transl[frames], &mut out);
+                skin_lanes(&input, &mut out)
             } else {
-                skin(&weights, &shaped, args.0, args.1, &transl[frames], &mut out);
+                skin(&input, &mut out)
             }
             out
         };
@@ -796,11 +779,8 @@ mod tests {
     #[test]
     fn pose_offsets_are_the_ordered_sums_on_every_path() {
         let rows = 7;
-        let mut state = 5u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-        };
+        let mut rng = crate::geometry::rng::SplitMix64::new(5);
+        let mut next = || rng.next_53() / (1u64 << 53) as f64 - 0.5;
         let posedirs: Vec<f64> = (0..rows * POSE_BASIS).map(|_| next()).collect();
         for frames in [1, 3, 4, 5, 31, CHUNK] {
             let features: Vec<[f64; POSE_BASIS]> = (0..frames).map(|_| [0; POSE_BASIS].map(|_| next())).collect();
