@@ -73,6 +73,9 @@ fn run_prep(args: PrepArgs) -> Result<ExitCode> {
     if let Some(h) = args.hand_model {
         config.hand_model = h;
     }
+    if args.hand_model_fix {
+        config.left_shapedirs_fix = true;
+    }
     if let Some(e) = args.embedding {
         config.embedding = Some(e);
     }
@@ -325,6 +328,10 @@ struct PrepArgs {
     /// Folder with MANO_RIGHT / MANO_LEFT.
     #[arg(long)]
     hand_model: Option<PathBuf>,
+    /// Apply the left-hand shapedirs fix (negated x; config key left_shapedirs_fix). Off by
+    /// default: ARCTIC, GRAB and Text2HOI fitted their betas with the unfixed model.
+    #[arg(long)]
+    hand_model_fix: bool,
     /// A precomputed hand_embedding.parquet (default: computed and cached in the output).
     #[arg(long)]
     embedding: Option<PathBuf>,

@@ -83,7 +83,12 @@ fn main() {
     // end to end per dataset (frames counted after GRAB's 120 → 30 fps resampling)
     let grab = Grab::open(
         &data.join("sample/grab"),
-        GrabOptions { split: Split::Subjects(vec!["s10".into()]), fps: 30.0, pose_tolerance: 1e-4 },
+        GrabOptions {
+            split: Split::Subjects(vec!["s10".into()]),
+            fps: 30.0,
+            pose_tolerance: 1e-4,
+            allow_mean_shape: false,
+        },
     )
     .unwrap();
     let grab_seqs: Vec<RawSequence> = grab.sequences().iter().map(|s| grab.load(s, &hands).unwrap()).collect();

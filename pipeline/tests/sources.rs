@@ -15,7 +15,7 @@ use serde_json::Value as Json;
 use std::path::PathBuf;
 
 fn grab_options(fps: f64) -> GrabOptions {
-    GrabOptions { split: Split::Subjects(vec!["s10".into()]), fps, pose_tolerance: 1e-4 }
+    GrabOptions { split: Split::Subjects(vec!["s10".into()]), fps, pose_tolerance: 1e-4, allow_mean_shape: false }
 }
 
 fn hoi4d_options() -> Hoi4dOptions {
@@ -73,14 +73,16 @@ fn grab_sequences_load_resampled_and_match_the_recorded_positions() {
         assert_eq!(raw.shape_source, if with_betas { "vtemp+betas_file" } else { "vtemp" });
         for h in 0..2 {
             let model = raw.models[h].as_deref().expect("personalised template");
-            let betas = raw.recorded_betas[h].as_ref().unwrap();
+            // the template holds the shape: the hands are posed with zero betas
+            assert!(raw.hands[h].iter().all(|p| p.betas.iter().all(|&b| b == 0.0)));
             if with_betas {
+                let betas = raw.recorded_betas[h].as_ref().expect("the betas file is kept for reference");
                 let shared = if h == 0 { &hands.left } else { &hands.right };
                 for (a, b) in shared.blend_shapes(betas).unwrap().iter().zip(&model.v_template) {
                     assert_close(a, b, 1e-6, "recorded betas shape the template into vtemp");
                 }
             } else {
-                assert!(betas.iter().all(|&b| b == 0.0));
+                assert!(raw.recorded_betas[h].is_none());
             }
         }
         let mut checked = 0;

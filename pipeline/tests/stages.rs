@@ -193,7 +193,11 @@ fn labels_match_brute_force() {
                 .iter()
                 .copied()
                 .min_by(|&a, &b| {
-                    emb[i * 778 + l.nearest_vertex[a] as usize].total_cmp(&emb[i * 778 + l.nearest_vertex[b] as usize])
+                    // nearest in the embedding, then the largest contact, then the lowest index
+                    emb[i * 778 + l.nearest_vertex[a] as usize]
+                        .total_cmp(&emb[i * 778 + l.nearest_vertex[b] as usize])
+                        .then(l.contact[b].total_cmp(&l.contact[a]))
+                        .then(a.cmp(&b))
                 })
                 .unwrap();
             assert_eq!(l.correspondence[i] as usize, best);

@@ -12,13 +12,15 @@ pub const HAND_JOINTS: usize = 16;
 pub const HAND_JOINTS_WITH_TIPS: usize = 21;
 /// Hand vector: transl 3 | root 6D 6 | 15 × 6D.
 pub const HAND_VECTOR: usize = 99;
+/// MANO shape coefficients per hand.
+pub const HAND_BETAS: usize = 10;
 /// BPS basis points.
 pub const BPS_POINTS: usize = 512;
 
 pub mod tables;
 
 /// Version of the table layouts written by this crate's schemas.
-pub const SCHEMA_VERSION: &str = "0.2.0";
+pub const SCHEMA_VERSION: &str = "0.3.0";
 
 /// `hand_embedding.parquet`: one row per template vertex.
 pub mod hand_embedding {

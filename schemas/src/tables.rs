@@ -22,7 +22,7 @@ fn scalar(name: &str, ty: DataType, unit: &str) -> Field {
 /// `frames/dataset=D/split=S/part-NNNNN.parquet`: one row per kept frame.
 pub mod frames {
     use super::*;
-    use crate::{BPS_POINTS, HAND_VECTOR, HAND_VERTICES};
+    use crate::{BPS_POINTS, HAND_BETAS, HAND_VECTOR, HAND_VERTICES};
 
     pub const SEQUENCE_ID: &str = "sequence_id";
     pub const FRAME: &str = "frame";
@@ -36,6 +36,7 @@ pub mod frames {
     pub const BPS_CENTER: &str = "bps_center";
     pub const BPS: &str = "bps";
     pub const HAND: &str = "hand";
+    pub const BETAS: &str = "betas";
     pub const CONTACT: &str = "contact";
     pub const NEAREST_VERTEX: &str = "nearest_vertex";
     pub const DISTANCE: &str = "distance";
@@ -55,6 +56,7 @@ pub mod frames {
         BPS_CENTER,
         BPS,
         HAND,
+        BETAS,
         CONTACT,
         DISTANCE,
         CORRESPONDENCE_WEIGHT,
@@ -74,47 +76,106 @@ pub mod frames {
             fixed(ANGULAR_VELOCITY, f32t.clone(), 6, "1/frame", "6D of R_{l-1}^T R_l: first two columns"),
             fixed(LINEAR_VELOCITY, f32t.clone(), 3, "m/frame", "R_{l-1}^T (D_l - D_{l-1})"),
             scalar(ARTICULATION_VELOCITY, f32t.clone(), "rad/frame"),
-            fixed(BPS_CENTER, f32t.clone(), 3, "m", "minimum enclosing sphere centre, object frame"),
-            fixed(BPS, f32t.clone(), 3 * BPS_POINTS, "m", "512x3 row-major: nearest object vertex - basis point"),
+            fixed(
+                BPS_CENTER,
+                f32t.clone(),
+                3,
+                "m",
+                "c_l: centre of the minimum enclosing sphere of the object's vertices, object frame \
+                 (articulation applied)",
+            ),
+            fixed(
+                BPS,
+                f32t.clone(),
+                3 * BPS_POINTS,
+                "m",
+                "512x3 row-major X_q = o_q - (b_q + c_l): object point o_q (the object vertex nearest to \
+                 b_q + c_l) minus the basis point b_q (bps_basis.points) shifted to bps_center; so \
+                 o_q = b_q + bps_center + bps_q",
+            ),
             fixed(
                 HAND,
                 f32t.clone(),
                 two(HAND_VECTOR),
                 "m, 6D",
-                "hand=[left,right]; 99 = transl 3 | root 6D | 15 x 6D (object frame)",
+                "hand=[left,right]; 99 = transl 3 | root 6D 6 | 15 x 6D 90, in the object frame. transl is \
+                 MANO's transl argument (not the wrist position); 6D = the first two columns of R, stored \
+                 c0.x c0.y c0.z c1.x c1.y c1.z (decode: b1 = n(c0), b2 = n(c1 - (b1.c1) b1), b3 = b1 x b2); \
+                 root = global orientation, then MANO's 15 joints in its order, absolute (flat-mean) \
+                 rotations: pose MANO with flat_hand_mean=True, the template of sequences.hand_template \
+                 (hand_templates.parquet; null: the model's v_template) and the betas of this row",
             ),
-            fixed(CONTACT, f32t.clone(), two(BPS_POINTS), "probability", "hand=[left,right]; 512 object points"),
+            fixed(
+                BETAS,
+                f32t.clone(),
+                two(HAND_BETAS),
+                "1",
+                "hand=[left,right]; the 10 MANO betas this frame's hand is posed with (zero when the \
+                 personalised template already holds the shape); NaN where the hand is absent",
+            ),
+            fixed(
+                CONTACT,
+                f32t.clone(),
+                two(BPS_POINTS),
+                "probability",
+                "hand=[left,right]; per object point o_q: C = exp(-distance^2 / (2 sigma_c^2)), sigma_c = \
+                 the config's contact_sigma",
+            ),
             fixed(
                 NEAREST_VERTEX,
                 DataType::UInt16,
                 two(BPS_POINTS),
                 "vertex id",
-                "hand=[left,right]; 512 object points",
+                "hand=[left,right]; per object point o_q: the nearest of the hand's 778 posed vertices \
+                 (object frame); E_map[q] = hand_embedding[nearest_vertex[q]]",
             ),
-            fixed(DISTANCE, f32t.clone(), two(BPS_POINTS), "m", "hand=[left,right]; 512 object points"),
+            fixed(
+                DISTANCE,
+                f32t.clone(),
+                two(BPS_POINTS),
+                "m",
+                "hand=[left,right]; per object point o_q: distance to nearest_vertex",
+            ),
             fixed(
                 CORRESPONDENCE,
                 DataType::UInt16,
                 two(HAND_VERTICES),
                 "object point id",
-                "hand=[left,right]; 778 hand vertices",
+                "hand=[left,right]; per hand vertex i: j*(i) = argmin_j |E_i - E_map[j]| over object points \
+                 with contact > 0.5, ties to the largest contact, then the lowest j; 0 when no point is in \
+                 contact (weight 0)",
             ),
             fixed(
                 CORRESPONDENCE_WEIGHT,
                 f32t.clone(),
                 two(HAND_VERTICES),
                 "weight",
-                "hand=[left,right]; 778 hand vertices",
+                "hand=[left,right]; per hand vertex i: w_i = exp(-|E_i - E_map[j*]|) * C_{j*}; 0 when no \
+                 object point is in contact",
             ),
-            fixed(MIN_DISTANCE, f32t, 2, "m", "hand=[left,right]; NaN where the hand is absent"),
-            fixed(IN_CONTACT, DataType::Boolean, 2, "flag", "hand=[left,right]"),
+            fixed(
+                MIN_DISTANCE,
+                f32t,
+                2,
+                "m",
+                "hand=[left,right]; distance from the hand's vertices to the nearest object vertex; NaN \
+                 where the hand is absent",
+            ),
+            fixed(
+                IN_CONTACT,
+                DataType::Boolean,
+                2,
+                "flag",
+                "hand=[left,right]; min_distance < the config's contact_threshold",
+            ),
             fixed(
                 HAND_PRESENT,
                 DataType::Boolean,
                 2,
                 "flag",
-                "hand=[left,right]; false where the dataset has no such hand (HOI4D: left): its hand \
-                 and distance values are NaN, nearest_vertex and correspondence 65535, contact and weights 0",
+                "hand=[left,right]; false where the dataset has no such hand (HOI4D: left): its hand, \
+                 betas and distance values are NaN, nearest_vertex and correspondence 65535, contact and \
+                 weights 0",
             ),
             Field::new(DATASET_CONTACT, DataType::Boolean, true).with_metadata(meta(&[
                 ("unit", "flag"),
@@ -141,6 +202,8 @@ pub mod sequences {
     pub const CLIP_END: &str = "clip_end";
     pub const FRAMES: &str = "frames";
     pub const BETAS: &str = "betas";
+    pub const SOURCE_BETAS: &str = "source_betas";
+    pub const HAND_TEMPLATE: &str = "hand_template";
     pub const START_ROTATION: &str = "start_rotation";
     pub const START_TRANSLATION: &str = "start_translation";
     pub const START_ARTICULATION: &str = "start_articulation";
@@ -169,7 +232,37 @@ pub mod sequences {
             scalar(CLIP_START, DataType::UInt32, "source frame, inclusive"),
             scalar(CLIP_END, DataType::UInt32, "source frame, exclusive"),
             scalar(FRAMES, DataType::UInt32, "frames"),
-            fixed(BETAS, f32t.clone(), 20, "1", "hand=[left,right]; 10 MANO betas (first frame's when per-frame)"),
+            fixed(
+                BETAS,
+                f32t.clone(),
+                2 * crate::HAND_BETAS,
+                "1",
+                "hand=[left,right]; the betas the hands are posed with at the clip's first frame \
+                 (frames.betas has every frame's)",
+            ),
+            Field::new(
+                SOURCE_BETAS,
+                DataType::FixedSizeList(Arc::new(Field::new("item", f32t.clone(), false)), 2 * crate::HAND_BETAS as i32),
+                true,
+            )
+            .with_metadata(meta(&[
+                ("unit", "1"),
+                (
+                    "layout",
+                    "hand=[left,right]; betas the dataset ships beside its personalised templates (GRAB \
+                     *_betas.npy), for reference only: the template holds the shape already; null otherwise",
+                ),
+            ])),
+            Field::new(
+                HAND_TEMPLATE,
+                DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Utf8, true)), 2),
+                false,
+            )
+            .with_metadata(meta(&[(
+                "layout",
+                "hand=[left,right]; template_id in hand_templates.parquet of the personalised template the \
+                 hand is posed with (GRAB's vtemp); null: the hand model's own v_template",
+            )])),
             fixed(START_ROTATION, f32t.clone(), 9, "1", "world rotation at clip start, 3x3 row-major"),
             fixed(START_TRANSLATION, f32t.clone(), 3, "m", "world translation at clip start"),
             scalar(START_ARTICULATION, f32t.clone(), "rad"),
@@ -234,6 +327,39 @@ pub mod objects {
     }
 }
 
+/// `hand_templates.parquet`: one row per personalised hand template (GRAB's `vtemp`
+/// meshes), referenced from `sequences.hand_template`.
+pub mod hand_templates {
+    use super::*;
+
+    pub const TEMPLATE_ID: &str = "template_id";
+    pub const DATASET: &str = "dataset";
+    pub const SUBJECT: &str = "subject";
+    pub const SIDE: &str = "side";
+    pub const SOURCE: &str = "source";
+    pub const SHA256: &str = "sha256";
+    pub const VERTICES: &str = "vertices";
+
+    pub fn schema() -> Schema {
+        Schema::new(vec![
+            scalar(TEMPLATE_ID, DataType::Utf8, "dataset/subject/side"),
+            scalar(DATASET, DataType::Utf8, "name"),
+            scalar(SUBJECT, DataType::Utf8, "name"),
+            scalar(SIDE, DataType::Utf8, "left|right"),
+            scalar(SOURCE, DataType::Utf8, "the template file prep read"),
+            scalar(SHA256, DataType::Utf8, "sha256 of the f32 vertices, little-endian"),
+            fixed(
+                VERTICES,
+                DataType::Float32,
+                3 * crate::HAND_VERTICES,
+                "m",
+                "778x3 row-major: MANO's v_template replaced by this mesh (pose with zero betas unless \
+                 frames.betas says otherwise)",
+            ),
+        ])
+    }
+}
+
 /// `bps_basis.parquet`: one row per dataset.
 pub mod bps_basis {
     use super::*;
@@ -250,7 +376,14 @@ pub mod bps_basis {
             scalar(RADIUS, DataType::Float32, "m"),
             scalar(SEED, DataType::UInt64, "seed"),
             scalar(HASH, DataType::Utf8, "sha256 of the f32 points"),
-            fixed(POINTS, DataType::Float32, 3 * crate::BPS_POINTS, "m", "512x3 row-major, centred on the origin"),
+            fixed(
+                POINTS,
+                DataType::Float32,
+                3 * crate::BPS_POINTS,
+                "m",
+                "512x3 row-major b_q, uniform in a ball of `radius` about the origin; each frame shifts it \
+                 to frames.bps_center",
+            ),
         ])
     }
 }
@@ -259,6 +392,7 @@ pub mod bps_basis {
 pub mod keys {
     pub const SCHEMA_VERSION: &str = "manidext.schema_version";
     pub const CONFIG_HASH: &str = "manidext.config_hash";
+    pub const HAND_MODEL_HASH: &str = "manidext.hand_model_hash";
     pub const EMBEDDING_HASH: &str = "manidext.embedding_hash";
     pub const BPS_HASH: &str = "manidext.bps_basis_hash";
 }

@@ -35,7 +35,13 @@ pub struct GrabOptions {
     pub fps: f64,
     /// Radians: largest |decoded PCA − fullpose| accepted.
     pub pose_tolerance: f64,
+    /// Pose a hand whose personalised template is missing (and has no betas file) with
+    /// MANO's mean shape instead of failing.
+    pub allow_mean_shape: bool,
 }
+
+/// `shape_source` of a hand posed with MANO's mean shape (only with `allow_mean_shape`).
+pub const MEAN_SHAPE: &str = "mean_shape";
 
 /// The GRAB root: the folder holding `grab/` and `tools/`.
 pub struct Grab {
@@ -272,11 +278,26 @@ impl Grab {
                 }
                 None => None,
             };
+            // no template and no betas: the mean hand, which is wrong for every subject, so
+            // only when the config asks for it
+            if vtemp_path.is_none() && betas.is_none() && !self.options.allow_mean_shape {
+                let missing = match &vtemp {
+                    Some(v) => format!("{key}.vtemp names {}, which does not exist", self.root.join(v).display()),
+                    None => format!("{key} has no vtemp (personalised template)"),
+                };
+                return Err(bad(
+                    file,
+                    format!(
+                        "{missing}: the hand would be posed with MANO's mean shape; install GRAB's \
+                         tools/subject_meshes, or set allow_mean_shape = true for this dataset"
+                    ),
+                ));
+            }
             sources[h] = match (&vtemp_path, &betas) {
                 (Some(_), Some(_)) => "vtemp+betas_file",
                 (Some(_), None) => "vtemp",
                 (None, Some(_)) => "betas_file",
-                (None, None) => "zero_betas",
+                (None, None) => MEAN_SHAPE,
             }
             .into();
             let model: &ManoModel = match &vtemp_path {
@@ -288,10 +309,12 @@ impl Grab {
                 }
                 None => shared,
             };
-            let recorded_betas = betas.clone().unwrap_or_else(|| vec![0.0; 10]);
             // with the personalised template the shape is in the template already
-            let pose_betas = if vtemp_path.is_some() { Vec::new() } else { recorded_betas.clone() };
-            recorded[h] = Some(recorded_betas);
+            let pose_betas = match (&vtemp_path, &betas) {
+                (None, Some(b)) => b.clone(),
+                _ => Vec::new(),
+            };
+            recorded[h] = betas.filter(|_| vtemp_path.is_some());
             let mut track = Vec::with_capacity(frames);
             for k in 0..frames {
                 let pose = model.decode_pca(pca.row(k)).map_err(in_file)?;

@@ -21,10 +21,9 @@ use std::sync::{Arc, Mutex};
 pub const TEST_INSTANCES: &[(&str, &[&str])] =
     &[("pliers", &["N07", "N11", "N40"]), ("scissors", &["N15", "N24", "N43"])];
 
-/// HOI4D's frame rate, which CAMS does not store: its Kinect v2 / RealSense D455 videos
-/// are taken as 30 fps (2.4 M frames over 4000 sequences, about 600 frames a clip).
-/// Configurable (`source_fps`) because the release does not say it.
-pub const SOURCE_FPS: f64 = 30.0;
+/// HOI4D's frame rate, which CAMS does not store: HOI4D extracts the frames of its
+/// videos at 15 fps (FORMATS.md). Configurable (`source_fps`).
+pub const SOURCE_FPS: f64 = 15.0;
 
 /// Source settings (from the dataset's config entry).
 #[derive(Clone, Debug)]
@@ -361,8 +360,8 @@ fn part_meshes(d: &At<'_>, file: &Path) -> Result<[formats::mesh::Mesh; 2]> {
 /// Per-frame (R, t) of part `p` (`world = R v + t`).
 fn part_poses(d: &At<'_>, p: i64, file: &Path) -> Result<Vec<(Matrix3<f64>, Vector3<f64>)>> {
     let part = d.get("obj").and_then(|o| o.get_int_key(p)).map_err(|e| e.in_file(file))?;
-    let r = part.get("obj_rot").and_then(|a| a.f64_array("T,3,3")).map_err(|e| e.in_file(file))?;
-    let t = part.get("obj_trans").and_then(|a| a.f64_array("T,3")).map_err(|e| e.in_file(file))?;
+    let r = part.get("obj_rot").and_then(|a| a.f64_array_or_list("T,3,3")).map_err(|e| e.in_file(file))?;
+    let t = part.get("obj_trans").and_then(|a| a.f64_array_or_list("T,3")).map_err(|e| e.in_file(file))?;
     if r.shape[0] != t.shape[0] {
         return Err(bad(file, format!("{}: obj_rot has {} frames, obj_trans {}", part.path(), r.shape[0], t.shape[0])));
     }

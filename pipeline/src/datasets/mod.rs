@@ -67,7 +67,8 @@ pub struct RawSequence {
     pub hands: [Vec<HandParams>; 2],
     /// A hand's own model (GRAB's personalised template); `None`: the shared MANO model.
     pub models: [Option<Arc<ManoModel>>; 2],
-    /// Betas the sequences table records per hand; `None`: the parameters' own betas.
+    /// Betas a dataset ships beside a personalised template (GRAB `*_betas.npy`), kept for
+    /// reference (`sequences.source_betas`); the hands are posed with their own `betas`.
     pub recorded_betas: [Option<Vec<f64>>; 2],
     /// Where the hand shape came from (`betas`, `vtemp+betas_file`, `vtemp`, ...).
     pub shape_source: String,

@@ -280,6 +280,40 @@ impl<'a> At<'a> {
         Ok(Tensor { shape: array.shape.clone(), data })
     }
 
+    /// [`f64_array`](Self::f64_array), or a list (tuple) of arrays of the spec's shape
+    /// without its first dimension, stacked along it: `"T,3,3"` accepts a (T,3,3) array or
+    /// a list of T (3,3) arrays (CAMS stores per-frame tensors either way).
+    pub fn f64_array_or_list(&self, spec: &str) -> Result<Tensor<f64>> {
+        let items = match self.item() {
+            Value::List(v) | Value::Tuple(v) => v,
+            _ => return self.f64_array(spec),
+        };
+        let rest = spec.split_once(',').map_or("", |(_, rest)| rest);
+        if items.is_empty() {
+            return Err(self.unexpected(format!("float array{} or a list of arrays", spec_text(spec)), "an empty list"));
+        }
+        let mut shape = vec![items.len()];
+        let mut data = Vec::new();
+        for (i, item) in items.iter().enumerate() {
+            let t = self.child(item, &format!("[{i}]")).f64_array(rest)?;
+            if i == 0 {
+                shape.extend_from_slice(&t.shape);
+            } else if t.shape[..] != shape[1..] {
+                return Err(self
+                    .child(item, &format!("[{i}]"))
+                    .unexpected(format!("shape {} like element 0", shape_str(&shape[1..])), shape_str(&t.shape)));
+            }
+            data.extend(t.data);
+        }
+        if !check_shape(&shape, spec) {
+            return Err(self.unexpected(
+                format!("float array{} or a list of arrays", spec_text(spec)),
+                format!("a list stacking to {}", shape_str(&shape)),
+            ));
+        }
+        Ok(Tensor { shape, data })
+    }
+
     /// A float array as f32 (single rounding from the stored value).
     pub fn f32_array(&self, spec: &str) -> Result<Tensor<f32>> {
         let t = self.f64_array(spec)?;

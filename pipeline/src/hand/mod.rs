@@ -713,6 +713,35 @@ impl HandModels {
         });
         Ok(HandModels { left: left?, right: right? })
     }
+
+    /// SHA-256 of everything in both models that shapes a posed hand (templates, faces,
+    /// blend shapes, regressor, weights, tree, PCA basis and mean), so that an output made
+    /// with another MANO, or with the left-hand shapedirs fix, never passes for this one.
+    pub fn content_hash(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut hasher = Sha256::new();
+        let mut floats = |values: &mut dyn Iterator<Item = f64>| {
+            for v in values {
+                hasher.update(v.to_le_bytes());
+            }
+        };
+        for model in [&self.left, &self.right] {
+            floats(&mut model.v_template.iter().flatten().copied());
+            floats(&mut model.shapedirs.iter().copied());
+            floats(&mut model.posedirs.iter().copied());
+            floats(&mut model.weights.iter().flatten().copied());
+            floats(&mut model.hands_components.iter().copied());
+            floats(&mut model.hands_mean.iter().copied());
+            for row in &model.j_regressor {
+                floats(&mut row.iter().flat_map(|&(i, w)| [i as f64, w]));
+                floats(&mut std::iter::once(f64::NAN)); // row separator
+            }
+            floats(&mut model.faces.iter().flatten().map(|&i| f64::from(i)));
+            floats(&mut model.parents.iter().map(|p| p.map_or(-1.0, |p| p as f64)));
+            floats(&mut [model.num_betas as f64, model.side.index() as f64].into_iter());
+        }
+        hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
 }
 
 #[cfg(test)]

@@ -22,7 +22,8 @@ pub struct DatasetConfig {
     /// others their source rate.
     #[serde(default)]
     pub fps: Option<f64>,
-    /// Source rate where the files do not state it (HOI4D; default 30, its cameras' rate).
+    /// Source rate where the files do not state it (HOI4D; default 15, the rate HOI4D
+    /// extracts its video frames at).
     #[serde(default)]
     pub source_fps: Option<f64>,
     /// GRAB: `subject` (default; `test_subjects` are test) or `object` (GRAB's own object
@@ -44,6 +45,11 @@ pub struct DatasetConfig {
     /// HOI4D: radians above which an articulation residual is reported (default 1e-3).
     #[serde(default)]
     pub articulation_tolerance: Option<f64>,
+    /// GRAB: pose a hand whose personalised template (`vtemp`) is missing with MANO's mean
+    /// shape instead of stopping (default false: a missing template is an error). Said in
+    /// the manifest's notes, the summary and `sequences.shape_source`.
+    #[serde(default)]
+    pub allow_mean_shape: bool,
 }
 
 impl DatasetConfig {
@@ -62,6 +68,7 @@ impl DatasetConfig {
             test_instances: None,
             pose_tolerance: None,
             articulation_tolerance: None,
+            allow_mean_shape: false,
         }
     }
 }
@@ -75,6 +82,9 @@ fn default_test_subjects() -> Vec<String> {
 pub struct PrepConfig {
     pub out: PathBuf,
     pub hand_model: PathBuf,
+    /// Negate the x component of the left hand's `shapedirs` (the known MANO bug fix).
+    /// Off by default: ARCTIC, GRAB and Text2HOI fitted their betas without it.
+    pub left_shapedirs_fix: bool,
     /// A precomputed `hand_embedding.parquet`; none: computed and cached in `out`.
     pub embedding: Option<PathBuf>,
     /// Worker threads (0: all cores). Does not change the output.
@@ -97,6 +107,7 @@ impl Default for PrepConfig {
         PrepConfig {
             out: "out/sample".into(),
             hand_model: "../hand_model".into(),
+            left_shapedirs_fix: false,
             embedding: None,
             jobs: 0,
             shard_target_mb: 256.0,
@@ -126,8 +137,14 @@ impl PrepConfig {
         Ok(config)
     }
 
-    /// Hash of everything that shapes the output (not `out`, `jobs`, nor paths).
-    pub fn output_hash(&self) -> String {
+    /// The entry of dataset `name`.
+    pub fn dataset(&self, name: &str) -> Option<&DatasetConfig> {
+        self.datasets.iter().find(|d| d.name == name)
+    }
+
+    /// Hash of the config's part of what shapes the output (not `out`, `jobs`, nor
+    /// paths); [`output_hash`](Self::output_hash) adds the hand model's content.
+    pub fn settings_hash(&self) -> String {
         let mut shaping = self.clone();
         shaping.out = PathBuf::new();
         shaping.jobs = 0;
@@ -138,5 +155,12 @@ impl PrepConfig {
         }
         let json = serde_json::to_string(&shaping).expect("config serialises");
         Sha256::digest(json.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// Hash of everything that shapes the output besides the input data: the settings and
+    /// the hand model's content (`HandModels::content_hash`, fix applied).
+    pub fn output_hash(&self, hand_model_hash: &str) -> String {
+        let both = format!("{}:{hand_model_hash}", self.settings_hash());
+        Sha256::digest(both.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
     }
 }

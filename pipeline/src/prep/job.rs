@@ -4,7 +4,7 @@
 
 use super::config::DatasetConfig;
 use super::config::PrepConfig;
-use super::process::{Context, Outcome, StageParams, process};
+use super::process::{Context, Kept, Outcome, StageParams, process};
 use super::sink::{Location, ShardRecord, Sink, io, sha256_file, write_atomic};
 use crate::datasets::{RawSequence, SequenceInfo, arctic, grab, hoi4d};
 use crate::embed::{self, Embedding};
@@ -46,7 +46,15 @@ pub struct SequenceRecord {
     pub clip_start: u32,
     pub clip_end: u32,
     pub frames: u32,
+    /// Betas the hands are posed with at the clip's first frame (with `hand_template_files`).
     pub betas: Vec<f64>,
+    /// Betas the dataset ships beside a personalised template (GRAB `*_betas.npy`).
+    #[serde(default)]
+    pub source_betas: Option<Vec<f64>>,
+    /// Per hand: the personalised template file the hand was posed with (`None`: the
+    /// hand model's own `v_template`).
+    #[serde(default)]
+    pub hand_template_files: [Option<String>; 2],
     pub start_rotation: Vec<f64>,
     pub start_translation: Vec<f64>,
     pub start_articulation: f64,
@@ -81,7 +89,10 @@ pub struct InputFile {
 /// What `--resume` needs: finished shards with their sequences.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct Journal {
+    /// `PrepConfig::output_hash` of the run.
     config_hash: String,
+    #[serde(default)]
+    hand_model_hash: String,
     shards: Vec<ShardRecord>,
     sequences: Vec<SequenceRecord>,
     skipped: Vec<Skipped>,
@@ -97,9 +108,13 @@ pub const MANIFEST: &str = "manifest.json";
 pub struct Manifest {
     pub schema_version: String,
     pub config: PrepConfig,
+    /// Settings and hand model together: what a resume and a trainer compare.
     pub config_hash: String,
     pub embedding_hash: String,
+    /// `HandModels::content_hash` of both hands (the left-hand fix applied when asked).
     pub hand_model_hash: String,
+    /// `hand_templates.parquet`: template id → sha256 of its f32 vertices.
+    pub hand_templates: BTreeMap<String, String>,
     pub bps_basis: BTreeMap<String, String>,
     pub shard_of: Option<String>,
     pub sequences: usize,
@@ -218,6 +233,7 @@ impl Source {
                     split,
                     fps: d.fps.unwrap_or(30.0),
                     pose_tolerance: d.pose_tolerance.unwrap_or(1e-4),
+                    allow_mean_shape: d.allow_mean_shape,
                 };
                 Source::Grab(grab::Grab::open(&d.root, options)?)
             }
@@ -298,29 +314,83 @@ struct Loaded {
     source_frame_count: u32,
     shape_source: String,
     present: [bool; 2],
+    hand_template_files: [Option<String>; 2],
     articulation_residual: Option<f64>,
     pivot_residual: Option<f64>,
     inputs: Vec<InputFile>,
 }
 
-/// Runs prep. Returns the summary; the error of the first bad sequence unless
-/// `keep_going` (then bad sequences are in `summary.skipped`).
-pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(Progress<'_>)) -> Result<Summary> {
-    let started = Instant::now();
-    let out = config.out.clone();
-    std::fs::create_dir_all(&out).map_err(io(&out))?;
-    let config_hash = config.output_hash();
-    let hands = HandModels::load_dir(&config.hand_model, &LoadOptions::default())?;
-    let embedding = embedding_for(config, &hands, &out, &mut |m| progress(Progress::Note(m)))?;
-    let embedding_hash = embed::embedding_hash(&embedding);
-    let distances = labels::embedding_distances(&embedding.values, embedding.vertices, embedding.dim);
-    let params = StageParams {
-        contact_threshold: config.contact_threshold,
-        clip_margin: config.clip_margin,
-        contact_sigma: config.contact_sigma,
-    };
+impl Loaded {
+    fn of(raw: &RawSequence, inputs: Vec<InputFile>) -> Loaded {
+        Loaded {
+            info: raw.info.clone(),
+            fps: raw.fps,
+            source_frame_count: raw.source_frame_count,
+            shape_source: raw.shape_source.clone(),
+            present: raw.present(),
+            hand_template_files: raw
+                .models
+                .each_ref()
+                .map(|m| m.as_ref().and_then(|m| m.source.as_deref()).map(relative)),
+            articulation_residual: raw.articulation_residual,
+            pivot_residual: raw.pivot_residual,
+            inputs,
+        }
+    }
+}
 
-    // sources and their sequences, in a fixed order
+impl SequenceRecord {
+    fn new(work: &SequenceInfo, meta: Loaded, kept: &Kept, location: Location) -> SequenceRecord {
+        let r = kept.start.rotation;
+        SequenceRecord {
+            id: work.id.clone(),
+            dataset: work.dataset.clone(),
+            subject: meta.info.subject.clone(),
+            object: meta.info.object.clone(),
+            action: meta.info.action.clone(),
+            split: work.split.clone(),
+            fps: meta.fps,
+            source_fps: meta.info.source_fps,
+            raw_frames: meta.source_frame_count,
+            clip_start: kept.source_clip.start,
+            clip_end: kept.source_clip.end,
+            frames: kept.batch.num_rows() as u32,
+            betas: kept.betas.iter().flatten().copied().collect(),
+            source_betas: kept.source_betas.map(|b| b.iter().flatten().copied().collect()),
+            hand_template_files: meta.hand_template_files,
+            start_rotation: (0..3).flat_map(|i| (0..3).map(move |j| r[(i, j)])).collect(),
+            start_translation: kept.start.translation.iter().copied().collect(),
+            start_articulation: kept.start.articulation,
+            source_files: meta.info.source_files.iter().map(|p| relative(p)).collect(),
+            shape_source: meta.shape_source,
+            hands_present: meta.present,
+            contact_agreement: kept.contact_agreement,
+            articulation_residual: meta.articulation_residual,
+            pivot_residual: meta.pivot_residual,
+            location,
+        }
+    }
+}
+
+/// What a run will do, known before any expensive work: the hand models, every source
+/// opened and listed (so a missing folder or a bad model fails at once), the sequences
+/// to process and the hashes that identify the output.
+struct Plan {
+    hands: HandModels,
+    sources: Vec<Source>,
+    bases: Vec<Basis>,
+    work: Vec<Work>,
+    bps_hashes: BTreeMap<String, String>,
+    hand_model_hash: String,
+    /// Config settings and hand model together (`PrepConfig::output_hash`).
+    output_hash: String,
+}
+
+/// Loads the hand models, opens and lists every source, checks the ids are unique.
+fn plan(config: &PrepConfig, options: &RunOptions) -> Result<Plan> {
+    let load = LoadOptions { fix_left_shapedirs: config.left_shapedirs_fix, ..LoadOptions::default() };
+    let hands = HandModels::load_dir(&config.hand_model, &load)?;
+    let hand_model_hash = hands.content_hash();
     let mut sources = Vec::new();
     let mut bases = Vec::new();
     let mut work = Vec::new();
@@ -342,46 +412,113 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     if let Some(pair) = ids.windows(2).find(|p| p[0] == p[1]) {
         return Err(Error::malformed("prep", format!("two sequences have the id {}", pair[0])));
     }
-    let bps_hashes: BTreeMap<String, String> =
-        config.datasets.iter().zip(&bases).map(|(d, b)| (d.name.clone(), b.hash())).collect();
+    let bps_hashes = config.datasets.iter().zip(&bases).map(|(d, b)| (d.name.clone(), b.hash())).collect();
+    let output_hash = config.output_hash(&hand_model_hash);
+    Ok(Plan { hands, sources, bases, work, bps_hashes, hand_model_hash, output_hash })
+}
 
-    // resume: keep verified shards, redo the rest
-    let mut journal = Journal { config_hash: config_hash.clone(), ..Journal::default() };
+/// Runs prep. Returns the summary; the error of the first bad sequence unless
+/// `keep_going` (then bad sequences are in `summary.skipped`).
+pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(Progress<'_>)) -> Result<Summary> {
+    let started = Instant::now();
+    let plan = plan(config, options)?;
+    let out = config.out.clone();
+    std::fs::create_dir_all(&out).map_err(io(&out))?;
+    let embedding = embedding_for(config, &plan.hands, &out, &mut |m| progress(Progress::Note(m)))?;
+    let mut journal = resume_journal(&plan, &out, options, &mut |m| progress(Progress::Note(m)))?;
+    let mut summary = process_sequences(config, options, &plan, &embedding, &mut journal, progress)?;
+    // shards of an earlier run that this one did not write (another dataset selection,
+    // fewer sequences) would otherwise be read as part of the output
+    let written: BTreeSet<&str> = journal.shards.iter().map(|s| s.path.as_str()).collect();
+    remove_stale_shards(&out, &written)?;
+    let tables = write_tables(config, &plan, &journal, &out)?;
+    for s in &journal.sequences {
+        if let Some([a, n]) = s.contact_agreement {
+            let e = summary.contact_agreement.entry(s.dataset.clone()).or_insert([0, 0]);
+            e[0] += u64::from(a);
+            e[1] += u64::from(n);
+        }
+    }
+    summary.notes = tables.notes.clone();
+    let manifest = write_manifest(config, options, &plan, &embedding, &journal, tables, &out)?;
+    summary.bytes = manifest.shards.iter().map(|s| s.bytes).sum();
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// The journal this run starts from: with `--resume`, the interrupted run's verified
+/// shards (each shard stream's verified prefix) and what they hold; otherwise empty.
+/// Leftover `*.partial` files are removed either way.
+fn resume_journal(plan: &Plan, out: &Path, options: &RunOptions, note: &mut dyn FnMut(&str)) -> Result<Journal> {
+    let mut journal = Journal {
+        config_hash: plan.output_hash.clone(),
+        hand_model_hash: plan.hand_model_hash.clone(),
+        ..Journal::default()
+    };
     let journal_path = out.join(JOURNAL);
     if options.resume && journal_path.is_file() {
         let text = std::fs::read(&journal_path).map_err(io(&journal_path))?;
         let old: Journal = serde_json::from_slice(&text)
             .map_err(|e| Error::malformed("journal", e.to_string()).in_file(&journal_path))?;
-        if old.config_hash != config_hash {
+        if old.hand_model_hash != plan.hand_model_hash {
+            // another MANO (or the left-hand fix) poses every hand differently: nothing kept
+            note("the hand model differs from the interrupted run's: every sequence is redone");
+        } else if old.config_hash != plan.output_hash {
             return Err(Error::malformed(
                 "resume",
                 "the configuration changed since the interrupted run; start without --resume",
             )
             .in_file(&journal_path));
+        } else {
+            keep_verified(old, &mut journal, out)?;
         }
-        // shards are numbered per (dataset, split): keep each stream's verified prefix only,
-        // so that the numbers of redone shards never collide with kept ones
-        let mut broken: BTreeSet<String> = BTreeSet::new();
-        for shard in old.shards {
-            let stream = shard.path.rsplit_once('/').map_or(String::new(), |(dir, _)| dir.to_owned());
-            let path = out.join(&shard.path);
-            if !broken.contains(&stream) && path.is_file() && sha256_file(&path)? == shard.sha256 {
-                journal.sequences.extend(old.sequences.iter().filter(|s| s.location.shard == shard.path).cloned());
-                journal.shards.push(shard);
-            } else {
-                broken.insert(stream);
-            }
-        }
-        // sequences without contact stay skipped; failed ones are tried again
-        journal.skipped = old.skipped.into_iter().filter(|s| s.reason == NO_CONTACT).collect();
-        journal.inputs = old
-            .inputs
-            .into_iter()
-            .filter(|i| journal.sequences.iter().any(|s| s.source_files.contains(&i.path)))
-            .collect();
     }
     // leftovers of a crashed run are never taken for output
     remove_partials(&out.join("frames"))?;
+    Ok(journal)
+}
+
+/// Moves into `journal` the shards of `old` whose files still have their checksums.
+/// Shards are numbered per (dataset, split): each stream keeps its verified prefix only,
+/// so that the numbers of redone shards never collide with kept ones.
+fn keep_verified(old: Journal, journal: &mut Journal, out: &Path) -> Result<()> {
+    let mut broken: BTreeSet<String> = BTreeSet::new();
+    for shard in old.shards {
+        let stream = shard.path.rsplit_once('/').map_or(String::new(), |(dir, _)| dir.to_owned());
+        let path = out.join(&shard.path);
+        if !broken.contains(&stream) && path.is_file() && sha256_file(&path)? == shard.sha256 {
+            journal.sequences.extend(old.sequences.iter().filter(|s| s.location.shard == shard.path).cloned());
+            journal.shards.push(shard);
+        } else {
+            broken.insert(stream);
+        }
+    }
+    // sequences without contact stay skipped; failed ones are tried again
+    journal.skipped = old.skipped.into_iter().filter(|s| s.reason == NO_CONTACT).collect();
+    journal.inputs =
+        old.inputs.into_iter().filter(|i| journal.sequences.iter().any(|s| s.source_files.contains(&i.path))).collect();
+    Ok(())
+}
+
+/// Reads (one thread), computes (rayon) and writes (in sequence order) every sequence
+/// the journal does not hold yet, with at most `jobs + 1` sequences in memory; the
+/// journal is rewritten after every closed shard.
+fn process_sequences(
+    config: &PrepConfig,
+    options: &RunOptions,
+    plan: &Plan,
+    embedding: &Embedding,
+    journal: &mut Journal,
+    progress: &mut dyn FnMut(Progress<'_>),
+) -> Result<Summary> {
+    let out = &config.out;
+    let journal_path = out.join(JOURNAL);
+    let distances = labels::embedding_distances(&embedding.values, embedding.vertices, embedding.dim);
+    let params = StageParams {
+        contact_threshold: config.contact_threshold,
+        clip_margin: config.clip_margin,
+        contact_sigma: config.contact_sigma,
+    };
     let resumed_shards = journal.shards.len();
     let done: BTreeSet<String> =
         journal.sequences.iter().map(|s| s.id.clone()).chain(journal.skipped.iter().map(|s| s.id.clone())).collect();
@@ -391,8 +528,8 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
             *next_index.entry((seq.dataset.clone(), seq.split.clone())).or_insert(0) += 1;
         }
     }
-    let todo: Vec<&Work> = work.iter().filter(|w| !done.contains(&w.info.id)).collect();
-    let mut summary = Summary { sequences_total: work.len(), resumed_shards, ..Summary::default() };
+    let todo: Vec<&Work> = plan.work.iter().filter(|w| !done.contains(&w.info.id)).collect();
+    let mut summary = Summary { sequences_total: plan.work.len(), resumed_shards, ..Summary::default() };
     summary.kept = journal.sequences.len();
     summary.frames_out = journal.sequences.iter().map(|s| u64::from(s.frames)).sum();
     summary.skipped = journal.skipped.clone();
@@ -400,13 +537,17 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
 
     let metadata = vec![
         (schemas::tables::keys::SCHEMA_VERSION.to_owned(), schemas::SCHEMA_VERSION.to_owned()),
-        (schemas::tables::keys::CONFIG_HASH.to_owned(), config_hash.clone()),
-        (schemas::tables::keys::EMBEDDING_HASH.to_owned(), embedding_hash.clone()),
-        (schemas::tables::keys::BPS_HASH.to_owned(), serde_json::to_string(&bps_hashes).expect("hashes serialise")),
+        (schemas::tables::keys::CONFIG_HASH.to_owned(), plan.output_hash.clone()),
+        (schemas::tables::keys::HAND_MODEL_HASH.to_owned(), plan.hand_model_hash.clone()),
+        (schemas::tables::keys::EMBEDDING_HASH.to_owned(), embed::embedding_hash(embedding)),
+        (
+            schemas::tables::keys::BPS_HASH.to_owned(),
+            serde_json::to_string(&plan.bps_hashes).expect("hashes serialise"),
+        ),
     ];
     let target = (config.shard_target_mb * 1024.0 * 1024.0) as u64;
     let row_group = ((config.row_group_mb * 1024.0 * 1024.0) as usize).max(1);
-    let mut sink = Sink::new(&out, target.max(1), row_group, metadata, next_index);
+    let mut sink = Sink::new(out, target.max(1), row_group, metadata, next_index);
     let threads =
         if config.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { config.jobs };
     let pool = rayon::ThreadPoolBuilder::new()
@@ -423,8 +564,8 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
         }
         let (raw_tx, raw_rx) = sync_channel::<(usize, Result<(RawSequence, Vec<InputFile>)>)>(in_flight);
         let (out_tx, out_rx) = sync_channel::<(usize, Result<Outcome>, u64, Option<Loaded>)>(in_flight);
-        let sources = &sources;
-        let hands = &hands;
+        let sources = &plan.sources;
+        let hands = &plan.hands;
         let todo_ref = &todo;
         scope.spawn(move || {
             for (slot, w) in todo_ref.iter().enumerate() {
@@ -441,7 +582,7 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                 }
             }
         });
-        let bases = &bases;
+        let bases = &plan.bases;
         let distances = &distances;
         let params = &params;
         let worker = scope.spawn(move || {
@@ -457,27 +598,7 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                                 embedding_distance: distances,
                                 params,
                             };
-                            // a bug must not take the run down silently: it becomes this sequence's error
-                            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| process(&raw, &ctx)))
-                                .unwrap_or_else(|panic| {
-                                    let message = panic
-                                        .downcast_ref::<&str>()
-                                        .map(|s| s.to_string())
-                                        .or_else(|| panic.downcast_ref::<String>().cloned())
-                                        .unwrap_or_default();
-                                    Err(Error::malformed("prep", format!("internal error while processing: {message}")))
-                                });
-                            let meta = Loaded {
-                                info: raw.info.clone(),
-                                fps: raw.fps,
-                                source_frame_count: raw.source_frame_count,
-                                shape_source: raw.shape_source.clone(),
-                                present: raw.present(),
-                                articulation_residual: raw.articulation_residual,
-                                pivot_residual: raw.pivot_residual,
-                                inputs,
-                            };
-                            (result, frames, Some(meta))
+                            (process_caught(&raw, &ctx), frames, Some(Loaded::of(&raw, inputs)))
                         }
                         Err(e) => (Err(e), 0, None),
                     };
@@ -507,44 +628,18 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                     Ok(Outcome::Kept(kept)) => {
                         let meta = meta.expect("a kept sequence was loaded");
                         let (location, closed) = sink.write(&w.info.dataset, &w.info.split, &w.info.id, &kept.batch)?;
-                        let n = kept.batch.num_rows() as u64;
                         summary.kept += 1;
-                        summary.frames_out += n;
+                        summary.frames_out += kept.batch.num_rows() as u64;
                         if kept.clip.len() < frames as usize {
                             summary.clipped += 1;
                         }
-                        let r = kept.start.rotation;
-                        journal.sequences.push(SequenceRecord {
-                            id: w.info.id.clone(),
-                            dataset: w.info.dataset.clone(),
-                            subject: meta.info.subject.clone(),
-                            object: meta.info.object.clone(),
-                            action: meta.info.action.clone(),
-                            split: w.info.split.clone(),
-                            fps: meta.fps,
-                            source_fps: meta.info.source_fps,
-                            raw_frames: meta.source_frame_count,
-                            clip_start: kept.source_clip.start,
-                            clip_end: kept.source_clip.end,
-                            frames: n as u32,
-                            betas: kept.betas.iter().flatten().copied().collect(),
-                            start_rotation: (0..3).flat_map(|i| (0..3).map(move |j| r[(i, j)])).collect(),
-                            start_translation: kept.start.translation.iter().copied().collect(),
-                            start_articulation: kept.start.articulation,
-                            source_files: meta.info.source_files.iter().map(|p| relative(p)).collect(),
-                            shape_source: meta.shape_source,
-                            hands_present: meta.present,
-                            contact_agreement: kept.contact_agreement,
-                            articulation_residual: meta.articulation_residual,
-                            pivot_residual: meta.pivot_residual,
-                            location,
-                        });
-                        journal.inputs.extend(meta.inputs);
+                        journal.inputs.extend(meta.inputs.iter().cloned());
+                        journal.sequences.push(SequenceRecord::new(&w.info, meta, &kept, location));
                         if let Some(shard) = closed {
                             journal.shards.push(shard);
                             write_atomic(
                                 &journal_path,
-                                &serde_json::to_vec_pretty(&journal).expect("journal serialises"),
+                                &serde_json::to_vec_pretty(&*journal).expect("journal serialises"),
                             )?;
                         }
                         progress(Progress::Sequence { id: &w.info.id, frames, kept: true });
@@ -584,29 +679,65 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     for shard in sink.finish()? {
         journal.shards.push(shard);
     }
-    write_atomic(&journal_path, &serde_json::to_vec_pretty(&journal).expect("journal serialises"))?;
-    // shards of an earlier run that this one did not write (another dataset selection,
-    // fewer sequences) would otherwise be read as part of the output
-    let written: BTreeSet<&str> = journal.shards.iter().map(|s| s.path.as_str()).collect();
-    remove_stale_shards(&out, &written)?;
+    write_atomic(&journal_path, &serde_json::to_vec_pretty(&*journal).expect("journal serialises"))?;
+    Ok(summary)
+}
 
-    // side tables, then the manifest last
+/// [`process`], with a panic (a bug) turned into this sequence's error instead of taking
+/// the run down.
+fn process_caught(raw: &RawSequence, ctx: &Context<'_>) -> Result<Outcome> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| process(raw, ctx))).unwrap_or_else(|panic| {
+        let message = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(Error::malformed("prep", format!("internal error while processing: {message}")))
+    })
+}
+
+/// What the side tables produced that the manifest records.
+struct Tables {
+    notes: Vec<String>,
+    /// Template id → sha256 of its vertices.
+    hand_templates: BTreeMap<String, String>,
+}
+
+/// `sequences.parquet`, `objects.parquet`, `hand_templates.parquet` and
+/// `bps_basis.parquet` for the whole output (resumed sequences included), and the
+/// findings worth a user's attention.
+fn write_tables(config: &PrepConfig, plan: &Plan, journal: &Journal, out: &Path) -> Result<Tables> {
     let mut sequences = journal.sequences.clone();
     sequences.sort_by(|a, b| a.id.cmp(&b.id));
     let mut objects: BTreeMap<(String, String), Arc<ObjectModel>> = BTreeMap::new();
-    for (source, dataset) in sources.iter().zip(&config.datasets) {
+    let mut templates: BTreeMap<String, super::tables::HandTemplate> = BTreeMap::new();
+    for (source, dataset) in plan.sources.iter().zip(&config.datasets) {
         for s in sequences.iter().filter(|s| s.dataset == dataset.name) {
             let key = (dataset.name.clone(), s.object.clone());
             if let std::collections::btree_map::Entry::Vacant(slot) = objects.entry(key) {
                 slot.insert(source.object(&s.object)?);
             }
+            for (side, file) in ["left", "right"].iter().zip(&s.hand_template_files) {
+                let (Some(file), Some(id)) = (file, template_id(s, side)) else { continue };
+                let template = super::tables::HandTemplate::load(&s.dataset, &s.subject, side, Path::new(file))?;
+                match templates.get(&id) {
+                    Some(known) if known.sha256 != template.sha256 => {
+                        return Err(Error::malformed(
+                            "prep",
+                            format!("two personalised templates for {id}: {} and {file}", known.source),
+                        ));
+                    }
+                    Some(_) => {}
+                    None => {
+                        templates.insert(id, template);
+                    }
+                }
+            }
         }
     }
-    // the findings of the whole output (resumed sequences included)
     let mut notes = Vec::new();
-    for (s, dataset) in
-        sequences.iter().filter_map(|s| config.datasets.iter().find(|d| d.name == s.dataset).map(|d| (s, d)))
-    {
+    for s in &sequences {
+        let Some(dataset) = config.dataset(&s.dataset) else { continue };
         let tolerance = dataset.articulation_tolerance.unwrap_or(1e-3);
         if let (Some(r), Some(t)) = (s.articulation_residual, s.pivot_residual)
             && (r > tolerance || t > tolerance)
@@ -618,19 +749,41 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
                 t * 1000.0
             ));
         }
-        if let Some([a, n]) = s.contact_agreement {
-            let e = summary.contact_agreement.entry(s.dataset.clone()).or_insert([0, 0]);
-            e[0] += u64::from(a);
-            e[1] += u64::from(n);
+        if s.shape_source.contains(crate::datasets::grab::MEAN_SHAPE) {
+            notes.push(format!(
+                "{}: no personalised hand template; posed with MANO's mean shape (allow_mean_shape) [{}]",
+                s.id, s.shape_source
+            ));
         }
     }
-    summary.notes = notes.clone();
     super::tables::write_sequences(&out.join("sequences.parquet"), &sequences)?;
     super::tables::write_objects(&out.join("objects.parquet"), &objects)?;
+    super::tables::write_hand_templates(&out.join("hand_templates.parquet"), &templates)?;
     super::tables::write_bps(
         &out.join("bps_basis.parquet"),
-        &config.datasets.iter().map(|d| d.name.clone()).zip(bases.iter().cloned()).collect::<Vec<_>>(),
+        &config.datasets.iter().map(|d| d.name.clone()).zip(plan.bases.iter().cloned()).collect::<Vec<_>>(),
     )?;
+    let hand_templates = templates.into_iter().map(|(id, t)| (id, t.sha256)).collect();
+    Ok(Tables { notes, hand_templates })
+}
+
+/// The id under which `hand_templates.parquet` holds a sequence's template of `side`
+/// (`dataset/subject/side`), if it has one.
+pub fn template_id(s: &SequenceRecord, side: &str) -> Option<String> {
+    let h = usize::from(side == "right");
+    s.hand_template_files[h].as_ref().map(|_| format!("{}/{}/{side}", s.dataset, s.subject))
+}
+
+/// `manifest.json`, last, atomically.
+fn write_manifest(
+    config: &PrepConfig,
+    options: &RunOptions,
+    plan: &Plan,
+    embedding: &Embedding,
+    journal: &Journal,
+    tables: Tables,
+    out: &Path,
+) -> Result<Manifest> {
     let mut shards = journal.shards.clone();
     shards.sort_by(|a, b| a.path.cmp(&b.path));
     let mut inputs = journal.inputs.clone();
@@ -641,22 +794,21 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     let manifest = Manifest {
         schema_version: schemas::SCHEMA_VERSION.into(),
         config: config.clone(),
-        config_hash,
-        embedding_hash,
-        hand_model_hash: embed::template_hash(&hands.right.v_template, &hands.right.faces),
-        bps_basis: bps_hashes,
+        config_hash: plan.output_hash.clone(),
+        embedding_hash: embed::embedding_hash(embedding),
+        hand_model_hash: plan.hand_model_hash.clone(),
+        hand_templates: tables.hand_templates,
+        bps_basis: plan.bps_hashes.clone(),
         shard_of: options.shard.map(|(i, n)| format!("{i}/{n}")),
-        sequences: sequences.len(),
-        frames: sequences.iter().map(|s| u64::from(s.frames)).sum(),
+        sequences: journal.sequences.len(),
+        frames: journal.sequences.iter().map(|s| u64::from(s.frames)).sum(),
         inputs,
         shards,
         skipped,
-        notes,
+        notes: tables.notes,
     };
     write_atomic(&out.join(MANIFEST), &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))?;
-    summary.bytes = manifest.shards.iter().map(|s| s.bytes).sum();
-    summary.seconds = started.elapsed().as_secs_f64();
-    Ok(summary)
+    Ok(manifest)
 }
 
 /// Size and SHA-256 of each source file, for the manifest.

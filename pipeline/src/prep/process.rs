@@ -40,7 +40,10 @@ pub struct Kept {
     pub clip: std::ops::Range<usize>,
     /// The clip in source-file frames, `start..end`.
     pub source_clip: std::ops::Range<u32>,
+    /// Betas the hands are posed with at the clip's first frame (zero for an absent hand).
     pub betas: [[f64; 10]; 2],
+    /// The dataset's own betas beside a personalised template (GRAB), per hand.
+    pub source_betas: Option<[[f64; 10]; 2]>,
     pub start: canon::ObjectPose,
     /// Frames (after resampling) where the dataset's contact labels agree with the
     /// geometric contact, and the frames compared (all frames, not only the clip).
@@ -59,8 +62,9 @@ struct FrameRow {
     labels: [labels::HandLabels; 2],
 }
 
-fn betas10(b: &[f64]) -> [f64; 10] {
-    let mut out = [0.0; 10];
+/// The first ten betas, zero-filled (MANO's ten shape coefficients).
+fn betas10(b: &[f64]) -> [f64; schemas::HAND_BETAS] {
+    let mut out = [0.0; schemas::HAND_BETAS];
     for (o, v) in out.iter_mut().zip(b) {
         *o = *v;
     }
@@ -178,13 +182,14 @@ pub fn process(raw: &RawSequence, ctx: &Context<'_>) -> crate::formats::Result<O
     let rows: Vec<FrameRow> = chunks.into_iter().flatten().collect();
     let batch = build_batch(raw, &range, &motion, &rows, &min_distances, threshold);
     let start = raw.object_poses[range.start];
-    let betas = [0, 1].map(|h| match (&raw.recorded_betas[h], raw.hands[h].get(range.start)) {
-        (Some(b), _) => betas10(b),
-        (None, Some(p)) => betas10(&p.betas),
-        (None, None) => [0.0; 10],
-    });
+    let betas = [0, 1].map(|h| raw.hands[h].get(range.start).map_or([0.0; 10], |p| betas10(&p.betas)));
+    let source_betas = raw
+        .recorded_betas
+        .iter()
+        .any(Option::is_some)
+        .then(|| [0, 1].map(|h| raw.recorded_betas[h].as_deref().map_or([0.0; 10], betas10)));
     let source_clip = raw.source_frames[range.start]..raw.source_frames[range.end - 1] + 1;
-    Ok(Outcome::Kept(Box::new(Kept { batch, clip: range, source_clip, betas, start, contact_agreement })))
+    Ok(Outcome::Kept(Box::new(Kept { batch, clip: range, source_clip, betas, source_betas, start, contact_agreement })))
 }
 
 /// What every frame of a sequence shares.
@@ -301,6 +306,7 @@ fn build_batch(
     let mut center = f32_list(3, n);
     let mut bps_col = f32_list(3 * schemas::BPS_POINTS, n);
     let mut hand = f32_list(2 * schemas::HAND_VECTOR, n);
+    let mut betas = f32_list(2 * schemas::HAND_BETAS, n);
     let mut contact = f32_list(2 * schemas::BPS_POINTS, n);
     let mut nearest = u16_list(2 * schemas::BPS_POINTS, n);
     let mut distance = f32_list(2 * schemas::BPS_POINTS, n);
@@ -327,6 +333,13 @@ fn build_batch(
         push_f32(&mut center, row.bps.center);
         push_f32(&mut bps_col, row.bps.deltas.iter().flatten().copied());
         push_f32(&mut hand, row.hand.iter().flatten().copied());
+        push_f32(
+            &mut betas,
+            [0, 1].into_iter().flat_map(|h| match raw.hands[h].get(k) {
+                Some(p) => betas10(&p.betas),
+                None => [f64::NAN; schemas::HAND_BETAS],
+            }),
+        );
         push_f32(&mut contact, row.labels.iter().flat_map(|x| x.contact.iter().map(|&v| f64::from(v))));
         for h in &row.labels {
             nearest.values().append_slice(&h.nearest_vertex);
@@ -359,6 +372,7 @@ fn build_batch(
         Arc::new(center.finish()),
         Arc::new(bps_col.finish()),
         Arc::new(hand.finish()),
+        Arc::new(betas.finish()),
         Arc::new(contact.finish()),
         Arc::new(nearest.finish()),
         Arc::new(distance.finish()),

@@ -1,4 +1,5 @@
-//! The side tables: `sequences.parquet`, `objects.parquet`, `bps_basis.parquet`, each
+//! The side tables: `sequences.parquet`, `objects.parquet`, `hand_templates.parquet`,
+//! `bps_basis.parquet`, each
 //! written atomically in one row group.
 
 use super::job::SequenceRecord;
@@ -80,7 +81,30 @@ pub fn write_sequences(path: &Path, rows: &[SequenceRecord]) -> Result<()> {
         u(&|r| r.clip_start),
         u(&|r| r.clip_end),
         u(&|r| r.frames),
-        fixed_f32(rows.iter().map(|r| r.betas.clone()), 20, n),
+        fixed_f32(rows.iter().map(|r| r.betas.clone()), 2 * schemas::HAND_BETAS, n),
+        {
+            let mut b = FixedSizeListBuilder::with_capacity(Float32Builder::new(), 2 * schemas::HAND_BETAS as i32, n)
+                .with_field(field("item", arrow_schema::DataType::Float32));
+            for r in rows {
+                match &r.source_betas {
+                    Some(v) => b.values().append_slice(&v.iter().map(|&x| x as f32).collect::<Vec<_>>()),
+                    None => b.values().append_slice(&[0.0; 2 * schemas::HAND_BETAS]),
+                }
+                b.append(r.source_betas.is_some());
+            }
+            Arc::new(b.finish())
+        },
+        {
+            let mut b = FixedSizeListBuilder::with_capacity(StringBuilder::new(), 2, n)
+                .with_field(Arc::new(arrow_schema::Field::new("item", arrow_schema::DataType::Utf8, true)));
+            for r in rows {
+                for side in ["left", "right"] {
+                    b.values().append_option(super::job::template_id(r, side));
+                }
+                b.append(true);
+            }
+            Arc::new(b.finish())
+        },
         fixed_f32(rows.iter().map(|r| r.start_rotation.clone()), 9, n),
         fixed_f32(rows.iter().map(|r| r.start_translation.clone()), 3, n),
         fl(&|r| r.start_articulation),
@@ -151,6 +175,70 @@ pub fn write_objects(path: &Path, objects: &BTreeMap<(String, String), Arc<Objec
     ];
     let batch = RecordBatch::try_new(Arc::new(schemas::tables::objects::schema()), columns)
         .map_err(|e| Error::malformed("objects", e.to_string()))?;
+    write(path, batch)
+}
+
+/// A personalised hand template as `hand_templates.parquet` stores it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HandTemplate {
+    pub dataset: String,
+    pub subject: String,
+    pub side: String,
+    pub source: String,
+    /// 778 × 3, metres, as f32 (what the table stores).
+    pub vertices: Vec<f32>,
+    /// sha256 of `vertices` as little-endian f32.
+    pub sha256: String,
+}
+
+impl HandTemplate {
+    /// Reads the template mesh `file` (the one prep posed the hand with).
+    pub fn load(dataset: &str, subject: &str, side: &str, file: &Path) -> Result<HandTemplate> {
+        use sha2::{Digest, Sha256};
+        let mesh = crate::formats::mesh::load(file)?;
+        if mesh.vertices.len() != schemas::HAND_VERTICES {
+            return Err(Error::malformed(
+                "hand template",
+                format!("{} vertices, expected {}", mesh.vertices.len(), schemas::HAND_VERTICES),
+            )
+            .in_file(file));
+        }
+        let vertices: Vec<f32> = mesh.vertices.iter().flatten().map(|&v| v as f32).collect();
+        let mut hasher = Sha256::new();
+        for v in &vertices {
+            hasher.update(v.to_le_bytes());
+        }
+        Ok(HandTemplate {
+            dataset: dataset.into(),
+            subject: subject.into(),
+            side: side.into(),
+            source: file.to_string_lossy().into_owned(),
+            vertices,
+            sha256: crate::embed::hex(&hasher.finalize()),
+        })
+    }
+}
+
+/// `hand_templates.parquet`, one row per template id (sorted).
+pub fn write_hand_templates(path: &Path, templates: &BTreeMap<String, HandTemplate>) -> Result<()> {
+    let strings = |f: &dyn Fn(&HandTemplate) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(templates.values().map(f)))
+    };
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(templates.keys())),
+        strings(&|t| &t.dataset),
+        strings(&|t| &t.subject),
+        strings(&|t| &t.side),
+        strings(&|t| &t.source),
+        strings(&|t| &t.sha256),
+        fixed_f32(
+            templates.values().map(|t| t.vertices.iter().map(|&v| f64::from(v)).collect()),
+            3 * schemas::HAND_VERTICES,
+            templates.len(),
+        ),
+    ];
+    let batch = RecordBatch::try_new(Arc::new(schemas::tables::hand_templates::schema()), columns)
+        .map_err(|e| Error::malformed("hand_templates", e.to_string()))?;
     write(path, batch)
 }
 
