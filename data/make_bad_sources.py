@@ -9,7 +9,8 @@ trimesh objects (HOI4D), so that the readers meet files as the real writers make
     python3 data/make_bad_sources.py
 
 The file `cases.json` beside them says, per case, which file and field the error must
-name.
+name. Also writes pipeline/tests/fixtures/hoi4d_lists/: one good HOI4D sequence twice, its
+part poses stacked and as lists of per-frame tensors.
 """
 
 import json
@@ -78,7 +79,7 @@ def contact_width(data):
 
 
 # --- HOI4D ------------------------------------------------------------------------------
-def hoi4d_sequence(fault, storages):
+def hoi4d_sequence(fault, storages, as_lists=False):
     T = 12
     rng = np.random.default_rng(7)
     box = trimesh.creation.box(extents=[0.1, 0.02, 0.05])
@@ -101,8 +102,12 @@ def hoi4d_sequence(fault, storages):
     elif fault == "length":
         data["length"] = T + 4
     for p in parts.values():
-        p["obj_rot"] = tensor(p["obj_rot"], storages)
-        p["obj_trans"] = tensor(p["obj_trans"], storages)
+        if as_lists:  # per-frame tensors in lists, as CAMS' synthesizer also accepts
+            p["obj_rot"] = [tensor(r, storages) for r in p["obj_rot"]]
+            p["obj_trans"] = [tensor(t, storages) for t in p["obj_trans"]]
+        else:
+            p["obj_rot"] = tensor(p["obj_rot"], storages)
+            p["obj_trans"] = tensor(p["obj_trans"], storages)
     data["hand_theta"] = tensor(data["hand_theta"], storages)
     data["hand_trans"] = tensor(data["hand_trans"], storages)
     data["beta_mano"] = tensor(data["beta_mano"], storages)
@@ -132,6 +137,13 @@ def main():
     torch_save(meta, os.path.join(OUT, "hoi4d", "pliers_meta.torch"), storages)
     with open(os.path.join(OUT, "cases.json"), "w") as fh:
         json.dump(cases, fh, indent=1, sort_keys=True)
+    # a good sequence twice: part poses stacked, and as lists of per-frame tensors
+    storages = []
+    meta = {"ZY20210800020_H2_C11_N20_S100_s01_T2_00.pt": hoi4d_sequence(None, storages),
+            "ZY20210800021_H2_C11_N21_S100_s01_T2_00.pt": hoi4d_sequence(None, storages, as_lists=True)}
+    lists = os.path.join(OUT, "..", "hoi4d_lists")
+    os.makedirs(lists, exist_ok=True)
+    torch_save(meta, os.path.join(lists, "pliers_meta.torch"), storages)
 
 
 if __name__ == "__main__":

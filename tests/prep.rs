@@ -541,3 +541,86 @@ fn broken_grab_and_hoi4d_sequences_are_skipped_with_keep_going() {
         assert_eq!(m["sequences"].as_u64().unwrap(), 0);
     }
 }
+
+#[test]
+fn resume_with_another_hand_model_redoes_every_shard() {
+    let dir = temp("hand-model");
+    let cfg = config(&dir, &sample_root(), 256.0);
+    let out = dir.join("out");
+    assert!(run(&["prep", "--config", cfg.to_str().unwrap()]).status.success());
+    let before = manifest(&out);
+    // the left-hand shapedirs fix changes the model's content: nothing of the first run is kept
+    let resumed = run(&["prep", "--config", cfg.to_str().unwrap(), "--resume", "--hand-model-fix"]);
+    assert!(resumed.status.success());
+    let said = format!("{}{}", String::from_utf8_lossy(&resumed.stdout), String::from_utf8_lossy(&resumed.stderr));
+    assert!(said.contains("every sequence is redone"), "{said}");
+    assert!(!said.contains("resumed with"), "{said}");
+    let after = manifest(&out);
+    assert_ne!(before["hand_model_hash"], after["hand_model_hash"]);
+    assert_ne!(before["config_hash"], after["config_hash"]);
+    assert!(after["config"]["left_shapedirs_fix"].as_bool().unwrap());
+    // the same as a fresh run with the fixed model
+    let fresh = dir.join("fresh");
+    assert!(
+        run(&["prep", "--config", cfg.to_str().unwrap(), "--hand-model-fix", "--out", fresh.to_str().unwrap()])
+            .status
+            .success()
+    );
+    assert_eq!(snapshot(&out), snapshot(&fresh));
+    let shards = |m: &serde_json::Value| -> Vec<String> {
+        m["shards"].as_array().unwrap().iter().map(|s| s["sha256"].as_str().unwrap().to_owned()).collect()
+    };
+    assert!(shards(&before).iter().zip(shards(&after)).all(|(a, b)| *a != b), "every shard was rewritten");
+}
+
+#[test]
+fn a_missing_input_fails_before_any_expensive_work() {
+    let dir = temp("missing-input");
+    let cfg = config(&dir, &sample_root(), 256.0);
+    let out = dir.join("never");
+    let result = run(&[
+        "prep",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--dataset",
+        "arctic",
+        "--input",
+        "/nonexistent/arctic",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!result.status.success());
+    assert!(String::from_utf8_lossy(&result.stderr).contains("/nonexistent/arctic"));
+    // sources are checked before the hand embedding is computed: nothing was written
+    assert!(!out.exists(), "no output folder, no embedding");
+}
+
+#[test]
+fn grab_without_templates_stops_or_with_allow_mean_shape_says_so() {
+    let dir = temp("mean-shape");
+    let root = dir.join("grab");
+    copy_dir(&repo().join("data/sample/grab"), &root);
+    std::fs::remove_dir_all(root.join("tools/subject_meshes")).unwrap();
+    let write = |allow: bool| {
+        let text = format!(
+            "out = {out:?}\nhand_model = {hand:?}\n[embedding_config]\ndim = 16\nsigma = 0.01\nlearning_rate = 0.01\nsteps = 150\nseed = 0\nbeta1 = 0.9\nbeta2 = 0.999\nepsilon = 1e-8\n[[dataset]]\nname = \"grab\"\nroot = {root:?}\nbps_radius = 0.1\nallow_mean_shape = {allow}\n",
+            out = dir.join("out"),
+            hand = repo().join("data/hand_model"),
+        );
+        let path = dir.join(format!("grab-{allow}.toml"));
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let refused = run(&["prep", "--config", write(false).to_str().unwrap()]);
+    assert!(!refused.status.success());
+    let text = String::from_utf8_lossy(&refused.stderr);
+    assert!(text.contains("subject_meshes") && text.contains("allow_mean_shape"), "{text}");
+    let allowed = run(&["prep", "--config", write(true).to_str().unwrap()]);
+    assert!(allowed.status.success());
+    let said = String::from_utf8_lossy(&allowed.stdout);
+    assert_eq!(said.matches("MANO's mean shape").count(), 3, "the summary names each sequence: {said}");
+    let m = manifest(&dir.join("out"));
+    let notes: Vec<&str> = m["notes"].as_array().unwrap().iter().map(|n| n.as_str().unwrap()).collect();
+    assert_eq!(notes.iter().filter(|n| n.contains("MANO's mean shape")).count(), 3, "{notes:?}");
+    assert!(m["hand_templates"].as_object().unwrap().is_empty());
+}

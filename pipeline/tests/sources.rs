@@ -251,3 +251,55 @@ fn broken_sources_name_the_file_and_the_field() {
     }
     assert_eq!(seen, 9);
 }
+
+#[test]
+fn hoi4d_part_poses_as_lists_of_per_frame_tensors_load_like_stacked_arrays() {
+    // data/make_bad_sources.py: one sequence twice, its part poses stacked (N20) and as
+    // lists of per-frame tensors (N21)
+    let hands = hands();
+    let source = Hoi4d::open(&common::fixture("hoi4d_lists"), hoi4d_options()).unwrap();
+    let load = |instance: &str| {
+        let info = source.sequences().iter().find(|s| s.object == format!("pliers_{instance}")).unwrap();
+        source.load(info, &hands).unwrap()
+    };
+    let (stacked, lists) = (load("N20"), load("N21"));
+    assert_eq!(stacked.frames(), 12);
+    assert_eq!(stacked.object_poses, lists.object_poses);
+    assert_eq!(stacked.hands, lists.hands);
+    assert_eq!(stacked.articulation, lists.articulation);
+}
+
+fn copy_without(from: &std::path::Path, to: &std::path::Path, skip: &str) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let path = entry.unwrap().path();
+        let target = to.join(path.file_name().unwrap());
+        if path.ends_with(skip) {
+            continue;
+        }
+        if path.is_dir() {
+            copy_without(&path, &target, skip);
+        } else {
+            std::fs::copy(&path, &target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn grab_without_its_personalised_templates_fails_closed_unless_the_mean_shape_is_asked_for() {
+    let hands = hands();
+    let root = std::env::temp_dir().join(format!("manidext-grab-no-templates-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    copy_without(&data("sample/grab"), &root, "subject_meshes");
+    let source = Grab::open(&root, grab_options(30.0)).unwrap();
+    let info = source.sequences().iter().find(|s| s.id == "grab/s1/cubesmall_lift").unwrap();
+    let text = source.load(info, &hands).unwrap_err().to_string();
+    assert!(text.contains("cubesmall_lift.npz"), "names the sequence file: {text}");
+    assert!(text.contains("s1_lhand.ply") && text.contains("does not exist"), "names the missing template: {text}");
+    assert!(text.contains("allow_mean_shape"), "says how to accept the mean shape: {text}");
+    let allowed = Grab::open(&root, GrabOptions { allow_mean_shape: true, ..grab_options(30.0) }).unwrap();
+    let raw = allowed.load(info, &hands).unwrap();
+    assert_eq!(raw.shape_source, grab::MEAN_SHAPE);
+    assert!(raw.models.iter().all(Option::is_none), "the shared model, nothing personalised");
+    let _ = std::fs::remove_dir_all(&root);
+}
