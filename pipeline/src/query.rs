@@ -1,6 +1,6 @@
 //! SQL over a prep output directory (DataFusion). Tables: `frames` (the Hive-partitioned
 //! shards, so `dataset` and `split` are columns and prune files), `sequences`,
-//! `objects`, `hand_embedding`, `bps_basis`, and `skipped` (from the manifest).
+//! `objects`, `hand_templates`, `hand_embedding`, `bps_basis`, and `skipped` (from the manifest).
 //!
 //! Scalar functions for the fixed-size list columns (lists of any numeric or boolean
 //! item; NaN items, which mark an absent hand, are ignored by the aggregates):
@@ -101,7 +101,7 @@ impl Dataset {
                 let url = format!("{}/", frames.display());
                 ctx.register_parquet("frames", &url, options).await.map_err(df)?;
             }
-            for name in ["sequences", "objects", "hand_embedding", "bps_basis"] {
+            for name in ["sequences", "objects", "hand_templates", "hand_embedding", "bps_basis"] {
                 let path = dir.join(format!("{name}.parquet"));
                 if path.is_file() {
                     ctx.register_parquet(name, path.to_string_lossy().as_ref(), ParquetReadOptions::default())

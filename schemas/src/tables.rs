@@ -19,6 +19,10 @@ fn scalar(name: &str, ty: DataType, unit: &str) -> Field {
     Field::new(name, ty, false).with_metadata(meta(&[("unit", unit)]))
 }
 
+fn scalar_with(name: &str, ty: DataType, unit: &str, layout: &str) -> Field {
+    Field::new(name, ty, false).with_metadata(meta(&[("unit", unit), ("layout", layout)]))
+}
+
 /// `frames/dataset=D/split=S/part-NNNNN.parquet`: one row per kept frame.
 pub mod frames {
     use super::*;
@@ -67,15 +71,37 @@ pub mod frames {
         let f32t = DataType::Float32;
         let two = |n: usize| 2 * n;
         Schema::new(vec![
-            scalar(SEQUENCE_ID, DataType::Utf8, "id"),
+            scalar_with(SEQUENCE_ID, DataType::Utf8, "id", "dataset/subject/name, as in sequences.parquet"),
             scalar(FRAME, DataType::UInt32, "frame index within the clip"),
             scalar(SOURCE_FRAME, DataType::UInt32, "frame index in the source file"),
             fixed(OBJECT_ROTATION, f32t.clone(), 9, "1", "world rotation of the base part, 3x3 row-major"),
             fixed(OBJECT_TRANSLATION, f32t.clone(), 3, "m", "world translation"),
-            scalar(ARTICULATION, f32t.clone(), "rad"),
-            fixed(ANGULAR_VELOCITY, f32t.clone(), 6, "1/frame", "6D of R_{l-1}^T R_l: first two columns"),
-            fixed(LINEAR_VELOCITY, f32t.clone(), 3, "m/frame", "R_{l-1}^T (D_l - D_{l-1})"),
-            scalar(ARTICULATION_VELOCITY, f32t.clone(), "rad/frame"),
+            scalar_with(
+                ARTICULATION,
+                f32t.clone(),
+                "rad",
+                "angle of the articulated part about objects.axis through objects.pivot; 0 when rigid",
+            ),
+            fixed(
+                ANGULAR_VELOCITY,
+                f32t.clone(),
+                6,
+                "1/frame",
+                "omega_l = 6D of R_{l-1}^T R_l (first two columns; identity at the clip's first frame)",
+            ),
+            fixed(
+                LINEAR_VELOCITY,
+                f32t.clone(),
+                3,
+                "m/frame",
+                "v_l = R_{l-1}^T (D_l - D_{l-1}) (0 at the first frame)",
+            ),
+            scalar_with(
+                ARTICULATION_VELOCITY,
+                f32t.clone(),
+                "rad/frame",
+                "a_l - a_{l-1} (0 at the clip's first frame)",
+            ),
             fixed(
                 BPS_CENTER,
                 f32t.clone(),
@@ -395,4 +421,61 @@ pub mod keys {
     pub const HAND_MODEL_HASH: &str = "manidext.hand_model_hash";
     pub const EMBEDDING_HASH: &str = "manidext.embedding_hash";
     pub const BPS_HASH: &str = "manidext.bps_basis_hash";
+}
+
+/// Every output table with its schema, in the order `docs/tables.md` lists them.
+pub fn all() -> Vec<(&'static str, Schema)> {
+    vec![
+        ("frames", frames::schema()),
+        ("sequences", sequences::schema()),
+        ("objects", objects::schema()),
+        ("hand_templates", hand_templates::schema()),
+        ("bps_basis", bps_basis::schema()),
+        ("hand_embedding", crate::hand_embedding::schema(16)),
+    ]
+}
+
+fn type_name(ty: &DataType, nullable: bool) -> String {
+    let base = |t: &DataType| match t {
+        DataType::Float32 => "f32".to_owned(),
+        DataType::Float64 => "f64".to_owned(),
+        DataType::UInt8 => "u8".to_owned(),
+        DataType::UInt16 => "u16".to_owned(),
+        DataType::UInt32 => "u32".to_owned(),
+        DataType::UInt64 => "u64".to_owned(),
+        DataType::Boolean => "bool".to_owned(),
+        DataType::Utf8 => "string".to_owned(),
+        other => format!("{other}"),
+    };
+    let text = match ty {
+        DataType::FixedSizeList(item, n) => {
+            format!("{}{} × {n}", base(item.data_type()), if item.is_nullable() { "?" } else { "" })
+        }
+        DataType::List(item) => format!("list of {}", base(item.data_type())),
+        other => base(other),
+    };
+    if nullable { format!("{text}, nullable") } else { text }
+}
+
+/// The column reference of `docs/tables.md`, rendered from the schemas (names, types,
+/// units and layouts from the field metadata), so the document cannot drift from them.
+pub fn markdown() -> String {
+    let mut out = String::new();
+    for (name, schema) in all() {
+        out.push_str(&format!("### `{name}`\n\n| column | type | unit | meaning |\n|---|---|---|---|\n"));
+        for field in schema.fields() {
+            let m = field.metadata();
+            let unit = m.get("unit").map_or("", String::as_str);
+            let layout = m.get("layout").or_else(|| m.get("description")).map_or("", String::as_str);
+            out.push_str(&format!(
+                "| `{}` | {} | {} | {} |\n",
+                field.name(),
+                type_name(field.data_type(), field.is_nullable()),
+                unit.replace('|', "\\|"),
+                layout.replace('|', "\\|")
+            ));
+        }
+        out.push('\n');
+    }
+    out
 }

@@ -874,3 +874,45 @@ fn remove_partials(dir: &Path) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample_config() -> PrepConfig {
+        PrepConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/configs/sample.toml")).unwrap()
+    }
+
+    /// The first phase alone: every source listed, the hashes set, nothing written.
+    #[test]
+    fn plan_lists_every_sequence_and_hashes_the_hand_model() {
+        let config = sample_config();
+        let planned = plan(&config, &RunOptions::default()).unwrap();
+        assert_eq!(planned.work.len(), 9);
+        assert_eq!(planned.bases.len(), 3);
+        assert_eq!(planned.bps_hashes.keys().collect::<Vec<_>>(), ["arctic", "grab", "hoi4d"]);
+        assert_eq!(planned.output_hash, config.output_hash(&planned.hand_model_hash));
+        // the left-hand fix changes the model's content and so both hashes
+        let fixed = plan(&PrepConfig { left_shapedirs_fix: true, ..config.clone() }, &RunOptions::default()).unwrap();
+        assert_ne!(fixed.hand_model_hash, planned.hand_model_hash);
+        assert_ne!(fixed.output_hash, planned.output_hash);
+        assert_eq!(fixed.work.len(), 9);
+        // half the sequences in each of two shards, together all of them
+        let halves: Vec<usize> = (0..2)
+            .map(|i| plan(&config, &RunOptions { shard: Some((i, 2)), ..RunOptions::default() }).unwrap().work.len())
+            .collect();
+        assert_eq!(halves.iter().sum::<usize>(), 9);
+    }
+
+    #[test]
+    fn plan_refuses_a_missing_root_and_a_repeated_dataset() {
+        let mut config = sample_config();
+        config.datasets[1].root = "/nonexistent/grab".into();
+        let text = plan(&config, &RunOptions::default()).err().unwrap().to_string();
+        assert!(text.contains("/nonexistent/grab"), "{text}");
+        let mut twice = sample_config();
+        twice.datasets.push(twice.datasets[0].clone());
+        let text = plan(&twice, &RunOptions::default()).err().unwrap().to_string();
+        assert!(text.contains("listed twice"), "{text}");
+    }
+}
