@@ -16,5 +16,6 @@ pub mod geometry;
 pub mod hand;
 pub mod posing;
 pub mod prep;
+#[cfg(feature = "sql")]
 pub mod query;
 pub mod stages;
