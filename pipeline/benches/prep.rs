@@ -64,7 +64,7 @@ fn main() {
                 seqs.iter().zip(&posed).map(|(s, p)| (0..s.frames()).into_par_iter().map(|k| labels::hand_labels(&object_points, &p[k][0], &emb, 0.01).contact[0] + labels::hand_labels(&object_points, &p[k][1], &emb, 0.01).contact[0]).sum::<f32>()).sum::<f32>()
             });
             let ctx = Context { hands: &hands, basis: &basis, embedding_distance: &emb, params: &params };
-            let e2e = best_of(3, || seqs.iter().map(|s| process(s, &ctx).is_ok()).count());
+            let e2e = best_of(3, || seqs.iter().filter(|s| process(s, &ctx).is_ok()).count());
             // as the job runs them: many sequences at once (the sample 20 times)
             let many = best_of(3, || replicated.par_iter().map(|s| process(s, &ctx).is_ok()).count());
             let rate = |t: f64| frames as f64 / t;
@@ -112,7 +112,7 @@ fn main() {
         let mut line = format!("  {name:<7} {:>3} sequences {frames:>4} frames:", seqs.len());
         for threads in [1, 2] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            let t = pool.install(|| best_of(3, || seqs.iter().map(|s| process(s, &ctx).is_ok()).count()));
+            let t = pool.install(|| best_of(3, || seqs.iter().filter(|s| process(s, &ctx).is_ok()).count()));
             line.push_str(&format!("  {threads} thread(s) {:>7.0}", frames as f64 / t));
         }
         println!("{line}");

@@ -52,7 +52,7 @@ fn truncated_at_every_offset() {
 
 fn npy_with_header(header: &str, payload: &[u8]) -> Vec<u8> {
     let mut h = header.to_owned();
-    while (10 + h.len() + 1) % 64 != 0 {
+    while !(10 + h.len() + 1).is_multiple_of(64) {
         h.push(' ');
     }
     h.push('\n');

@@ -218,7 +218,7 @@ fn torch_archive_views() {
 }
 
 fn faces3(v: &serde_json::Value) -> Vec<[u32; 3]> {
-    v.as_array().unwrap().iter().map(|f| f64s(f)).map(|f| [f[0] as u32, f[1] as u32, f[2] as u32]).collect()
+    v.as_array().unwrap().iter().map(f64s).map(|f| [f[0] as u32, f[1] as u32, f[2] as u32]).collect()
 }
 
 #[test]

@@ -106,8 +106,8 @@ fn pca_and_hands_mean() {
     // decoding = coeffs × first n rows of hands_components, by hand
     let mut by_hand = vec![0.0; 45];
     for (k, c) in coeffs.iter().enumerate() {
-        for d in 0..45 {
-            by_hand[d] += c * model.hands_components[k * 45 + d];
+        for (d, slot) in by_hand.iter_mut().enumerate() {
+            *slot += c * model.hands_components[k * 45 + d];
         }
     }
     assert_close(&model.decode_pca(&coeffs).unwrap(), &by_hand, 1e-15, "decode_pca");

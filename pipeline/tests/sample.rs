@@ -6,11 +6,10 @@ mod common;
 use common::{assert_close, data, f64s, sample_facts as facts, sample_hands as hands};
 use nalgebra::Vector3;
 use pipeline::formats::{self, mesh, npy, torch, trimesh};
-use pipeline::hand::{ForwardOptions, HandModels, HandParams, LoadOptions, MANO_PARENTS, ManoModel, Orient, Pose};
+use pipeline::hand::{ForwardOptions, HandModels, HandParams, MANO_PARENTS, ManoModel, Orient, Pose};
 use pipeline::posing;
 use serde_json::Value as Json;
 use std::collections::{HashMap, HashSet};
-use std::path::PathBuf;
 
 const TOLERANCE: f64 = 1e-5; // metres, as the issue asks (observed agreement is ~1e-7)
 
@@ -55,7 +54,7 @@ fn stand_in_hand_is_a_closed_oriented_surface_open_at_the_wrist() {
         assert_eq!(boundary.len(), rim.len(), "the wrist opening is one simple loop");
         // connected: union-find over edges
         let mut parent: Vec<usize> = (0..778).collect();
-        fn find(p: &mut Vec<usize>, x: usize) -> usize {
+        fn find(p: &mut [usize], x: usize) -> usize {
             let mut r = x;
             while p[r] != r {
                 r = p[r];

@@ -10,9 +10,8 @@ use nalgebra::Vector3;
 use pipeline::datasets::grab::{self, Grab, GrabOptions, Split};
 use pipeline::datasets::hoi4d::{self, Hoi4d, Hoi4dOptions};
 use pipeline::datasets::{Articulation, RawSequence};
-use pipeline::hand::{ForwardOptions, HandModels, LoadOptions};
+use pipeline::hand::{ForwardOptions, HandModels};
 use serde_json::Value as Json;
-use std::path::PathBuf;
 
 fn grab_options(fps: f64) -> GrabOptions {
     GrabOptions { split: Split::Subjects(vec!["s10".into()]), fps, pose_tolerance: 1e-4, allow_mean_shape: false }
@@ -88,7 +87,7 @@ fn grab_sequences_load_resampled_and_match_the_recorded_positions() {
         let mut checked = 0;
         for (frame, want) in seq["check"].as_object().unwrap() {
             let k: usize = frame.parse().unwrap();
-            if k % 4 != 0 {
+            if !k.is_multiple_of(4) {
                 continue; // not a kept frame at 30 fps
             }
             let i = k / 4;

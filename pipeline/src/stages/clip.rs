@@ -36,7 +36,7 @@ mod tests {
         assert_eq!(clip_range(&d, 0.005, 2), Some(4..16));
         assert_eq!(clip_range(&d, 0.005, 10), Some(0..20));
         assert_eq!(clip_range(&d, 0.001, 0), None, "strictly below the threshold");
-        assert_eq!(clip_range(&vec![far; 5], 0.005, 3), None);
+        assert_eq!(clip_range(&[far; 5], 0.005, 3), None);
         d[0] = [0.0, 0.0];
         assert_eq!(clip_range(&d, 0.005, 1), Some(0..15));
     }
