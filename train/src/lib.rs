@@ -1,5 +1,9 @@
 //! `train`: the two ManiDext diffusion stages (contact and correspondence maps on the
-//! object, then bimanual hand poses with residual guidance), trained from prep shards.
+//! object, then bimanual hand poses with residual guidance), trained from prep shards on
+//! burn 0.22.1 (TRAINING.md).
 //!
-//! Not built yet: this crate holds the place in the workspace so that the dependency
-//! direction `src → train → pipeline → schemas` is fixed from the start.
+//! Built so far: [`diffusion`] (MDM's schedule, forward process, posterior, respacing and
+//! ancestral sampling loop), shared by both stages and by sampling. The loader, the
+//! denoiser, the stages and the loop are the next steps of the training issue.
+
+pub mod diffusion;
