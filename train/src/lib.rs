@@ -2,8 +2,10 @@
 //! object, then bimanual hand poses with residual guidance), trained from prep shards on
 //! burn 0.22.1 (TRAINING.md).
 //!
-//! Built so far: [`diffusion`] (MDM's schedule, forward process, posterior, respacing and
-//! ancestral sampling loop), shared by both stages and by sampling. The loader, the
-//! denoiser, the stages and the loop are the next steps of the training issue.
+//! Built so far: [`data`] (the shard loader: epoch plan, windows, worker threads with a
+//! reorder buffer, a byte-budgeted cache) and [`diffusion`] (MDM's schedule, forward
+//! process, posterior, respacing and ancestral sampling loop), shared by both stages and
+//! by sampling. The denoiser, the stages and the loop are the next steps.
 
+pub mod data;
 pub mod diffusion;

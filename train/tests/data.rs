@@ -1,0 +1,146 @@
+//! The shard loader on a prep of the embedded sample: batches identical whatever the worker
+//! count, windows equal to the shard rows and zero-padded past a short sequence's end,
+//! absent hands flagged, the epoch plan a pure function of its keys, and data that is not
+//! the run's refused.
+
+use pipeline::prep::config::PrepConfig;
+use pipeline::prep::job::{self, RunOptions};
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+use train::data::{self, Batch, DataIdentity, Loader, LoaderOptions, PrepData, Values, WindowRef};
+
+/// One prep of the sample (data/configs/check.toml) for every test here.
+fn prepared() -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("manidext-train-data-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config_path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/configs/check.toml");
+        let mut config = PrepConfig::load(&config_path).unwrap();
+        config.out = dir.clone();
+        job::run(&config, &RunOptions::default(), &mut |_| {}).unwrap();
+        dir
+    })
+    .clone()
+}
+
+/// Stage 1's columns (the loader also reads `sequence_id` and `frame` to check each row).
+const COLUMNS: [&str; 5] = ["bps", "angular_velocity", "contact", "nearest_vertex", "hand_present"];
+
+fn columns() -> Vec<String> {
+    COLUMNS.iter().map(|c| c.to_string()).collect()
+}
+
+fn epoch(data: &Arc<PrepData>, workers: usize, seed: u64) -> Vec<Batch> {
+    let chosen = data.split("train").unwrap();
+    let plan = data::epoch_plan(seed, 0, &chosen, |s| data.sequences[s].frames, 3, 120);
+    let batches: Vec<Vec<WindowRef>> = plan.chunks(4).map(|c| c.to_vec()).collect();
+    let options = LoaderOptions { length: 120, workers, prefetch: 3, cache_bytes: 4 << 20 };
+    Loader::new(data.clone(), columns(), batches, &options).collect::<Result<Vec<_>, _>>().unwrap()
+}
+
+#[test]
+fn batches_are_identical_for_one_two_and_four_workers() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let one = epoch(&data, 1, 7);
+    assert_eq!(one.len(), (data.split("train").unwrap().len() * 3).div_ceil(4));
+    assert!(one.iter().enumerate().all(|(i, b)| b.index == i));
+    assert_eq!(epoch(&data, 2, 7), one);
+    assert_eq!(epoch(&data, 4, 7), one);
+    assert_ne!(epoch(&data, 1, 8), one, "another seed, another order");
+}
+
+#[test]
+fn windows_hold_the_shard_rows_padded_and_masked() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    for batch in epoch(&data, 2, 3) {
+        for w in batch.windows {
+            let entry = &data.sequences[w.at.sequence];
+            let valid = entry.frames.saturating_sub(w.at.start).min(120);
+            assert!(w.at.start + 120 <= entry.frames.max(120), "{}: start {}", entry.id, w.at.start);
+            assert_eq!(w.valid.iter().filter(|v| **v).count(), valid);
+            assert!(w.valid[..valid].iter().all(|v| *v));
+            // the same frames read straight from the shard
+            let whole = data::decode_sequence(entry, &COLUMNS).unwrap();
+            for name in &COLUMNS {
+                let (width, got) = &w.columns[*name];
+                let (_, all) = &whole.columns[*name];
+                match (got, all) {
+                    (Values::F32(g), Values::F32(a)) => {
+                        assert_eq!(&g[..width * valid], &a[width * w.at.start..width * (w.at.start + valid)]);
+                        assert!(g[width * valid..].iter().all(|v| *v == 0.0), "{name} padded with zeros");
+                    }
+                    (Values::U16(g), Values::U16(a)) => {
+                        assert_eq!(&g[..width * valid], &a[width * w.at.start..width * (w.at.start + valid)]);
+                        assert!(g[width * valid..].iter().all(|v| *v == 0));
+                    }
+                    (Values::Bool(g), Values::Bool(a)) => {
+                        assert_eq!(&g[..width * valid], &a[width * w.at.start..width * (w.at.start + valid)]);
+                        assert!(g[width * valid..].iter().all(|v| !*v));
+                    }
+                    _ => panic!("{name}: types differ"),
+                }
+            }
+            // absent hands are flagged per frame (HOI4D: the left)
+            let (_, Values::Bool(present)) = &w.columns["hand_present"] else { panic!("bool") };
+            let hoi4d = entry.dataset == "hoi4d";
+            for l in 0..valid {
+                assert_eq!(present[2 * l..2 * l + 2], [!hoi4d, true], "{}", entry.id);
+            }
+        }
+    }
+    // short sequences get padded windows: the sample's GRAB clips are 50 and 60 frames
+    assert!(data.sequences.iter().any(|s| s.frames < 120));
+}
+
+#[test]
+fn the_epoch_plan_is_a_pure_function_of_its_keys() {
+    let frames = |s: usize| [200, 50, 120, 121][s];
+    let plan = |seed, epoch| data::epoch_plan(seed, epoch, &[0, 1, 2, 3], frames, 5, 120);
+    assert_eq!(plan(1, 0), plan(1, 0));
+    assert_ne!(plan(1, 0), plan(1, 1));
+    assert_ne!(plan(1, 0), plan(2, 0));
+    let p = plan(1, 0);
+    assert_eq!(p.len(), 20);
+    for s in 0..4 {
+        let starts: Vec<usize> = p.iter().filter(|w| w.sequence == s).map(|w| w.start).collect();
+        assert_eq!(starts.len(), 5);
+        assert!(starts.iter().all(|&st| st <= frames(s).saturating_sub(120)), "{s}: {starts:?}");
+    }
+    assert!(p.iter().filter(|w| w.sequence == 0).any(|w| w.start > 0), "long sequences start anywhere");
+    assert!(p.iter().filter(|w| w.sequence == 1 || w.sequence == 2).all(|w| w.start == 0));
+}
+
+#[test]
+fn data_that_is_not_the_runs_is_refused() {
+    let dir = prepared();
+    let data = PrepData::open(&dir).unwrap();
+    data.check_identity(&data.identity).unwrap();
+    let other = DataIdentity { embedding_hash: "0".repeat(64), ..data.identity.clone() };
+    let text = data.check_identity(&other).unwrap_err().to_string();
+    assert!(text.contains("embedding hash") && text.contains("manifest.json"), "{text}");
+    let other = DataIdentity { schema_version: "0.1.0".into(), ..data.identity.clone() };
+    assert!(data.check_identity(&other).unwrap_err().to_string().contains("schema version"));
+    let mut bases = data.identity.bps_basis.clone();
+    bases.insert("arctic".into(), "x".into());
+    let other = DataIdentity { bps_basis: bases, ..data.identity.clone() };
+    assert!(data.check_identity(&other).unwrap_err().to_string().contains("BPS basis"));
+    // not a prep output; a split with no sequences
+    let text = PrepData::open(&dir.join("frames")).unwrap_err().to_string();
+    assert!(text.contains("not a prep output"), "{text}");
+    let text = data.split("val").unwrap_err().to_string();
+    assert!(text.contains("no sequence in split \"val\""), "{text}");
+}
+
+#[test]
+fn a_tiny_cache_gives_the_same_batches() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let chosen = data.split("train").unwrap();
+    let plan = data::epoch_plan(7, 0, &chosen, |s| data.sequences[s].frames, 3, 120);
+    let batches: Vec<Vec<WindowRef>> = plan.chunks(4).map(|c| c.to_vec()).collect();
+    let run = |cache_bytes| {
+        let options = LoaderOptions { length: 120, workers: 2, prefetch: 2, cache_bytes };
+        Loader::new(data.clone(), columns(), batches.clone(), &options).collect::<Result<Vec<_>, _>>().unwrap()
+    };
+    assert_eq!(run(0), run(64 << 20));
+}
