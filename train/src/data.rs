@@ -263,8 +263,9 @@ pub struct WindowRef {
     pub start: usize,
 }
 
-/// SplitMix64 keyed by several words (each mixed in through one generator step).
-fn keyed(words: &[u64]) -> SplitMix64 {
+/// A counter-based generator: SplitMix64 keyed by several words (each mixed in through one
+/// generator step), so a draw depends on its keys only, never on what was drawn before.
+pub fn counter_rng(words: &[u64]) -> SplitMix64 {
     let mut state = 0x6d61_6e69_6465_7874u64; // "manidext"
     for &w in words {
         state = SplitMix64::new(state ^ w).next_u64();
@@ -274,7 +275,7 @@ fn keyed(words: &[u64]) -> SplitMix64 {
 
 /// Uniform integer in `0..=max` (`max + 1` buckets of the 53-bit draw; bias < 2^-40 for the
 /// sizes used here).
-fn uniform(rng: &mut SplitMix64, max: usize) -> usize {
+pub fn uniform(rng: &mut SplitMix64, max: usize) -> usize {
     ((rng.next_53() / (1u64 << 53) as f64) * (max + 1) as f64).floor().min(max as f64) as usize
 }
 
@@ -293,11 +294,11 @@ pub fn epoch_plan(
     for &sequence in chosen {
         let room = frames(sequence).saturating_sub(length);
         for k in 0..per_sequence {
-            let mut rng = keyed(&[seed, epoch, sequence as u64, k as u64]);
+            let mut rng = counter_rng(&[seed, epoch, sequence as u64, k as u64]);
             plan.push(WindowRef { sequence, start: uniform(&mut rng, room) });
         }
     }
-    let mut rng = keyed(&[seed, epoch, u64::MAX]);
+    let mut rng = counter_rng(&[seed, epoch, u64::MAX]);
     for i in (1..plan.len()).rev() {
         plan.swap(i, uniform(&mut rng, i));
     }
@@ -404,10 +405,15 @@ pub fn decode_sequence(entry: &SequenceEntry, columns: &[&str]) -> Result<Decode
         }
         rows += batch.num_rows();
         for name in columns {
-            let list = typed::<FixedSizeListArray>(&batch, name, path)
-                .map_err(|_| bad(path, format!("{name}: expected a fixed-size list column")))?;
-            let width = list.value_length() as usize;
-            let items = list.values().slice(list.offset() * width, list.len() * width);
+            let column = batch.column_by_name(name).ok_or_else(|| bad(path, format!("no column {name}")))?;
+            // fixed-size lists: `width` items per frame; scalar columns: one
+            let (width, items) = match column.as_any().downcast_ref::<FixedSizeListArray>() {
+                Some(list) => {
+                    let width = list.value_length() as usize;
+                    (width, list.values().slice(list.offset() * width, list.len() * width))
+                }
+                None => (1, column.clone()),
+            };
             let slot = out.entry((*name).to_owned()).or_insert_with(|| {
                 let empty = if items.as_any().is::<UInt16Array>() {
                     Values::U16(Vec::new())

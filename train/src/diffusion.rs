@@ -79,6 +79,11 @@ impl Schedule {
         }
     }
 
+    /// The base steps the network sees for steps `t` of this schedule.
+    pub fn timesteps_of(&self, t: &[usize]) -> Vec<usize> {
+        t.iter().map(|&k| self.timesteps[k]).collect()
+    }
+
     pub fn len(&self) -> usize {
         self.betas.len()
     }

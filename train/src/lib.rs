@@ -9,3 +9,5 @@
 
 pub mod data;
 pub mod diffusion;
+pub mod model;
+pub mod stage1;

@@ -3,26 +3,11 @@
 //! absent hands flagged, the epoch plan a pure function of its keys, and data that is not
 //! the run's refused.
 
-use pipeline::prep::config::PrepConfig;
-use pipeline::prep::job::{self, RunOptions};
-use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
-use train::data::{self, Batch, DataIdentity, Loader, LoaderOptions, PrepData, Values, WindowRef};
+mod common;
 
-/// One prep of the sample (data/configs/check.toml) for every test here.
-fn prepared() -> PathBuf {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("manidext-train-data-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let config_path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/configs/check.toml");
-        let mut config = PrepConfig::load(&config_path).unwrap();
-        config.out = dir.clone();
-        job::run(&config, &RunOptions::default(), &mut |_| {}).unwrap();
-        dir
-    })
-    .clone()
-}
+use common::prepared;
+use std::sync::Arc;
+use train::data::{self, Batch, DataIdentity, Loader, LoaderOptions, PrepData, Values, WindowRef};
 
 /// Stage 1's columns (the loader also reads `sequence_id` and `frame` to check each row).
 const COLUMNS: [&str; 5] = ["bps", "angular_velocity", "contact", "nearest_vertex", "hand_present"];

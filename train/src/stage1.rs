@@ -1,0 +1,206 @@
+//! Stage 1 (paper §5.2; METHOD.md §6; TRAINING.md, Stage 1): the contact map C and the
+//! embedding map E_map on the object's 512 points, per frame and hand, diffused as one
+//! per-frame vector `[C_left | C_right | E_map_left | E_map_right]` (2·512·(1 + d) values),
+//! conditioned on ψ = (BPS offsets 512×3, ω 6, v 3, α 1).
+//!
+//! E_map is gathered on the device from the embedding E (778 × d, a constant) by the
+//! shards' `nearest_vertex`: the u16 ids travel, not d floats per point. The C part of the
+//! network's output is a logit ℓ; the loss is
+//! `λ_c · mean BCE(ℓ, C) + λ_e · mean ‖Ê − E_map‖²`, the BCE in its soft form
+//! `softplus(ℓ) − C·ℓ` (= −(C log σ(ℓ) + (1−C) log σ(−ℓ))) over the points of valid frames
+//! and present hands, the E term over those of them with C > 0.5. In the sampler the C
+//! part of x̂0 is σ(ℓ).
+
+use crate::data::{Values, Window};
+use burn::config::Config;
+use burn::tensor::activation::{sigmoid, softplus};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use schemas::BPS_POINTS;
+use schemas::tables::frames;
+
+/// The columns stage 1 reads from the shards.
+pub const COLUMNS: [&str; 7] = [
+    frames::BPS,
+    frames::ANGULAR_VELOCITY,
+    frames::LINEAR_VELOCITY,
+    frames::ARTICULATION_VELOCITY,
+    frames::CONTACT,
+    frames::NEAREST_VERTEX,
+    frames::HAND_PRESENT,
+];
+
+/// Values per frame of ψ: BPS offsets, ω, v, α.
+pub const CONDITION: usize = 3 * BPS_POINTS + 6 + 3 + 1;
+
+/// Contact points per frame, both hands.
+const POINTS: usize = 2 * BPS_POINTS;
+
+/// Values per frame of the target for an embedding of width `dim`.
+pub fn target_width(dim: usize) -> usize {
+    POINTS * (1 + dim)
+}
+
+/// λ of the two terms (METHOD.md: 1 and 1 unless the config says otherwise).
+#[derive(Config, Debug, PartialEq)]
+pub struct Stage1Weights {
+    #[config(default = 1.0)]
+    pub contact: f64,
+    #[config(default = 1.0)]
+    pub embedding: f64,
+}
+
+/// A batch as stage 1 trains on it.
+#[derive(Clone, Debug)]
+pub struct Stage1Batch {
+    /// x0 = `[C | E_map]`, `[B, L, target_width]`, zero on padded frames.
+    pub x0: Tensor<3>,
+    /// ψ, `[B, L, CONDITION]`.
+    pub condition: Tensor<3>,
+    /// `[B, L]`, false on padded frames.
+    pub valid: Tensor<2, Bool>,
+    /// C, `[B, L, 1024]`.
+    pub contact: Tensor<3>,
+    /// 1 on the points of valid frames and present hands, `[B, L, 1024]`, and its count.
+    pub point_mask: Tensor<3>,
+    pub points: f64,
+    /// `point_mask` where C > 0.5 as well, and its count.
+    pub touch_mask: Tensor<3>,
+    pub touches: f64,
+}
+
+/// The loss terms of one batch (scalars as tensors, so that the total has a gradient).
+#[derive(Clone, Debug)]
+pub struct Stage1Loss {
+    pub total: Tensor<1>,
+    pub contact: Tensor<1>,
+    pub embedding: Tensor<1>,
+}
+
+/// Stage 1's constants: the embedding E on the device.
+#[derive(Clone, Debug)]
+pub struct Stage1 {
+    embedding: Tensor<2>,
+    dim: usize,
+}
+
+fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
+    match &w.columns[name].1 {
+        Values::F32(v) => v,
+        _ => panic!("{name} is read as f32"),
+    }
+}
+
+impl Stage1 {
+    /// `embedding`: 778 × `dim` values, row-major (`PrepData::embedding`).
+    pub fn new(embedding: &[f32], dim: usize, device: &Device) -> Stage1 {
+        let vertices = embedding.len() / dim;
+        Stage1 { embedding: Tensor::from_data(TensorData::new(embedding.to_vec(), [vertices, dim]), device), dim }
+    }
+
+    pub fn target_width(&self) -> usize {
+        target_width(self.dim)
+    }
+
+    /// Tensors of a batch of loader windows (read with [`COLUMNS`]).
+    pub fn batch(&self, windows: &[Window], device: &Device) -> Stage1Batch {
+        let (batch, length) = (windows.len(), windows[0].valid.len());
+        let mut condition = Vec::with_capacity(batch * length * CONDITION);
+        let mut contact = Vec::with_capacity(batch * length * POINTS);
+        let mut ids = Vec::with_capacity(batch * length * POINTS);
+        let mut point_mask = Vec::with_capacity(batch * length * POINTS);
+        let mut touch_mask = Vec::with_capacity(batch * length * POINTS);
+        let mut valid = Vec::with_capacity(batch * length);
+        for w in windows {
+            let (bps, omega, v, alpha) = (
+                floats(w, frames::BPS),
+                floats(w, frames::ANGULAR_VELOCITY),
+                floats(w, frames::LINEAR_VELOCITY),
+                floats(w, frames::ARTICULATION_VELOCITY),
+            );
+            let c = floats(w, frames::CONTACT);
+            let Values::U16(nearest) = &w.columns[frames::NEAREST_VERTEX].1 else { panic!("nearest_vertex is u16") };
+            let Values::Bool(present) = &w.columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
+            for l in 0..length {
+                condition.extend_from_slice(&bps[l * 3 * BPS_POINTS..(l + 1) * 3 * BPS_POINTS]);
+                condition.extend_from_slice(&omega[l * 6..(l + 1) * 6]);
+                condition.extend_from_slice(&v[l * 3..(l + 1) * 3]);
+                condition.push(alpha[l]);
+                valid.push(w.valid[l]);
+                for q in 0..POINTS {
+                    let h = q / BPS_POINTS;
+                    let used = w.valid[l] && present[2 * l + h];
+                    let value = c[l * POINTS + q];
+                    contact.push(if used { value } else { 0.0 });
+                    point_mask.push(if used { 1.0f32 } else { 0.0 });
+                    touch_mask.push(if used && value > 0.5 { 1.0f32 } else { 0.0 });
+                    // absent hands carry 65535: any valid row, it is masked out
+                    let id = nearest[l * POINTS + q];
+                    ids.push(if used { i64::from(id) } else { 0 });
+                }
+            }
+        }
+        let count = |m: &[f32]| m.iter().map(|&x| f64::from(x)).sum::<f64>();
+        let (points, touches) = (count(&point_mask), count(&touch_mask));
+        let shape3 = |width: usize| [batch, length, width];
+        let contact = Tensor::<3>::from_data(TensorData::new(contact, shape3(POINTS)), device);
+        let ids = Tensor::<1, Int>::from_data(TensorData::new(ids, [batch * length * POINTS]), device);
+        let point_mask = Tensor::<3>::from_data(TensorData::new(point_mask, shape3(POINTS)), device);
+        let embedding_map = self.embedding.clone().select(0, ids).reshape(shape3(POINTS * self.dim));
+        // E_map only where the point is used (absent hands and padding are zero)
+        let embedding_map = embedding_map
+            * point_mask
+                .clone()
+                .reshape([batch, length, POINTS, 1])
+                .repeat_dim(3, self.dim)
+                .reshape(shape3(POINTS * self.dim));
+        Stage1Batch {
+            x0: Tensor::cat(vec![contact.clone(), embedding_map], 2),
+            condition: Tensor::from_data(TensorData::new(condition, shape3(CONDITION)), device),
+            valid: Tensor::from_data(TensorData::new(valid, [batch, length]), device),
+            contact,
+            point_mask,
+            points,
+            touch_mask: Tensor::from_data(TensorData::new(touch_mask, shape3(POINTS)), device),
+            touches,
+        }
+    }
+
+    /// The loss of a prediction `x0_hat` (C part as logits) against the batch's target.
+    pub fn loss(&self, x0_hat: Tensor<3>, batch: &Stage1Batch, weights: &Stage1Weights) -> Stage1Loss {
+        let [b, l, width] = x0_hat.dims();
+        let logits = x0_hat.clone().slice([0..b, 0..l, 0..POINTS]);
+        let predicted = x0_hat.slice([0..b, 0..l, POINTS..width]).reshape([b, l, POINTS, self.dim]);
+        let target = batch.x0.clone().slice([0..b, 0..l, POINTS..width]).reshape([b, l, POINTS, self.dim]);
+        let bce = softplus(logits.clone(), 1.0) - batch.contact.clone() * logits;
+        let contact = (bce * batch.point_mask.clone()).sum() / batch.points.max(1.0);
+        let squared: Tensor<3> = (predicted - target).powi_scalar(2).sum_dim(3).reshape([b, l, POINTS]);
+        let embedding = (squared * batch.touch_mask.clone()).sum() / batch.touches.max(1.0);
+        let total = contact.clone() * weights.contact + embedding.clone() * weights.embedding;
+        Stage1Loss { total, contact, embedding }
+    }
+
+    /// x̂0 as the sampler uses it: the C part as probabilities σ(ℓ).
+    pub fn to_sample(&self, x0_hat: Tensor<3>) -> Tensor<3> {
+        let [b, l, width] = x0_hat.dims();
+        let c = sigmoid(x0_hat.clone().slice([0..b, 0..l, 0..POINTS]));
+        Tensor::cat(vec![c, x0_hat.slice([0..b, 0..l, POINTS..width])], 2)
+    }
+}
+
+/// The training loss at steps `t`: x_t = q_sample(x0, t, noise) (zero on padded frames),
+/// x̂0 from the denoiser, then [`Stage1::loss`].
+pub fn training_loss(
+    model: &crate::model::Denoiser,
+    stage: &Stage1,
+    batch: &Stage1Batch,
+    schedule: &crate::diffusion::Schedule,
+    t: &[usize],
+    noise: Tensor<3>,
+    weights: &Stage1Weights,
+) -> Stage1Loss {
+    let [b, l, width] = batch.x0.dims();
+    let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, width);
+    let x_t = schedule.q_sample(batch.x0.clone(), t, noise) * frame_mask;
+    let x0_hat = model.forward(x_t, &schedule.timesteps_of(t), batch.condition.clone(), batch.valid.clone());
+    stage.loss(x0_hat, batch, weights)
+}

@@ -1,0 +1,161 @@
+//! Stage 1 on windows of the embedded sample: the loss ignores padded frames, absent hands
+//! and (for the embedding term) points with C ≤ 0.5; the denoiser's outputs on valid frames
+//! do not depend on padded ones; and a tiny model overfits one sequence.
+
+mod common;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use common::prepared;
+use std::sync::Arc;
+use train::data::{self, Loader, LoaderOptions, PrepData, Window, WindowRef};
+use train::diffusion::{DIFFUSION_STEPS, Schedule};
+use train::model::DenoiserConfig;
+use train::stage1::{self, COLUMNS, CONDITION, Stage1, Stage1Weights};
+
+fn windows(data: &Arc<PrepData>, picks: &[(&str, usize)]) -> Vec<Window> {
+    let refs: Vec<WindowRef> = picks
+        .iter()
+        .map(|(prefix, start)| WindowRef {
+            sequence: data.sequences.iter().position(|s| s.id.starts_with(prefix)).unwrap(),
+            start: *start,
+        })
+        .collect();
+    let options = LoaderOptions { length: 120, workers: 1, prefetch: 1, cache_bytes: 0 };
+    let columns = COLUMNS.iter().map(|c| c.to_string()).collect();
+    Loader::new(data.clone(), columns, vec![refs], &options).next().unwrap().unwrap().windows
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    f64::from(t.into_data().try_to_vec::<f32>().unwrap()[0])
+}
+
+fn tiny(stage: &Stage1) -> DenoiserConfig {
+    DenoiserConfig::new(stage.target_width(), CONDITION)
+        .with_latent(32)
+        .with_layers(1)
+        .with_heads(2)
+        .with_feed_forward(64)
+        .with_dropout(0.0)
+}
+
+#[test]
+fn padding_and_absent_hands_change_nothing_and_the_embedding_term_ignores_weak_contact() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex();
+    device.seed(1);
+    let stage = Stage1::new(&data.embedding, data.embedding_dim, &device);
+    // a GRAB clip (50 frames: 70 padded) and an HOI4D one (no left hand)
+    let w = windows(&data, &[("grab/s1/cylinder", 0), ("hoi4d/", 0)]);
+    let batch = stage.batch(&w, &device);
+    let (b, l, width) = (2, 120, stage.target_width());
+    assert!(batch.points > 0.0 && batch.touches > 0.0 && batch.touches < batch.points);
+    let weights = Stage1Weights::new();
+    let x0_hat = Tensor::<3>::random([b, l, width], Distribution::Normal(0.0, 1.0), &device);
+    let base = stage.loss(x0_hat.clone(), &batch, &weights);
+    // values on padded frames (GRAB window, frames 50..) and on the absent left hand (HOI4D)
+    let mut noise = vec![0f32; b * l * width];
+    let valid_frames = w[0].valid.iter().filter(|v| **v).count();
+    for f in valid_frames..l {
+        for v in 0..width {
+            noise[f * width + v] = 7.0;
+        }
+    }
+    for f in 0..l {
+        for q in 0..512 {
+            noise[(l + f) * width + q] = -5.0; // left-hand logits
+            for d in 0..data.embedding_dim {
+                noise[(l + f) * width + 1024 + q * data.embedding_dim + d] = 3.0; // left-hand Ê
+            }
+        }
+    }
+    let shifted = x0_hat.clone() + Tensor::from_data(TensorData::new(noise, [b, l, width]), &device);
+    let moved = stage.loss(shifted, &batch, &weights);
+    assert_eq!(scalar(base.total.clone()), scalar(moved.total), "padded frames and absent hands add nothing");
+    // Ê at points with C <= 0.5 is ignored, at points with C > 0.5 it counts
+    let contact = batch.contact.clone().into_data().try_to_vec::<f32>().unwrap();
+    let (mut weak, mut strong) = (vec![0f32; b * l * width], vec![0f32; b * l * width]);
+    for (i, &c) in contact.iter().enumerate() {
+        let (row, q) = (i / 1024, i % 1024);
+        let target = if c > 0.5 { &mut strong } else { &mut weak };
+        for d in 0..data.embedding_dim {
+            target[row * width + 1024 + q * data.embedding_dim + d] = 0.5;
+        }
+    }
+    let with = |delta: Vec<f32>| {
+        stage.loss(x0_hat.clone() + Tensor::from_data(TensorData::new(delta, [b, l, width]), &device), &batch, &weights)
+    };
+    assert_eq!(scalar(with(weak).embedding), scalar(base.embedding.clone()));
+    assert_ne!(scalar(with(strong).embedding), scalar(base.embedding));
+
+    // the denoiser: valid frames' outputs do not depend on padded frames' inputs
+    let model = tiny(&stage).init(&device).unwrap();
+    let x = Tensor::<3>::random([b, l, width], Distribution::Normal(0.0, 1.0), &device);
+    let pad = Tensor::<3>::from_data(
+        TensorData::new(
+            (0..b * l * width).map(|i| if i < l * width && i / width >= valid_frames { 9.0f32 } else { 0.0 }).collect(),
+            [b, l, width],
+        ),
+        &device,
+    );
+    let cond_pad = Tensor::<3>::from_data(
+        TensorData::new(
+            (0..b * l * CONDITION)
+                .map(|i| if i < l * CONDITION && i / CONDITION >= valid_frames { -4.0f32 } else { 0.0 })
+                .collect(),
+            [b, l, CONDITION],
+        ),
+        &device,
+    );
+    let t = [500, 20];
+    let out = |x: Tensor<3>, c: Tensor<3>| {
+        model.forward(x, &t, c, batch.valid.clone()).into_data().try_to_vec::<f32>().unwrap()
+    };
+    let a = out(x.clone(), batch.condition.clone());
+    let c = out(x + pad, batch.condition.clone() + cond_pad);
+    for f in 0..valid_frames {
+        for v in 0..width {
+            let i = f * width + v;
+            assert!((a[i] - c[i]).abs() <= 1e-5, "frame {f}: {} vs {}", a[i], c[i]);
+        }
+    }
+    assert_eq!(a[l * width..], c[l * width..], "the other sample is untouched");
+}
+
+#[test]
+fn impossible_sizes_are_refused() {
+    let config = DenoiserConfig::new(10, 4).with_latent(30).with_heads(4);
+    assert!(config.validate().unwrap_err().contains("does not divide"));
+    assert!(DenoiserConfig::new(0, 4).validate().unwrap_err().contains("input"));
+}
+
+#[test]
+fn a_tiny_model_overfits_one_sequence() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    let stage = Stage1::new(&data.embedding, data.embedding_dim, &device);
+    let w = windows(&data, &[("arctic/s01/box_use", 0)]);
+    let batch = stage.batch(&w, &device);
+    let schedule = Schedule::cosine(DIFFUSION_STEPS);
+    let mut model = tiny(&stage).init(&device).unwrap();
+    let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let weights = Stage1Weights::new();
+    let [b, l, width] = batch.x0.dims();
+    let mut losses = Vec::new();
+    for step in 0..200u64 {
+        let mut rng = data::counter_rng(&[3, step]);
+        let t: Vec<usize> = (0..b).map(|_| data::uniform(&mut rng, DIFFUSION_STEPS - 1)).collect();
+        let noise = Tensor::<3>::random([b, l, width], Distribution::Normal(0.0, 1.0), &device);
+        let loss = stage1::training_loss(&model, &stage, &batch, &schedule, &t, noise, &weights);
+        losses.push(scalar(loss.total.clone()));
+        let grads = GradientsParams::from_grads(loss.total.backward(), &model);
+        model = optimizer.step(2e-3, model, grads);
+    }
+    let first: f64 = losses[..10].iter().sum::<f64>() / 10.0;
+    let last: f64 = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    println!("stage-1 loss: first 10 steps {first:.4}, last 10 {last:.4} ({:.1}x)", first / last);
+    assert!(first / last >= 10.0, "loss {first} → {last}");
+    assert!(model.num_params() > 0);
+}
