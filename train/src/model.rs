@@ -117,7 +117,7 @@ impl Denoiser {
         let condition = self.condition_out.forward(silu(self.condition_in.forward(condition)));
         let frames_latent = self.input.forward(x_t) + condition;
         let sequence = Tensor::cat(vec![token.reshape([batch, 1, latent]), frames_latent], 1);
-        let positions = self.sinusoids.clone().slice([0..frames + 1]).reshape([1, frames + 1, latent]);
+        let positions = self.sinusoids.clone().narrow(0, 0, frames + 1).reshape([1, frames + 1, latent]);
         let sequence = self.dropout.forward(sequence + positions);
         // key padding mask: true = padded; the timestep token is never masked
         let token_valid = Tensor::<2, Bool>::from_data(TensorData::new(vec![false; batch], [batch, 1]), &device);
