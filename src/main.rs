@@ -439,8 +439,11 @@ enum Command {
     Sql(SqlArgs),
     /// Dataset statistics report, built from SQL queries (--show-sql prints them).
     Stats(StatsArgs),
-    /// Train stage 1 or stage 2 (not built yet).
-    Train,
+    /// Train a diffusion stage from a prep output (stage 1 built; stage 2 not yet).
+    Train {
+        #[command(subcommand)]
+        stage: TrainStage,
+    },
     /// Sample hands for an object trajectory from a trained run (not built yet).
     Sample,
     /// Evaluate samples (Pen, V-Contact, V-MPVPE) (not built yet).
@@ -460,6 +463,130 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum TrainStage {
+    /// Stage 1: contact and correspondence maps on the object.
+    Stage1(TrainArgs),
+    /// Stage 2: hand poses with residual guidance (not built yet).
+    Stage2,
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// TOML config (default: data/configs/stage1.toml, a tiny model on the embedded sample).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The prep output to train from (default: the config's `data`).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// The run folder (default: out/runs/stage1).
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// Train up to this many steps in all (default: the config's `steps`).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Continue the run in --run from its newest complete checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// flex (CPU, default), vulkan or cuda (builds with those features only).
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+fn device(name: &str) -> Result<burn::tensor::Device> {
+    match name {
+        "flex" => Ok(burn::tensor::Device::flex()),
+        #[cfg(feature = "vulkan")]
+        "vulkan" => Ok(burn::tensor::Device::vulkan(burn::tensor::DeviceKind::DiscreteGpu(0))),
+        #[cfg(feature = "cuda")]
+        "cuda" => Ok(burn::tensor::Device::cuda(0)),
+        "vulkan" | "cuda" => {
+            anyhow::bail!(
+                "--device {name}: this binary was built without the `{name}` feature (cargo build --release --features {name})"
+            )
+        }
+        other => anyhow::bail!("--device {other:?}: expected flex, vulkan or cuda"),
+    }
+}
+
+fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use train::run::{Progress, RunRequest, TrainConfig};
+    let config_path = args.config.clone().unwrap_or_else(|| embedded("data/configs/stage1.toml"));
+    let mut config = TrainConfig::load(&config_path)?;
+    if let Some(s) = args.steps {
+        config.steps = s;
+    }
+    let data = args.data.clone().or(config.data.clone()).ok_or_else(|| {
+        anyhow::anyhow!("no data: give --data DIR (a prep output) or set `data` in {}", config_path.display())
+    })?;
+    if !data.join("manifest.json").is_file() {
+        anyhow::bail!(
+            "{}: not a prep output (no manifest.json); run `manidext prep` first (the default config trains on out/sample)",
+            data.display()
+        );
+    }
+    let run = args.run.clone().unwrap_or_else(|| PathBuf::from("out/runs/stage1"));
+    let device = device(&args.device)?.autodiff();
+    static STOP: AtomicBool = AtomicBool::new(false);
+    ctrlc::set_handler(|| {
+        if STOP.swap(true, Ordering::SeqCst) {
+            std::process::exit(130); // a second Ctrl-C does not wait for the checkpoint
+        }
+        eprintln!("\ntrain: interrupted; writing a checkpoint (Ctrl-C again to quit at once)");
+    })?;
+    let interactive = std::io::stderr().is_terminal();
+    let bar = if interactive { ProgressBar::new(config.steps) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("stage1 {bar:40} {pos}/{len} steps  {msg}  ({elapsed} / eta {eta})")
+            .expect("progress template"),
+    );
+    let mut last_line = Instant::now();
+    let request = RunRequest {
+        config: config.clone(),
+        data: data.clone(),
+        run: run.clone(),
+        resume: args.resume,
+        device,
+        stop: &STOP,
+    };
+    let summary = train::run::train_stage1(request, &mut |event| match event {
+        Progress::Start { from, to } => {
+            bar.set_position(from);
+            eprintln!("train: stage 1 from step {from} to {to}; data {}, run {}", data.display(), run.display());
+        }
+        Progress::Step { step, total, loss, steps_per_second } => {
+            bar.set_position(step);
+            bar.set_message(format!("loss {loss:.4}  {steps_per_second:.2} steps/s"));
+            if !interactive && (last_line.elapsed().as_secs() >= 10 || step == total) {
+                let eta = (total - step) as f64 / steps_per_second.max(1e-9);
+                eprintln!("train: step {step}/{total}, loss {loss:.4}, {steps_per_second:.2} steps/s, eta {eta:.0} s");
+                last_line = Instant::now();
+            }
+        }
+        Progress::Validation { step, loss } => bar.println(format!("train: step {step}: validation loss {loss:.4}")),
+        Progress::Checkpoint { step, path } => {
+            bar.println(format!("train: step {step}: checkpoint {}", path.display()))
+        }
+        Progress::Note(n) => bar.println(format!("train: {n}")),
+    })?;
+    bar.finish_and_clear();
+    outln!(
+        "train: stage 1 {} at step {} (from {}); run in {}: run.json, metrics.parquet, checkpoints/{}",
+        if summary.interrupted { "stopped" } else { "finished" },
+        summary.last_step,
+        summary.first_step,
+        run.display(),
+        summary
+            .last_checkpoint
+            .as_ref()
+            .and_then(|p| p.file_name())
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    );
+    Ok(if summary.interrupted { ExitCode::from(130) } else { ExitCode::SUCCESS })
+}
+
 fn not_built(name: &str) -> Result<ExitCode> {
     eprintln!("manidext {name}: not built yet (planned in DESIGN.md; see the open issues)");
     Ok(ExitCode::from(2))
@@ -476,7 +603,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Embed(args) => run_embed(args),
         Command::Sql(args) => run_sql(args),
         Command::Stats(args) => run_stats(args),
-        Command::Train => not_built("train"),
+        Command::Train { stage: TrainStage::Stage1(args) } => run_train_stage1(args),
+        Command::Train { stage: TrainStage::Stage2 } => not_built("train stage2"),
         Command::Sample => not_built("sample"),
         Command::Eval => not_built("eval"),
         Command::View => not_built("view"),

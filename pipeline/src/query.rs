@@ -1,6 +1,7 @@
 //! SQL over a prep output directory (DataFusion). Tables: `frames` (the Hive-partitioned
 //! shards, so `dataset` and `split` are columns and prune files), `sequences`,
-//! `objects`, `hand_templates`, `hand_embedding`, `bps_basis`, and `skipped` (from the manifest).
+//! `objects`, `hand_templates`, `hand_embedding`, `bps_basis`, and `skipped` (from the manifest);
+//! over a training run folder, `metrics` (its `metrics.parquet`).
 //!
 //! Scalar functions for the fixed-size list columns (lists of any numeric or boolean
 //! item; NaN items, which mark an absent hand, are ignored by the aggregates):
@@ -63,16 +64,23 @@ impl Dataset {
     /// Registers the tables of the prep output at `dir`; `threads` 0 = all cores.
     pub fn open(dir: &Path, threads: usize) -> Result<Dataset, QueryError> {
         let manifest_path = dir.join(MANIFEST);
-        if !manifest_path.is_file() {
+        // a training run (run.json, metrics.parquet) has no manifest: its tables only
+        let is_run = dir.join("run.json").is_file();
+        let manifest: Option<Manifest> = if manifest_path.is_file() {
+            let text = std::fs::read(&manifest_path)
+                .map_err(|e| QueryError::Io(format!("{}: {e}", manifest_path.display())))?;
+            Some(
+                serde_json::from_slice(&text)
+                    .map_err(|e| QueryError::Io(format!("{}: not a prep manifest: {e}", manifest_path.display())))?,
+            )
+        } else if is_run {
+            None
+        } else {
             return Err(QueryError::NoOutput(format!(
-                "no prep output at {} (no {MANIFEST}); run `manidext prep` first",
+                "no prep output at {} (no {MANIFEST}) and no training run (no run.json); run `manidext prep` first",
                 dir.display()
             )));
-        }
-        let text =
-            std::fs::read(&manifest_path).map_err(|e| QueryError::Io(format!("{}: {e}", manifest_path.display())))?;
-        let manifest: Manifest = serde_json::from_slice(&text)
-            .map_err(|e| QueryError::Io(format!("{}: not a prep manifest: {e}", manifest_path.display())))?;
+        };
         let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(threads)
@@ -101,7 +109,7 @@ impl Dataset {
                 let url = format!("{}/", frames.display());
                 ctx.register_parquet("frames", &url, options).await.map_err(df)?;
             }
-            for name in ["sequences", "objects", "hand_templates", "hand_embedding", "bps_basis"] {
+            for name in ["sequences", "objects", "hand_templates", "hand_embedding", "bps_basis", "metrics"] {
                 let path = dir.join(format!("{name}.parquet"));
                 if path.is_file() {
                     ctx.register_parquet(name, path.to_string_lossy().as_ref(), ParquetReadOptions::default())
@@ -111,7 +119,9 @@ impl Dataset {
             }
             Ok::<(), QueryError>(())
         })?;
-        ctx.register_batch("skipped", skipped_batch(&manifest)).map_err(df)?;
+        if let Some(manifest) = &manifest {
+            ctx.register_batch("skipped", skipped_batch(manifest)).map_err(df)?;
+        }
         Ok(Dataset { dir, ctx, runtime })
     }
 

@@ -10,4 +10,5 @@
 pub mod data;
 pub mod diffusion;
 pub mod model;
+pub mod run;
 pub mod stage1;

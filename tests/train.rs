@@ -1,0 +1,89 @@
+//! `manidext train stage1` end to end: a prep of the sample, then a few steps at one and at
+//! two threads; the loss columns of `metrics.parquet` are bitwise the same, and `manidext
+//! sql --data RUN` reads them.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn manidext(args: &[&str], threads: &str) -> std::process::Output {
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_manidext")).args(args).env("RAYON_NUM_THREADS", threads).output().unwrap();
+    eprintln!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn losses(run: &Path) -> String {
+    let out = manidext(
+        &[
+            "sql",
+            "--data",
+            run.to_str().unwrap(),
+            "--format",
+            "csv",
+            "SELECT step, loss, loss_contact, loss_embedding, validation_loss, gradient_norm FROM metrics ORDER BY step",
+        ],
+        "2",
+    );
+    assert!(out.status.success());
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads() {
+    let dir = std::env::temp_dir().join(format!("manidext-train-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let data = dir.join("data");
+    let prep = manidext(
+        &[
+            "prep",
+            "--config",
+            repo().join("data/configs/check.toml").to_str().unwrap(),
+            "--out",
+            data.to_str().unwrap(),
+        ],
+        "2",
+    );
+    assert!(prep.status.success());
+    // the sample's stage-1 config, shortened
+    let text = std::fs::read_to_string(repo().join("data/configs/stage1.toml")).unwrap();
+    let text = text
+        .replace("steps = 100", "steps = 4")
+        .replace("checkpoint_every = 50", "checkpoint_every = 2")
+        .replace("validate_every = 25", "validate_every = 2");
+    let config = dir.join("stage1.toml");
+    std::fs::write(&config, text).unwrap();
+    let mut tables = Vec::new();
+    for threads in ["1", "2"] {
+        let run = dir.join(format!("run-{threads}"));
+        let out = manidext(
+            &[
+                "train",
+                "stage1",
+                "--config",
+                config.to_str().unwrap(),
+                "--data",
+                data.to_str().unwrap(),
+                "--run",
+                run.to_str().unwrap(),
+            ],
+            threads,
+        );
+        assert!(out.status.success());
+        assert!(String::from_utf8_lossy(&out.stdout).contains("finished at step 4"));
+        for file in ["run.json", "metrics.parquet", "checkpoints/step-0000004/model.safetensors"] {
+            assert!(run.join(file).is_file(), "{file}");
+        }
+        tables.push(losses(&run));
+    }
+    assert_eq!(tables[0].lines().filter(|l| !l.is_empty()).count(), 5, "a header and four steps: {}", tables[0]);
+    assert_eq!(tables[0], tables[1]);
+    // without a prep output: a clear error
+    let out = manidext(&["train", "stage1", "--data", dir.join("nothing").to_str().unwrap()], "2");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a prep output"));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,763 @@
+//! The training loop (TRAINING.md, Decisions): a hand-written loop on burn primitives with
+//! Adam, checkpoints written to a temporary folder and renamed (the last K and the best by
+//! validation loss kept), `--resume` from the newest complete checkpoint, validation on a
+//! fixed subset at fixed steps t, `metrics.parquet` and `run.json` in the run folder.
+//!
+//! Everything random is a function of (seed, step): the data order (the epoch plan), the
+//! diffusion steps t (drawn on the CPU), and the noise and dropout (`device.seed(mix(seed,
+//! step))` at the start of each step). A run stopped at step k and resumed therefore gives
+//! the same steps from k on as the uninterrupted run.
+
+use crate::data::{self, DataIdentity, Loader, LoaderOptions, PrepData, WindowRef};
+use crate::diffusion::{DIFFUSION_STEPS, Schedule};
+use crate::model::{Denoiser, DenoiserConfig};
+use crate::stage1::{self, CONDITION, Stage1, Stage1Weights};
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::store::{BurnpackStore, ModuleSnapshot, SafetensorsStore};
+use burn::tensor::{Bytes, Device, Distribution, Tensor};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// A training error: what and where.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("{0}")]
+    Data(#[from] data::DataError),
+    #[error("{path}: {message}")]
+    Bad { path: PathBuf, message: String },
+    #[error("config: {0}")]
+    Config(String),
+    #[error("step {step}: the {term} loss is {value}; stopped (the newest checkpoint is the last good state)")]
+    NotFinite { step: u64, term: &'static str, value: f64 },
+}
+
+pub type Result<T> = std::result::Result<T, RunError>;
+
+fn bad(path: &Path, message: impl Into<String>) -> RunError {
+    RunError::Bad { path: path.to_owned(), message: message.into() }
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> RunError + '_ {
+    move |e| bad(path, e.to_string())
+}
+
+/// The denoiser's sizes (METHOD.md §6 defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelSizes {
+    pub latent: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub feed_forward: usize,
+    pub dropout: f64,
+}
+
+impl Default for ModelSizes {
+    fn default() -> Self {
+        ModelSizes { latent: 512, layers: 4, heads: 4, feed_forward: 1024, dropout: 0.1 }
+    }
+}
+
+/// λ of stage 1's terms.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Stage1LossConfig {
+    pub contact: f64,
+    pub embedding: f64,
+}
+
+impl Default for Stage1LossConfig {
+    fn default() -> Self {
+        Stage1LossConfig { contact: 1.0, embedding: 1.0 }
+    }
+}
+
+/// A training config (TOML). Every key is optional; the defaults are METHOD.md §6's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// A prep output (relative to the config file); `--data` overrides it.
+    pub data: Option<PathBuf>,
+    pub seed: u64,
+    /// Optimiser steps of the whole run (paper: 300 000 per stage); `--steps` overrides it.
+    pub steps: u64,
+    pub batch_size: usize,
+    /// Frames per window (L).
+    pub window: usize,
+    /// Windows drawn from each training sequence per epoch.
+    pub windows_per_sequence: usize,
+    pub learning_rate: f64,
+    pub adam_epsilon: f64,
+    /// Diffusion steps of the base schedule (T).
+    pub diffusion_steps: usize,
+    pub train_split: String,
+    pub validation_split: String,
+    pub checkpoint_every: u64,
+    /// Checkpoints kept besides the best by validation loss.
+    pub keep_checkpoints: usize,
+    pub validate_every: u64,
+    /// Windows of the fixed validation subset.
+    pub validation_windows: usize,
+    /// The fixed diffusion steps the validation loss is taken at (cycled over the windows).
+    pub validation_t: Vec<usize>,
+    pub loader_workers: usize,
+    pub prefetch: usize,
+    pub cache_mb: usize,
+    pub model: ModelSizes,
+    pub loss: Stage1LossConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            data: None,
+            seed: 0,
+            steps: 300_000,
+            batch_size: 32,
+            window: 120,
+            windows_per_sequence: 1,
+            learning_rate: 1e-4,
+            adam_epsilon: 1e-8,
+            diffusion_steps: DIFFUSION_STEPS,
+            train_split: "train".into(),
+            validation_split: "val".into(),
+            checkpoint_every: 10_000,
+            keep_checkpoints: 3,
+            validate_every: 5_000,
+            validation_windows: 64,
+            validation_t: vec![10, 100, 500, 900],
+            loader_workers: 2,
+            prefetch: 4,
+            cache_mb: 2048,
+            model: ModelSizes::default(),
+            loss: Stage1LossConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a TOML file (unknown keys are errors); `data` is resolved against its folder.
+    pub fn load(path: &Path) -> Result<TrainConfig> {
+        let text = std::fs::read_to_string(path).map_err(io(path))?;
+        let mut config: TrainConfig = toml::from_str(&text).map_err(|e| bad(path, e.to_string()))?;
+        if let Some(d) = &config.data
+            && d.is_relative()
+        {
+            config.data = Some(path.parent().unwrap_or(Path::new(".")).join(d));
+        }
+        Ok(config)
+    }
+
+    /// Refuses impossible settings, naming the key.
+    pub fn validate(&self) -> Result<()> {
+        let fail = |m: String| Err(RunError::Config(m));
+        for (name, value) in [
+            ("batch_size", self.batch_size),
+            ("window", self.window),
+            ("windows_per_sequence", self.windows_per_sequence),
+            ("keep_checkpoints", self.keep_checkpoints),
+            ("validation_windows", self.validation_windows),
+        ] {
+            if value == 0 {
+                return fail(format!("{name} must be positive"));
+            }
+        }
+        if self.checkpoint_every == 0 || self.validate_every == 0 {
+            return fail("checkpoint_every and validate_every must be positive".into());
+        }
+        if self.diffusion_steps < 2 {
+            return fail("diffusion_steps must be at least 2".into());
+        }
+        if let Some(t) = self.validation_t.iter().find(|&&t| t >= self.diffusion_steps) {
+            return fail(format!("validation_t holds {t}, beyond diffusion_steps = {}", self.diffusion_steps));
+        }
+        if self.validation_t.is_empty() {
+            return fail("validation_t must name at least one step".into());
+        }
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.learning_rate) || !positive(self.adam_epsilon) {
+            return fail("learning_rate and adam_epsilon must be positive".into());
+        }
+        self.denoiser(1).validate().map_err(RunError::Config)
+    }
+
+    fn denoiser(&self, dim: usize) -> DenoiserConfig {
+        DenoiserConfig::new(stage1::target_width(dim), CONDITION)
+            .with_latent(self.model.latent)
+            .with_layers(self.model.layers)
+            .with_heads(self.model.heads)
+            .with_feed_forward(self.model.feed_forward)
+            .with_dropout(self.model.dropout)
+            .with_positions(self.diffusion_steps.max(self.window + 1) + 1)
+    }
+
+    /// Hash of what shapes the run (not `data`, `steps`, or the loader's threads and cache).
+    pub fn hash(&self) -> String {
+        let mut shaping = self.clone();
+        shaping.data = None;
+        shaping.steps = 0;
+        shaping.loader_workers = 0;
+        shaping.prefetch = 0;
+        shaping.cache_mb = 0;
+        hex(&Sha256::digest(serde_json::to_vec(&shaping).expect("config serialises")))
+    }
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// `run.json`: what the run is.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub stage: String,
+    pub config: TrainConfig,
+    pub config_hash: String,
+    pub data: DataIdentity,
+    pub seed: u64,
+}
+
+/// `state.json` of a checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointState {
+    pub step: u64,
+    pub epoch: u64,
+    pub batch: u64,
+    pub seed: u64,
+    pub config_hash: String,
+    pub manifest_sha256: String,
+    pub validation_loss: Option<f64>,
+    /// File name → sha256: a checkpoint whose files do not match is refused.
+    pub files: Vec<(String, String)>,
+}
+
+/// One row of `metrics.parquet`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricRow {
+    pub step: u64,
+    pub loss: f32,
+    pub loss_contact: f32,
+    pub loss_embedding: f32,
+    pub validation_loss: Option<f32>,
+    pub learning_rate: f32,
+    pub gradient_norm: f32,
+    pub steps_per_second: f32,
+    pub wall_seconds: f32,
+}
+
+/// Progress events for the CLI.
+pub enum Progress<'a> {
+    Start { from: u64, to: u64 },
+    Step { step: u64, total: u64, loss: f64, steps_per_second: f64 },
+    Validation { step: u64, loss: f64 },
+    Checkpoint { step: u64, path: &'a Path },
+    Note(&'a str),
+}
+
+/// What to run.
+pub struct RunRequest<'a> {
+    pub config: TrainConfig,
+    pub data: PathBuf,
+    pub run: PathBuf,
+    pub resume: bool,
+    pub device: Device,
+    /// Set (by Ctrl-C): a checkpoint is written and the run returns.
+    pub stop: &'a AtomicBool,
+}
+
+/// How the run ended.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunSummary {
+    pub first_step: u64,
+    pub last_step: u64,
+    pub interrupted: bool,
+    pub last_checkpoint: Option<PathBuf>,
+}
+
+const CHECKPOINTS: &str = "checkpoints";
+const RUN_JSON: &str = "run.json";
+const METRICS: &str = "metrics.parquet";
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    pipeline::prep::sink::write_atomic(path, bytes).map_err(|e| bad(path, e.to_string()))
+}
+
+fn sha256(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+/// The batches of `epoch` (full batches only): global step s is batch s % per_epoch of
+/// epoch s / per_epoch.
+fn epoch_batches(config: &TrainConfig, data: &PrepData, chosen: &[usize], epoch: u64) -> Vec<Vec<WindowRef>> {
+    let plan = data::epoch_plan(
+        config.seed,
+        epoch,
+        chosen,
+        |s| data.sequences[s].frames,
+        config.windows_per_sequence,
+        config.window,
+    );
+    plan.chunks_exact(config.batch_size).map(|c| c.to_vec()).collect()
+}
+
+/// The sum of squared gradients over every parameter, square-rooted (global L2 norm).
+fn gradient_norm(model: &Denoiser, grads: &GradientsParams) -> f64 {
+    struct Norm<'a> {
+        grads: &'a GradientsParams,
+        sum: f64,
+    }
+    impl burn::module::ModuleVisitor for Norm<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                let s = g.powi_scalar(2).sum().into_data().try_to_vec::<f32>().map(|v| v[0]).unwrap_or(f32::NAN);
+                self.sum += f64::from(s);
+            }
+        }
+    }
+    let mut visitor = Norm { grads, sum: 0.0 };
+    model.visit(&mut visitor);
+    visitor.sum.sqrt()
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    t.into_data().try_to_vec::<f32>().map(|v| f64::from(v[0])).unwrap_or(f64::NAN)
+}
+
+/// Mixes a seed with a step for the device generator.
+fn mix(seed: u64, step: u64) -> u64 {
+    data::counter_rng(&[seed, step, 0x5eed]).next_u64()
+}
+
+/// Trains stage 1 from `request`, reporting through `progress`.
+pub fn train_stage1(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'_>)) -> Result<RunSummary> {
+    let RunRequest { config, data: data_dir, run, resume, device, stop } = request;
+    config.validate()?;
+    let data = Arc::new(PrepData::open(&data_dir)?);
+    let record = RunRecord {
+        stage: "stage1".into(),
+        config_hash: config.hash(),
+        config: config.clone(),
+        data: data.identity.clone(),
+        seed: config.seed,
+    };
+    // the run folder: a fresh one, or the same run resumed; nothing is overwritten otherwise
+    let run_json = run.join(RUN_JSON);
+    let resume_from = if resume {
+        let text = std::fs::read(&run_json).map_err(|_| bad(&run, "no run to resume here (run.json is missing)"))?;
+        let old: RunRecord = serde_json::from_slice(&text).map_err(|e| bad(&run_json, e.to_string()))?;
+        if old.config_hash != record.config_hash {
+            return Err(bad(
+                &run_json,
+                "the run was started with another config (its hash differs); use another --run",
+            ));
+        }
+        data.check_identity(&old.data)?;
+        newest_checkpoint(&run)?
+    } else {
+        if run_json.exists() || run.join(CHECKPOINTS).exists() {
+            return Err(bad(&run, "already holds a run: give --resume to continue it, or another --run"));
+        }
+        None
+    };
+    std::fs::create_dir_all(run.join(CHECKPOINTS)).map_err(io(&run))?;
+    if resume_from.is_none() {
+        write_atomic(&run_json, &serde_json::to_vec_pretty(&record).expect("record serialises"))?;
+    }
+
+    // the data order, the model, the optimiser
+    let chosen = data.split(&config.train_split)?;
+    let windows_per_epoch = (chosen.len() * config.windows_per_sequence) as u64;
+    let per_epoch = windows_per_epoch / config.batch_size as u64;
+    if per_epoch == 0 {
+        return Err(RunError::Config(format!(
+            "batch_size {} is more than the {windows_per_epoch} windows of an epoch ({} sequences × \
+             windows_per_sequence {}): lower batch_size or raise windows_per_sequence",
+            config.batch_size,
+            chosen.len(),
+            config.windows_per_sequence
+        )));
+    }
+    let validation = data.split(&config.validation_split)?;
+    let schedule = Schedule::cosine(config.diffusion_steps);
+    let stage = Stage1::new(&data.embedding, data.embedding_dim, &device);
+    let inner = device.clone().inner();
+    let stage_valid = Stage1::new(&data.embedding, data.embedding_dim, &inner);
+    let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
+    // the initial weights come from the device generator: seeded first
+    device.seed(mix(config.seed, u64::MAX - 1));
+    let mut model = config.denoiser(data.embedding_dim).init(&device).map_err(RunError::Config)?;
+    let mut optimizer = AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init();
+    let mut metrics: Vec<MetricRow> = Vec::new();
+    let mut first_step = 0u64;
+    let mut best: Option<f64> = None;
+    if let Some(dir) = &resume_from {
+        let (state, loaded, optim_bytes) = load_checkpoint(dir, &record, model)?;
+        model = loaded;
+        optimizer = optimizer
+            .from_bytes(Bytes::from_bytes_vec(optim_bytes))
+            .map_err(|e| bad(dir, format!("optim.bpk: {e:?}")))?;
+        first_step = state.step;
+        metrics = read_metrics(&run.join(METRICS))?.into_iter().filter(|m| m.step < first_step).collect();
+        best = all_checkpoints(&run)?.iter().filter_map(|(_, s)| s.validation_loss).min_by(f64::total_cmp);
+        progress(Progress::Note(&format!("resumed from {} (step {first_step})", dir.display())));
+    }
+    let total = config.steps;
+    progress(Progress::Start { from: first_step, to: total });
+    let loader_options = LoaderOptions {
+        length: config.window,
+        workers: config.loader_workers,
+        prefetch: config.prefetch,
+        cache_bytes: config.cache_mb << 20,
+    };
+    let columns: Vec<String> = stage1::COLUMNS.iter().map(|c| c.to_string()).collect();
+    // the fixed validation subset and its fixed steps
+    let validation_refs: Vec<WindowRef> = data::epoch_plan(
+        config.seed ^ 0x7661_6c69_6461_7465,
+        0,
+        &validation,
+        |s| data.sequences[s].frames,
+        config.validation_windows.div_ceil(validation.len()),
+        config.window,
+    )
+    .into_iter()
+    .take(config.validation_windows)
+    .collect();
+    let validation_batches: Vec<Vec<WindowRef>> =
+        validation_refs.chunks(config.batch_size).map(|c| c.to_vec()).collect();
+
+    let started = Instant::now();
+    let mut last_checkpoint = resume_from.clone();
+    let mut step = first_step;
+    let mut interrupted = false;
+    let mut epoch = step / per_epoch;
+    let mut loader = Loader::new(
+        data.clone(),
+        columns.clone(),
+        epoch_batches(&config, &data, &chosen, epoch).split_off((step % per_epoch) as usize),
+        &loader_options,
+    );
+    let mut validation_loss: Option<f64> = None;
+    while step < total {
+        if stop.load(Ordering::SeqCst) {
+            interrupted = true;
+            break;
+        }
+        let batch = match loader.next() {
+            Some(b) => b?,
+            None => {
+                epoch += 1;
+                loader = Loader::new(
+                    data.clone(),
+                    columns.clone(),
+                    epoch_batches(&config, &data, &chosen, epoch),
+                    &loader_options,
+                );
+                continue;
+            }
+        };
+        device.seed(mix(config.seed, step));
+        let mut rng = data::counter_rng(&[config.seed, step, 0x7]);
+        let t: Vec<usize> =
+            (0..batch.windows.len()).map(|_| data::uniform(&mut rng, config.diffusion_steps - 1)).collect();
+        let tensors = stage.batch(&batch.windows, &device);
+        let noise = Tensor::<3>::random(tensors.x0.dims(), Distribution::Normal(0.0, 1.0), &device);
+        let loss = stage1::training_loss(&model, &stage, &tensors, &schedule, &t, noise, &weights);
+        let (total_loss, contact, embedding) =
+            (scalar(loss.total.clone()), scalar(loss.contact.clone()), scalar(loss.embedding.clone()));
+        for (term, value) in [("total", total_loss), ("contact", contact), ("embedding", embedding)] {
+            if !value.is_finite() {
+                return Err(RunError::NotFinite { step, term, value });
+            }
+        }
+        let grads = GradientsParams::from_grads(loss.total.backward(), &model);
+        let norm = gradient_norm(&model, &grads);
+        model = optimizer.step(config.learning_rate, model, grads);
+        step += 1;
+        let done = step - first_step;
+        let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        if step.is_multiple_of(config.validate_every) || step == total {
+            let v = validate(&model, &stage_valid, &schedule, &config, &data, &validation_batches, &inner, &columns)?;
+            validation_loss = Some(v);
+            progress(Progress::Validation { step, loss: v });
+        }
+        metrics.push(MetricRow {
+            step: step - 1,
+            loss: total_loss as f32,
+            loss_contact: contact as f32,
+            loss_embedding: embedding as f32,
+            validation_loss: validation_loss.take().map(|v| v as f32),
+            learning_rate: config.learning_rate as f32,
+            gradient_norm: norm as f32,
+            steps_per_second: rate as f32,
+            wall_seconds: started.elapsed().as_secs_f32(),
+        });
+        progress(Progress::Step { step, total, loss: total_loss, steps_per_second: rate });
+        if step.is_multiple_of(config.checkpoint_every) || step == total {
+            let v = metrics.last().and_then(|m| m.validation_loss).map(f64::from);
+            let dir = save_checkpoint(&run, &record, step, epoch, step % per_epoch, v, &model, &optimizer, &metrics)?;
+            if let Some(v) = v {
+                best = Some(best.map_or(v, |b| b.min(v)));
+            }
+            prune(&run, config.keep_checkpoints, best)?;
+            progress(Progress::Checkpoint { step, path: &dir });
+            last_checkpoint = Some(dir);
+        }
+    }
+    if interrupted && last_checkpoint.as_ref().is_none_or(|c| !c.ends_with(checkpoint_name(step))) {
+        let dir = save_checkpoint(&run, &record, step, epoch, step % per_epoch, None, &model, &optimizer, &metrics)?;
+        prune(&run, config.keep_checkpoints, best)?;
+        progress(Progress::Checkpoint { step, path: &dir });
+        last_checkpoint = Some(dir);
+    }
+    Ok(RunSummary { first_step, last_step: step, interrupted, last_checkpoint })
+}
+
+/// The validation loss: the fixed windows at the fixed steps, fixed noise, no dropout.
+#[allow(clippy::too_many_arguments)]
+fn validate(
+    model: &Denoiser,
+    stage: &Stage1,
+    schedule: &Schedule,
+    config: &TrainConfig,
+    data: &Arc<PrepData>,
+    batches: &[Vec<WindowRef>],
+    device: &Device,
+    columns: &[String],
+) -> Result<f64> {
+    let model = model.valid();
+    let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
+    let options = LoaderOptions { length: config.window, workers: 1, prefetch: 1, cache_bytes: 0 };
+    let mut sum = 0.0;
+    let mut count = 0usize;
+    device.seed(mix(config.seed, u64::MAX));
+    let mut position = 0usize;
+    for batch in Loader::new(data.clone(), columns.to_vec(), batches.to_vec(), &options) {
+        let batch = batch?;
+        let t: Vec<usize> =
+            (0..batch.windows.len()).map(|i| config.validation_t[(position + i) % config.validation_t.len()]).collect();
+        position += batch.windows.len();
+        let tensors = stage.batch(&batch.windows, device);
+        let noise = Tensor::<3>::random(tensors.x0.dims(), Distribution::Normal(0.0, 1.0), device);
+        let loss = stage1::training_loss(&model, stage, &tensors, schedule, &t, noise, &weights);
+        sum += scalar(loss.total) * batch.windows.len() as f64;
+        count += batch.windows.len();
+    }
+    Ok(sum / count.max(1) as f64)
+}
+
+fn checkpoint_name(step: u64) -> String {
+    format!("step-{step:07}")
+}
+
+/// Writes `checkpoints/step-NNNNNNN/` through a `.tmp` folder, and `metrics.parquet`.
+#[allow(clippy::too_many_arguments)]
+fn save_checkpoint(
+    run: &Path,
+    record: &RunRecord,
+    step: u64,
+    epoch: u64,
+    batch: u64,
+    validation_loss: Option<f64>,
+    model: &Denoiser,
+    optimizer: &burn::optim::ModuleOptimizer,
+    metrics: &[MetricRow],
+) -> Result<PathBuf> {
+    let final_dir = run.join(CHECKPOINTS).join(checkpoint_name(step));
+    let tmp = run.join(CHECKPOINTS).join(format!("{}.tmp", checkpoint_name(step)));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let mut pack = BurnpackStore::from_bytes(None);
+    model.save_into(&mut pack).map_err(|e| bad(&tmp, format!("model.bpk: {e:?}")))?;
+    let model_bytes: Vec<u8> = pack.get_bytes().map_err(|e| bad(&tmp, format!("model.bpk: {e:?}")))?.to_vec();
+    let optim_bytes: Vec<u8> = optimizer.into_bytes().map_err(|e| bad(&tmp, format!("optim.bpk: {e:?}")))?.to_vec();
+    let mut safetensors = SafetensorsStore::from_bytes(None);
+    model.save_into(&mut safetensors).map_err(|e| bad(&tmp, format!("model.safetensors: {e:?}")))?;
+    let safetensor_bytes = safetensors.get_bytes().map_err(|e| bad(&tmp, format!("model.safetensors: {e:?}")))?;
+    let mut files = Vec::new();
+    for (name, bytes) in
+        [("model.bpk", &model_bytes), ("optim.bpk", &optim_bytes), ("model.safetensors", &safetensor_bytes)]
+    {
+        write_atomic(&tmp.join(name), bytes)?;
+        files.push((name.to_owned(), sha256(bytes)));
+    }
+    let state = CheckpointState {
+        step,
+        epoch,
+        batch,
+        seed: record.seed,
+        config_hash: record.config_hash.clone(),
+        manifest_sha256: record.data.manifest_sha256.clone(),
+        validation_loss,
+        files,
+    };
+    write_atomic(&tmp.join("state.json"), &serde_json::to_vec_pretty(&state).expect("state serialises"))?;
+    let _ = std::fs::remove_dir_all(&final_dir);
+    std::fs::rename(&tmp, &final_dir).map_err(io(&final_dir))?;
+    write_metrics(&run.join(METRICS), metrics)?;
+    Ok(final_dir)
+}
+
+/// Every complete checkpoint (a `state.json` that parses), by step.
+fn all_checkpoints(run: &Path) -> Result<Vec<(PathBuf, CheckpointState)>> {
+    let dir = run.join(CHECKPOINTS);
+    let mut found = Vec::new();
+    if !dir.is_dir() {
+        return Ok(found);
+    }
+    for entry in std::fs::read_dir(&dir).map_err(io(&dir))? {
+        let path = entry.map_err(io(&dir))?.path();
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_owned();
+        if !name.starts_with("step-") || name.ends_with(".tmp") {
+            continue;
+        }
+        if let Ok(text) = std::fs::read(path.join("state.json"))
+            && let Ok(state) = serde_json::from_slice::<CheckpointState>(&text)
+        {
+            found.push((path, state));
+        }
+    }
+    found.sort_by_key(|(_, s)| s.step);
+    Ok(found)
+}
+
+fn newest_checkpoint(run: &Path) -> Result<Option<PathBuf>> {
+    Ok(all_checkpoints(run)?.pop().map(|(p, _)| p))
+}
+
+/// Keeps the newest `keep` checkpoints and the best by validation loss.
+fn prune(run: &Path, keep: usize, best: Option<f64>) -> Result<()> {
+    let all = all_checkpoints(run)?;
+    let best_step = all
+        .iter()
+        .filter(|(_, s)| s.validation_loss.is_some() && s.validation_loss == best)
+        .map(|(_, s)| s.step)
+        .next();
+    let cut = all.len().saturating_sub(keep);
+    for (path, state) in &all[..cut] {
+        if Some(state.step) != best_step {
+            std::fs::remove_dir_all(path).map_err(io(path))?;
+        }
+    }
+    Ok(())
+}
+
+/// Loads a checkpoint after checking every file against `state.json`'s checksums.
+fn load_checkpoint(
+    dir: &Path,
+    record: &RunRecord,
+    mut model: Denoiser,
+) -> Result<(CheckpointState, Denoiser, Vec<u8>)> {
+    let state_path = dir.join("state.json");
+    let text = std::fs::read(&state_path).map_err(io(&state_path))?;
+    let state: CheckpointState = serde_json::from_slice(&text).map_err(|e| bad(&state_path, e.to_string()))?;
+    if state.config_hash != record.config_hash || state.manifest_sha256 != record.data.manifest_sha256 {
+        return Err(bad(&state_path, "the checkpoint belongs to another config or data"));
+    }
+    let mut contents = std::collections::BTreeMap::new();
+    for (name, hash) in &state.files {
+        let path = dir.join(name);
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        if sha256(&bytes) != *hash {
+            return Err(bad(&path, "corrupted or truncated (its sha256 differs from state.json's); not loaded"));
+        }
+        contents.insert(name.clone(), bytes);
+    }
+    let (Some(model_bytes), Some(optim_bytes)) = (contents.remove("model.bpk"), contents.remove("optim.bpk")) else {
+        return Err(bad(dir, "model.bpk or optim.bpk is missing"));
+    };
+    let mut pack = BurnpackStore::from_bytes(Some(Bytes::from_bytes_vec(model_bytes)));
+    model.load_from(&mut pack).map_err(|e| bad(&dir.join("model.bpk"), format!("{e:?}")))?;
+    Ok((state, model, optim_bytes))
+}
+
+fn write_metrics(path: &Path, rows: &[MetricRow]) -> Result<()> {
+    use arrow_array::{ArrayRef, Float32Array, RecordBatch, UInt64Array};
+    use arrow_schema::{DataType, Field, Schema};
+    let f = |name: &str, nullable| Field::new(name, DataType::Float32, nullable);
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("step", DataType::UInt64, false),
+        f("loss", false),
+        f("loss_contact", false),
+        f("loss_embedding", false),
+        f("validation_loss", true),
+        f("learning_rate", false),
+        f("gradient_norm", false),
+        f("steps_per_second", false),
+        f("wall_seconds", false),
+    ]));
+    let col =
+        |g: &dyn Fn(&MetricRow) -> f32| -> ArrayRef { Arc::new(Float32Array::from_iter_values(rows.iter().map(g))) };
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.step))),
+        col(&|r| r.loss),
+        col(&|r| r.loss_contact),
+        col(&|r| r.loss_embedding),
+        Arc::new(Float32Array::from_iter(rows.iter().map(|r| r.validation_loss))),
+        col(&|r| r.learning_rate),
+        col(&|r| r.gradient_norm),
+        col(&|r| r.steps_per_second),
+        col(&|r| r.wall_seconds),
+    ];
+    let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| bad(path, e.to_string()))?;
+    let mut bytes = Vec::new();
+    let mut writer =
+        parquet::arrow::ArrowWriter::try_new(&mut bytes, schema, None).map_err(|e| bad(path, e.to_string()))?;
+    writer.write(&batch).map_err(|e| bad(path, e.to_string()))?;
+    writer.close().map_err(|e| bad(path, e.to_string()))?;
+    write_atomic(path, &bytes)
+}
+
+/// Reads `metrics.parquet` back (for a resume).
+pub fn read_metrics(path: &Path) -> Result<Vec<MetricRow>> {
+    use arrow_array::{Array, Float32Array, UInt64Array};
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let file = std::fs::File::open(path).map_err(io(path))?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| bad(path, e.to_string()))?;
+    let mut rows = Vec::new();
+    for batch in reader {
+        let batch = batch.map_err(|e| bad(path, e.to_string()))?;
+        let f = |name: &str| -> Result<Float32Array> {
+            batch
+                .column_by_name(name)
+                .and_then(|c| c.as_any().downcast_ref::<Float32Array>().cloned())
+                .ok_or_else(|| bad(path, format!("no f32 column {name}")))
+        };
+        let steps = batch
+            .column_by_name("step")
+            .and_then(|c| c.as_any().downcast_ref::<UInt64Array>().cloned())
+            .ok_or_else(|| bad(path, "no step column"))?;
+        let (loss, contact, embedding, validation, lr, norm, rate, wall) = (
+            f("loss")?,
+            f("loss_contact")?,
+            f("loss_embedding")?,
+            f("validation_loss")?,
+            f("learning_rate")?,
+            f("gradient_norm")?,
+            f("steps_per_second")?,
+            f("wall_seconds")?,
+        );
+        for r in 0..batch.num_rows() {
+            rows.push(MetricRow {
+                step: steps.value(r),
+                loss: loss.value(r),
+                loss_contact: contact.value(r),
+                loss_embedding: embedding.value(r),
+                validation_loss: validation.is_valid(r).then(|| validation.value(r)),
+                learning_rate: lr.value(r),
+                gradient_norm: norm.value(r),
+                steps_per_second: rate.value(r),
+                wall_seconds: wall.value(r),
+            });
+        }
+    }
+    Ok(rows)
+}

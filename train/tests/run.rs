@@ -1,0 +1,140 @@
+//! The training loop on a tiny model and the sample: the same config, seed and data give
+//! bitwise the same loss columns (whatever the loader's worker count), a run stopped at a
+//! checkpoint and resumed equals the uninterrupted run, and bad starts are refused with
+//! nothing overwritten.
+
+mod common;
+
+use burn::tensor::Device;
+use common::prepared;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::AtomicBool;
+use train::run::{self, RunRequest, TrainConfig};
+
+fn tiny() -> TrainConfig {
+    let mut c = TrainConfig { steps: 12, batch_size: 2, windows_per_sequence: 1, ..TrainConfig::default() };
+    c.learning_rate = 1e-3;
+    c.validation_split = "test".into();
+    c.checkpoint_every = 4;
+    c.validate_every = 4;
+    c.validation_windows = 2;
+    c.keep_checkpoints = 2;
+    c.model.latent = 16;
+    c.model.layers = 1;
+    c.model.heads = 2;
+    c.model.feed_forward = 32;
+    c
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("manidext-run-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// The device generator is shared by the tests of this binary, which run in parallel:
+/// one run at a time.
+static DEVICE: Mutex<()> = Mutex::new(());
+
+fn train(config: TrainConfig, run_dir: &Path, resume: bool) -> run::Result<run::RunSummary> {
+    let _one_at_a_time = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
+    let stop = AtomicBool::new(false);
+    let request = RunRequest {
+        config,
+        data: prepared(),
+        run: run_dir.to_owned(),
+        resume,
+        device: Device::flex().autodiff(),
+        stop: &stop,
+    };
+    run::train_stage1(request, &mut |_| {})
+}
+
+fn losses(run_dir: &Path) -> Vec<(u64, f32, f32, f32, Option<f32>)> {
+    run::read_metrics(&run_dir.join("metrics.parquet"))
+        .unwrap()
+        .into_iter()
+        .map(|m| (m.step, m.loss, m.loss_contact, m.loss_embedding, m.validation_loss))
+        .collect()
+}
+
+#[test]
+fn runs_are_reproducible_and_a_resumed_run_equals_the_uninterrupted_one() {
+    let whole = temp("whole");
+    let summary = train(tiny(), &whole, false).unwrap();
+    assert_eq!((summary.first_step, summary.last_step), (0, 12));
+    let reference = losses(&whole);
+    assert_eq!(reference.len(), 12);
+    assert!(reference.iter().all(|r| r.1.is_finite()));
+    assert_eq!(reference.iter().filter(|r| r.4.is_some()).count(), 3, "validation at steps 4, 8, 12");
+    // the same again, with another loader worker count: bitwise the same losses
+    let again = temp("again");
+    train(TrainConfig { loader_workers: 3, prefetch: 1, ..tiny() }, &again, false).unwrap();
+    assert_eq!(losses(&again), reference);
+    // stopped at step 8, resumed to 12
+    let parts = temp("parts");
+    train(TrainConfig { steps: 8, ..tiny() }, &parts, false).unwrap();
+    assert_eq!(losses(&parts), reference[..8]);
+    let resumed = train(tiny(), &parts, true).unwrap();
+    assert_eq!((resumed.first_step, resumed.last_step), (8, 12));
+    assert_eq!(losses(&parts), reference, "resumed = uninterrupted, from step 8 on");
+    // the checkpoints: the last two and the best by validation loss
+    let kept: Vec<String> = std::fs::read_dir(parts.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(kept.contains(&"step-0000012".to_owned()) && kept.contains(&"step-0000008".to_owned()), "{kept:?}");
+    assert!(kept.len() <= 3, "{kept:?}");
+    for name in ["model.bpk", "optim.bpk", "model.safetensors", "state.json"] {
+        assert!(parts.join("checkpoints/step-0000012").join(name).is_file(), "{name}");
+    }
+    for dir in [whole, again, parts] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
+
+#[test]
+fn bad_starts_are_refused_and_nothing_is_overwritten() {
+    let dir = temp("bad");
+    train(TrainConfig { steps: 4, ..tiny() }, &dir, false).unwrap();
+    let metrics_before = std::fs::read(dir.join("metrics.parquet")).unwrap();
+    // a fresh start over an existing run
+    let text = train(tiny(), &dir, false).unwrap_err().to_string();
+    assert!(text.contains("already holds a run"), "{text}");
+    // a resume with another config
+    let text = train(TrainConfig { seed: 9, ..tiny() }, &dir, true).unwrap_err().to_string();
+    assert!(text.contains("another config"), "{text}");
+    // a truncated checkpoint is detected, not loaded half
+    let model = dir.join("checkpoints/step-0000004/model.bpk");
+    let bytes = std::fs::read(&model).unwrap();
+    std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
+    let text = train(tiny(), &dir, true).unwrap_err().to_string();
+    assert!(text.contains("corrupted") && text.contains("model.bpk"), "{text}");
+    assert_eq!(std::fs::read(dir.join("metrics.parquet")).unwrap(), metrics_before);
+    assert!(!dir.join("checkpoints/step-0000008").exists());
+    // impossible sizes and unknown keys
+    let mut heads = tiny();
+    heads.model.heads = 3;
+    let text = train(heads, &temp("heads"), false).unwrap_err().to_string();
+    assert!(text.contains("does not divide"), "{text}");
+    let config = temp("unknown").with_extension("toml");
+    std::fs::write(&config, "steps = 3\nlearning_rat = 0.1\n").unwrap();
+    let text = TrainConfig::load(&config).unwrap_err().to_string();
+    assert!(text.contains("learning_rat"), "{text}");
+    // a split with no sequences
+    let text =
+        train(TrainConfig { validation_split: "val".into(), ..tiny() }, &temp("split"), false).unwrap_err().to_string();
+    assert!(text.contains("no sequence in split"), "{text}");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn a_loss_that_is_not_finite_stops_the_run_with_its_step() {
+    let dir = temp("nan");
+    let config = TrainConfig { learning_rate: 1e30, steps: 40, checkpoint_every: 1000, ..tiny() };
+    let text = train(config, &dir, false).unwrap_err().to_string();
+    assert!(text.contains("loss is") && text.contains("step "), "{text}");
+    assert!(!dir.join("metrics.parquet").exists(), "nothing newer than the last good checkpoint (none)");
+    let _ = std::fs::remove_dir_all(dir);
+}
