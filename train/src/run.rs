@@ -26,7 +26,7 @@ use std::time::Instant;
 /// A training error: what and where.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
-    #[error("{0}")]
+    #[error(transparent)]
     Data(#[from] data::DataError),
     #[error("{path}: {message}")]
     Bad { path: PathBuf, message: String },

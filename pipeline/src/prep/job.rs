@@ -113,7 +113,9 @@ pub struct Manifest {
     pub embedding_hash: String,
     /// `HandModels::content_hash` of both hands (the left-hand fix applied when asked).
     pub hand_model_hash: String,
-    /// `hand_templates.parquet`: template id → sha256 of its f32 vertices.
+    /// `hand_templates.parquet`: template id → sha256 of its f32 vertices (absent in
+    /// outputs before schema 0.3.0, which a reader then refuses by their version).
+    #[serde(default)]
     pub hand_templates: BTreeMap<String, String>,
     pub bps_basis: BTreeMap<String, String>,
     pub shard_of: Option<String>,
