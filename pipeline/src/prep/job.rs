@@ -721,6 +721,10 @@ fn write_tables(config: &PrepConfig, plan: &Plan, journal: &Journal, out: &Path)
             }
             for (side, file) in ["left", "right"].iter().zip(&s.hand_template_files) {
                 let (Some(file), Some(id)) = (file, template_id(s, side)) else { continue };
+                // a subject's sequences share their template file: read it once
+                if templates.get(&id).is_some_and(|known| known.source == *file) {
+                    continue;
+                }
                 let template = super::tables::HandTemplate::load(&s.dataset, &s.subject, side, Path::new(file))?;
                 match templates.get(&id) {
                     Some(known) if known.sha256 != template.sha256 => {
