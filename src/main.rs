@@ -493,22 +493,6 @@ struct TrainArgs {
     device: String,
 }
 
-fn device(name: &str) -> Result<burn::tensor::Device> {
-    match name {
-        "flex" => Ok(burn::tensor::Device::flex()),
-        #[cfg(feature = "vulkan")]
-        "vulkan" => Ok(burn::tensor::Device::vulkan(burn::tensor::DeviceKind::DiscreteGpu(0))),
-        #[cfg(feature = "cuda")]
-        "cuda" => Ok(burn::tensor::Device::cuda(0)),
-        "vulkan" | "cuda" => {
-            anyhow::bail!(
-                "--device {name}: this binary was built without the `{name}` feature (cargo build --release --features {name})"
-            )
-        }
-        other => anyhow::bail!("--device {other:?}: expected flex, vulkan or cuda"),
-    }
-}
-
 fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
     use std::sync::atomic::{AtomicBool, Ordering};
     use train::run::{Progress, RunRequest, TrainConfig};
@@ -527,7 +511,7 @@ fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
         );
     }
     let run = args.run.clone().unwrap_or_else(|| PathBuf::from("out/runs/stage1"));
-    let device = device(&args.device)?.autodiff();
+    let device = train::device::open(&args.device).map_err(anyhow::Error::msg)?.autodiff();
     static STOP: AtomicBool = AtomicBool::new(false);
     ctrlc::set_handler(|| {
         if STOP.swap(true, Ordering::SeqCst) {

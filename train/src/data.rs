@@ -18,7 +18,7 @@ use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection, RowSelector};
 use pipeline::geometry::rng::SplitMix64;
 use pipeline::prep::job::{MANIFEST, Manifest};
-use schemas::tables::{bps_basis, frames, sequences};
+use schemas::tables::{bps_basis, frames, hand_templates, sequences};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
@@ -66,6 +66,9 @@ pub struct SequenceEntry {
     pub row_group: usize,
     /// Row of the sequence's first frame in the shard.
     pub first_row: u64,
+    /// Per hand (left, right): the id in [`PrepData::templates`] of the personalised template
+    /// the hand is posed with; None: the hand model's own `v_template`.
+    pub hand_template: [Option<String>; 2],
 }
 
 /// A prep output opened for training.
@@ -80,6 +83,11 @@ pub struct PrepData {
     pub embedding_dim: usize,
     /// Dataset → 512 × 3 basis points.
     pub bases: BTreeMap<String, Vec<f32>>,
+    /// `hand_templates.parquet`: template id → 778 × 3 vertices (checked against the
+    /// manifest's hashes).
+    pub templates: BTreeMap<String, Vec<f32>>,
+    /// The manifest as written by prep (its config: contact σ, hand model, ...).
+    pub manifest: Manifest,
 }
 
 fn read_batches(path: &Path) -> Result<(Vec<RecordBatch>, HashMap<String, String>)> {
@@ -180,6 +188,26 @@ impl PrepData {
             }
         }
 
+        // the personalised hand templates, checked against the manifest
+        let path = dir.join("hand_templates.parquet");
+        let (batches, _) = read_batches(&path)?;
+        let mut templates = BTreeMap::new();
+        for b in &batches {
+            let ids = typed::<StringArray>(b, hand_templates::TEMPLATE_ID, &path)?;
+            let vertices = typed::<FixedSizeListArray>(b, hand_templates::VERTICES, &path)?;
+            for r in 0..b.num_rows() {
+                let row = vertices.value(r);
+                let values =
+                    row.as_any().downcast_ref::<Float32Array>().ok_or_else(|| bad(&path, "vertices are not f32"))?;
+                let bytes: Vec<u8> = values.values().iter().flat_map(|x| x.to_le_bytes()).collect();
+                let hash = hex(&Sha256::digest(&bytes));
+                if manifest.hand_templates.get(ids.value(r)) != Some(&hash) {
+                    return Err(bad(&path, format!("template {} has hash {hash}, not the manifest's", ids.value(r))));
+                }
+                templates.insert(ids.value(r).to_owned(), values.values().to_vec());
+            }
+        }
+
         // the sequences and where their rows are
         let path = dir.join("sequences.parquet");
         let (batches, _) = read_batches(&path)?;
@@ -192,7 +220,27 @@ impl PrepData {
             let shards = typed::<StringArray>(b, sequences::SHARD, &path)?;
             let groups = typed::<UInt32Array>(b, sequences::ROW_GROUP, &path)?;
             let rows = typed::<UInt64Array>(b, sequences::FIRST_ROW, &path)?;
+            let template_list = typed::<FixedSizeListArray>(b, sequences::HAND_TEMPLATE, &path)?;
+            let template_ids = template_list
+                .values()
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .ok_or_else(|| bad(&path, "hand_template items are not strings"))?;
             for r in 0..b.num_rows() {
+                let mut hand_template: [Option<String>; 2] = [None, None];
+                for (h, slot) in hand_template.iter_mut().enumerate() {
+                    let at = (template_list.offset() + r) * 2 + h;
+                    if template_ids.is_valid(at) {
+                        let id = template_ids.value(at);
+                        if !templates.contains_key(id) {
+                            return Err(bad(
+                                &path,
+                                format!("{}: hand template {id} is not in hand_templates.parquet", ids.value(r)),
+                            ));
+                        }
+                        *slot = Some(id.to_owned());
+                    }
+                }
                 let shard = dir.join(shards.value(r));
                 if !bases.contains_key(datasets.value(r)) {
                     return Err(bad(
@@ -208,6 +256,7 @@ impl PrepData {
                     shard,
                     row_group: groups.value(r) as usize,
                     first_row: rows.value(r),
+                    hand_template,
                 });
             }
         }
@@ -218,7 +267,16 @@ impl PrepData {
             embedding_hash: manifest.embedding_hash.clone(),
             bps_basis: manifest.bps_basis.clone(),
         };
-        Ok(PrepData { dir: dir.to_owned(), identity, sequences: entries, embedding, embedding_dim, bases })
+        Ok(PrepData {
+            dir: dir.to_owned(),
+            identity,
+            sequences: entries,
+            embedding,
+            embedding_dim,
+            bases,
+            templates,
+            manifest,
+        })
     }
 
     /// Refuses data that is not what a run was started with, naming what differs.

@@ -2,13 +2,17 @@
 //! object, then bimanual hand poses with residual guidance), trained from prep shards on
 //! burn 0.22.1 (TRAINING.md).
 //!
-//! Built so far: [`data`] (the shard loader: epoch plan, windows, worker threads with a
-//! reorder buffer, a byte-budgeted cache) and [`diffusion`] (MDM's schedule, forward
-//! process, posterior, respacing and ancestral sampling loop), shared by both stages and
-//! by sampling. The denoiser, the stages and the loop are the next steps.
+//! Shared by both stages and by sampling: [`data`] (the shard loader: epoch plan, windows,
+//! worker threads with a reorder buffer, a byte-budgeted cache), [`diffusion`] (MDM's
+//! schedule, forward process, posterior, respacing and ancestral sampling loop),
+//! [`model`] (the denoiser), [`device`] (`--device`) and [`run`] (the loop, checkpoints,
+//! metrics). Stage 1 is [`stage1`].
 
 pub mod data;
+pub mod device;
 pub mod diffusion;
+pub mod mano;
 pub mod model;
 pub mod run;
 pub mod stage1;
+pub mod stage2;

@@ -8,14 +8,17 @@
 //! step))` at the start of each step). A run stopped at step k and resumed therefore gives
 //! the same steps from k on as the uninterrupted run.
 
+use crate::data::Window;
 use crate::data::{self, DataIdentity, Loader, LoaderOptions, PrepData, WindowRef};
 use crate::diffusion::{DIFFUSION_STEPS, Schedule};
 use crate::model::{Denoiser, DenoiserConfig};
-use crate::stage1::{self, CONDITION, Stage1, Stage1Weights};
+use crate::stage1::{self, Stage1, Stage1Weights};
+use crate::stage2::{self, Stage2, Stage2Config, WindowContext};
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::store::{BurnpackStore, ModuleSnapshot, SafetensorsStore};
 use burn::tensor::{Bytes, Device, Distribution, Tensor};
+use pipeline::geometry::rng::SplitMix64;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -109,7 +112,13 @@ pub struct TrainConfig {
     pub prefetch: usize,
     pub cache_mb: usize,
     pub model: ModelSizes,
+    /// Stage 1's λ.
     pub loss: Stage1LossConfig,
+    /// Stage 2's condition, masking, penetration start and λ.
+    pub stage2: Stage2Config,
+    /// The MANO folder for stage 2 (relative to the config file); default: the one the prep
+    /// output names in its manifest. Its content hash must be the manifest's.
+    pub hand_model: Option<PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -136,6 +145,8 @@ impl Default for TrainConfig {
             cache_mb: 2048,
             model: ModelSizes::default(),
             loss: Stage1LossConfig::default(),
+            stage2: Stage2Config::default(),
+            hand_model: None,
         }
     }
 }
@@ -145,10 +156,13 @@ impl TrainConfig {
     pub fn load(path: &Path) -> Result<TrainConfig> {
         let text = std::fs::read_to_string(path).map_err(io(path))?;
         let mut config: TrainConfig = toml::from_str(&text).map_err(|e| bad(path, e.to_string()))?;
-        if let Some(d) = &config.data
-            && d.is_relative()
-        {
-            config.data = Some(path.parent().unwrap_or(Path::new(".")).join(d));
+        let folder = path.parent().unwrap_or(Path::new("."));
+        for slot in [&mut config.data, &mut config.hand_model] {
+            if let Some(d) = slot.as_ref()
+                && d.is_relative()
+            {
+                *slot = Some(folder.join(d));
+            }
         }
         Ok(config)
     }
@@ -183,11 +197,13 @@ impl TrainConfig {
         if !positive(self.learning_rate) || !positive(self.adam_epsilon) {
             return fail("learning_rate and adam_epsilon must be positive".into());
         }
-        self.denoiser(1).validate().map_err(RunError::Config)
+        self.stage2.validate().map_err(RunError::Config)?;
+        self.denoiser(1, 1).validate().map_err(RunError::Config)
     }
 
-    fn denoiser(&self, dim: usize) -> DenoiserConfig {
-        DenoiserConfig::new(stage1::target_width(dim), CONDITION)
+    /// A denoiser of `input` and `condition` values per frame, sized by this config.
+    pub fn denoiser(&self, input: usize, condition: usize) -> DenoiserConfig {
+        DenoiserConfig::new(input, condition)
             .with_latent(self.model.latent)
             .with_layers(self.model.layers)
             .with_heads(self.model.heads)
@@ -204,6 +220,7 @@ impl TrainConfig {
         shaping.loader_workers = 0;
         shaping.prefetch = 0;
         shaping.cache_mb = 0;
+        shaping.hand_model = None; // the model itself is checked by its content hash
         hex(&Sha256::digest(serde_json::to_vec(&shaping).expect("config serialises")))
     }
 }
@@ -241,8 +258,8 @@ pub struct CheckpointState {
 pub struct MetricRow {
     pub step: u64,
     pub loss: f32,
-    pub loss_contact: f32,
-    pub loss_embedding: f32,
+    /// The stage's loss terms: (name, value), written as `loss_<name>` columns.
+    pub terms: Vec<(String, f32)>,
     pub validation_loss: Option<f32>,
     pub learning_rate: f32,
     pub gradient_norm: f32,
@@ -333,13 +350,222 @@ fn mix(seed: u64, step: u64) -> u64 {
     data::counter_rng(&[seed, step, 0x5eed]).next_u64()
 }
 
+/// What one optimiser step measured.
+#[derive(Clone, Debug)]
+pub struct StepOutcome {
+    pub total: f64,
+    /// The stage's terms, in [`Stage::TERMS`] order.
+    pub terms: Vec<f64>,
+    pub gradient_norm: f64,
+}
+
+/// What the loop needs of a stage: its columns, its loss terms, its denoiser's widths and
+/// its loss on a batch of windows.
+pub trait Stage: Sized {
+    const NAME: &'static str;
+    const TERMS: &'static [&'static str];
+    const COLUMNS: &'static [&'static str];
+    /// The stage's constants on `device`, from the data and the config.
+    fn open(data: &PrepData, config: &TrainConfig, device: &Device) -> Result<Self>;
+    /// Values per frame of the diffused target and of the condition.
+    fn widths(&self) -> (usize, usize);
+    /// The total and the terms on `windows` at steps `t`, the noise drawn from the (seeded)
+    /// device. `augment`: the step's counter generator for augmentation, None in validation.
+    #[allow(clippy::too_many_arguments)]
+    fn loss(
+        &self,
+        model: &Denoiser,
+        windows: &[Window],
+        data: &PrepData,
+        schedule: &Schedule,
+        t: &[usize],
+        augment: Option<&mut SplitMix64>,
+        step: u64,
+        config: &TrainConfig,
+        device: &Device,
+    ) -> (Tensor<1>, Vec<Tensor<1>>);
+}
+
+impl Stage for Stage1 {
+    const NAME: &'static str = "stage1";
+    const TERMS: &'static [&'static str] = &["contact", "embedding"];
+    const COLUMNS: &'static [&'static str] = &stage1::COLUMNS;
+
+    fn open(data: &PrepData, _config: &TrainConfig, device: &Device) -> Result<Self> {
+        Ok(Stage1::new(&data.embedding, data.embedding_dim, device))
+    }
+
+    fn widths(&self) -> (usize, usize) {
+        (self.target_width(), stage1::CONDITION)
+    }
+
+    fn loss(
+        &self,
+        model: &Denoiser,
+        windows: &[Window],
+        _data: &PrepData,
+        schedule: &Schedule,
+        t: &[usize],
+        _augment: Option<&mut SplitMix64>,
+        _step: u64,
+        config: &TrainConfig,
+        device: &Device,
+    ) -> (Tensor<1>, Vec<Tensor<1>>) {
+        let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
+        let tensors = self.batch(windows, device);
+        let noise = Tensor::<3>::random(tensors.x0.dims(), Distribution::Normal(0.0, 1.0), device);
+        let loss = stage1::training_loss(model, self, &tensors, schedule, t, noise, &weights);
+        (loss.total, vec![loss.contact, loss.embedding])
+    }
+}
+
+/// Loads the hand model a prep output was made with: `config.hand_model`, else the path in
+/// its manifest; refused unless its content hash (with the manifest's left-hand fix) is the
+/// manifest's.
+pub fn hand_model_of(data: &PrepData, config: &TrainConfig) -> Result<pipeline::hand::HandModels> {
+    let dir = config.hand_model.clone().unwrap_or_else(|| data.manifest.config.hand_model.clone());
+    let options =
+        pipeline::hand::LoadOptions { side: None, fix_left_shapedirs: data.manifest.config.left_shapedirs_fix };
+    let models = pipeline::hand::HandModels::load_dir(&dir, &options).map_err(|e| {
+        bad(
+            &dir,
+            format!("{e} (stage 2 needs the hand model the data was prepared with: set hand_model in the config)"),
+        )
+    })?;
+    let hash = models.content_hash();
+    if hash != data.manifest.hand_model_hash {
+        return Err(bad(
+            &dir,
+            format!(
+                "hand model hash {hash}, but {} was prepared with {}: give the same MANO files (and left-hand fix)",
+                data.dir.display(),
+                data.manifest.hand_model_hash
+            ),
+        ));
+    }
+    Ok(models)
+}
+
+impl Stage for Stage2 {
+    const NAME: &'static str = "stage2";
+    const TERMS: &'static [&'static str] = &stage2::TERMS;
+    const COLUMNS: &'static [&'static str] = &stage2::COLUMNS;
+
+    fn open(data: &PrepData, config: &TrainConfig, device: &Device) -> Result<Self> {
+        let models = hand_model_of(data, config)?;
+        let mano = |m: &pipeline::hand::ManoModel| {
+            crate::mano::Mano::new(m, pipeline::hand::SMPLX_FINGERTIPS, device).map_err(RunError::Config)
+        };
+        let mano = [mano(&models.left)?, mano(&models.right)?];
+        Stage2::new(
+            config.stage2.clone(),
+            &data.embedding,
+            data.embedding_dim,
+            mano,
+            data.manifest.config.contact_sigma,
+            device,
+        )
+        .map_err(RunError::Config)
+    }
+
+    fn widths(&self) -> (usize, usize) {
+        (stage2::TARGET, self.condition_width())
+    }
+
+    fn loss(
+        &self,
+        model: &Denoiser,
+        windows: &[Window],
+        data: &PrepData,
+        schedule: &Schedule,
+        t: &[usize],
+        augment: Option<&mut SplitMix64>,
+        step: u64,
+        config: &TrainConfig,
+        device: &Device,
+    ) -> (Tensor<1>, Vec<Tensor<1>>) {
+        let contexts: Vec<WindowContext<'_>> = windows
+            .iter()
+            .map(|w| {
+                let entry = &data.sequences[w.at.sequence];
+                WindowContext {
+                    basis: &data.bases[&entry.dataset],
+                    templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].as_slice())),
+                }
+            })
+            .collect();
+        let batch = self.batch(windows, &contexts, device);
+        let [b, l, _] = batch.z.dims();
+        let keep = match augment {
+            Some(rng) => stage2::masking(rng, b, l, self.config.mask_sample, self.config.mask_frame),
+            None => vec![1.0; b * l],
+        };
+        let keep = Tensor::<2>::from_data(burn::tensor::TensorData::new(keep, [b, l]), device);
+        let noise = Tensor::<3>::random(batch.z.dims(), Distribution::Normal(0.0, 1.0), device);
+        let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, stage2::TARGET);
+        let z_t = schedule.q_sample(batch.z.clone(), t, noise) * frame_mask;
+        let condition = self.condition(&z_t, &batch, &keep);
+        let z_hat = model.forward(z_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
+        let penetration = step >= self.config.pen_start_step(config.steps);
+        let loss = self.loss(z_hat, &batch, penetration);
+        (loss.total, loss.terms)
+    }
+}
+
+/// One optimiser step of stage `S` at global step `step` on `windows`: the device seeded by
+/// (seed, step), t (and any augmentation) drawn on the CPU from the (seed, step) counter
+/// generator, the noise from the device, the loss, its gradient and Adam's update. A loss
+/// that is not finite leaves the model as it was and is an error naming the term. The
+/// training loop and the step benchmark (`cargo bench -p train --bench step`) both run
+/// exactly this.
+#[allow(clippy::too_many_arguments)]
+pub fn train_step<S: Stage>(
+    model: Denoiser,
+    optimizer: &mut ModuleOptimizer,
+    stage: &S,
+    schedule: &Schedule,
+    config: &TrainConfig,
+    step: u64,
+    windows: &[Window],
+    data: &PrepData,
+    device: &Device,
+) -> (Denoiser, Result<StepOutcome>) {
+    device.seed(mix(config.seed, step));
+    let mut rng = data::counter_rng(&[config.seed, step, 0x7]);
+    let t: Vec<usize> = (0..windows.len()).map(|_| data::uniform(&mut rng, config.diffusion_steps - 1)).collect();
+    let (total_tensor, term_tensors) =
+        stage.loss(&model, windows, data, schedule, &t, Some(&mut rng), step, config, device);
+    let total = scalar(total_tensor.clone());
+    let terms: Vec<f64> = term_tensors.into_iter().map(scalar).collect();
+    if !total.is_finite() {
+        return (model, Err(RunError::NotFinite { step, term: "total", value: total }));
+    }
+    if let Some((k, &value)) = terms.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return (model, Err(RunError::NotFinite { step, term: S::TERMS[k], value }));
+    }
+    let grads = GradientsParams::from_grads(total_tensor.backward(), &model);
+    let gradient_norm = gradient_norm(&model, &grads);
+    let model = optimizer.step(config.learning_rate, model, grads);
+    (model, Ok(StepOutcome { total, terms, gradient_norm }))
+}
+
 /// Trains stage 1 from `request`, reporting through `progress`.
 pub fn train_stage1(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'_>)) -> Result<RunSummary> {
+    train::<Stage1>(request, progress)
+}
+
+/// Trains stage 2 from `request`, reporting through `progress`.
+pub fn train_stage2(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'_>)) -> Result<RunSummary> {
+    train::<Stage2>(request, progress)
+}
+
+/// Trains stage `S` from `request`, reporting through `progress`.
+pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'_>)) -> Result<RunSummary> {
     let RunRequest { config, data: data_dir, run, resume, device, stop } = request;
     config.validate()?;
     let data = Arc::new(PrepData::open(&data_dir)?);
     let record = RunRecord {
-        stage: "stage1".into(),
+        stage: S::NAME.into(),
         config_hash: config.hash(),
         config: config.clone(),
         data: data.identity.clone(),
@@ -350,6 +576,12 @@ pub fn train_stage1(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'
     let resume_from = if resume {
         let text = std::fs::read(&run_json).map_err(|_| bad(&run, "no run to resume here (run.json is missing)"))?;
         let old: RunRecord = serde_json::from_slice(&text).map_err(|e| bad(&run_json, e.to_string()))?;
+        if old.stage != record.stage {
+            return Err(bad(
+                &run_json,
+                format!("the run trains {}, not {}; use another --run", old.stage, record.stage),
+            ));
+        }
         if old.config_hash != record.config_hash {
             return Err(bad(
                 &run_json,
@@ -384,13 +616,13 @@ pub fn train_stage1(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'
     }
     let validation = data.split(&config.validation_split)?;
     let schedule = Schedule::cosine(config.diffusion_steps);
-    let stage = Stage1::new(&data.embedding, data.embedding_dim, &device);
+    let stage = S::open(&data, &config, &device)?;
     let inner = device.clone().inner();
-    let stage_valid = Stage1::new(&data.embedding, data.embedding_dim, &inner);
-    let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
+    let stage_valid = S::open(&data, &config, &inner)?;
+    let (input, condition) = stage.widths();
     // the initial weights come from the device generator: seeded first
     device.seed(mix(config.seed, u64::MAX - 1));
-    let mut model = config.denoiser(data.embedding_dim).init(&device).map_err(RunError::Config)?;
+    let mut model = config.denoiser(input, condition).init(&device).map_err(RunError::Config)?;
     let mut optimizer = AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init();
     let mut metrics: Vec<MetricRow> = Vec::new();
     let mut first_step = 0u64;
@@ -414,7 +646,7 @@ pub fn train_stage1(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'
         prefetch: config.prefetch,
         cache_bytes: config.cache_mb << 20,
     };
-    let columns: Vec<String> = stage1::COLUMNS.iter().map(|c| c.to_string()).collect();
+    let columns: Vec<String> = S::COLUMNS.iter().map(|c| c.to_string()).collect();
     // the fixed validation subset and its fixed steps
     let validation_refs: Vec<WindowRef> = data::epoch_plan(
         config.seed ^ 0x7661_6c69_6461_7465,
@@ -460,36 +692,23 @@ pub fn train_stage1(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'
                 continue;
             }
         };
-        device.seed(mix(config.seed, step));
-        let mut rng = data::counter_rng(&[config.seed, step, 0x7]);
-        let t: Vec<usize> =
-            (0..batch.windows.len()).map(|_| data::uniform(&mut rng, config.diffusion_steps - 1)).collect();
-        let tensors = stage.batch(&batch.windows, &device);
-        let noise = Tensor::<3>::random(tensors.x0.dims(), Distribution::Normal(0.0, 1.0), &device);
-        let loss = stage1::training_loss(&model, &stage, &tensors, &schedule, &t, noise, &weights);
-        let (total_loss, contact, embedding) =
-            (scalar(loss.total.clone()), scalar(loss.contact.clone()), scalar(loss.embedding.clone()));
-        for (term, value) in [("total", total_loss), ("contact", contact), ("embedding", embedding)] {
-            if !value.is_finite() {
-                return Err(RunError::NotFinite { step, term, value });
-            }
-        }
-        let grads = GradientsParams::from_grads(loss.total.backward(), &model);
-        let norm = gradient_norm(&model, &grads);
-        model = optimizer.step(config.learning_rate, model, grads);
+        let outcome;
+        (model, outcome) =
+            train_step(model, &mut optimizer, &stage, &schedule, &config, step, &batch.windows, &data, &device);
+        let StepOutcome { total: total_loss, terms, gradient_norm: norm } = outcome?;
         step += 1;
         let done = step - first_step;
         let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
         if step.is_multiple_of(config.validate_every) || step == total {
-            let v = validate(&model, &stage_valid, &schedule, &config, &data, &validation_batches, &inner, &columns)?;
+            let v =
+                validate(&model, &stage_valid, &schedule, &config, &data, &validation_batches, &inner, &columns, step)?;
             validation_loss = Some(v);
             progress(Progress::Validation { step, loss: v });
         }
         metrics.push(MetricRow {
             step: step - 1,
             loss: total_loss as f32,
-            loss_contact: contact as f32,
-            loss_embedding: embedding as f32,
+            terms: S::TERMS.iter().zip(&terms).map(|(n, v)| (n.to_string(), *v as f32)).collect(),
             validation_loss: validation_loss.take().map(|v| v as f32),
             learning_rate: config.learning_rate as f32,
             gradient_norm: norm as f32,
@@ -517,20 +736,21 @@ pub fn train_stage1(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'
     Ok(RunSummary { first_step, last_step: step, interrupted, last_checkpoint })
 }
 
-/// The validation loss: the fixed windows at the fixed steps, fixed noise, no dropout.
+/// The validation loss: the fixed windows at the fixed steps, fixed noise, no dropout and
+/// no augmentation (stage 2's penetration term counts from its start step, as in training).
 #[allow(clippy::too_many_arguments)]
-fn validate(
+fn validate<S: Stage>(
     model: &Denoiser,
-    stage: &Stage1,
+    stage: &S,
     schedule: &Schedule,
     config: &TrainConfig,
     data: &Arc<PrepData>,
     batches: &[Vec<WindowRef>],
     device: &Device,
     columns: &[String],
+    step: u64,
 ) -> Result<f64> {
     let model = model.valid();
-    let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
     let options = LoaderOptions { length: config.window, workers: 1, prefetch: 1, cache_bytes: 0 };
     let mut sum = 0.0;
     let mut count = 0usize;
@@ -541,10 +761,8 @@ fn validate(
         let t: Vec<usize> =
             (0..batch.windows.len()).map(|i| config.validation_t[(position + i) % config.validation_t.len()]).collect();
         position += batch.windows.len();
-        let tensors = stage.batch(&batch.windows, device);
-        let noise = Tensor::<3>::random(tensors.x0.dims(), Distribution::Normal(0.0, 1.0), device);
-        let loss = stage1::training_loss(&model, stage, &tensors, schedule, &t, noise, &weights);
-        sum += scalar(loss.total) * batch.windows.len() as f64;
+        let (total, _) = stage.loss(&model, &batch.windows, data, schedule, &t, None, step, config, device);
+        sum += scalar(total) * batch.windows.len() as f64;
         count += batch.windows.len();
     }
     Ok(sum / count.max(1) as f64)
@@ -679,30 +897,31 @@ fn write_metrics(path: &Path, rows: &[MetricRow]) -> Result<()> {
     use arrow_array::{ArrayRef, Float32Array, RecordBatch, UInt64Array};
     use arrow_schema::{DataType, Field, Schema};
     let f = |name: &str, nullable| Field::new(name, DataType::Float32, nullable);
-    let schema = Arc::new(Schema::new(vec![
-        Field::new("step", DataType::UInt64, false),
-        f("loss", false),
-        f("loss_contact", false),
-        f("loss_embedding", false),
+    let names: Vec<String> = rows.first().map(|r| r.terms.iter().map(|(n, _)| n.clone()).collect()).unwrap_or_default();
+    let mut fields = vec![Field::new("step", DataType::UInt64, false), f("loss", false)];
+    fields.extend(names.iter().map(|n| f(&format!("loss_{n}"), false)));
+    fields.extend([
         f("validation_loss", true),
         f("learning_rate", false),
         f("gradient_norm", false),
         f("steps_per_second", false),
         f("wall_seconds", false),
-    ]));
+    ]);
+    let schema = Arc::new(Schema::new(fields));
     let col =
         |g: &dyn Fn(&MetricRow) -> f32| -> ArrayRef { Arc::new(Float32Array::from_iter_values(rows.iter().map(g))) };
-    let columns: Vec<ArrayRef> = vec![
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.step))),
-        col(&|r| r.loss),
-        col(&|r| r.loss_contact),
-        col(&|r| r.loss_embedding),
-        Arc::new(Float32Array::from_iter(rows.iter().map(|r| r.validation_loss))),
+    let mut columns: Vec<ArrayRef> =
+        vec![Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.step))), col(&|r| r.loss)];
+    for k in 0..names.len() {
+        columns.push(col(&|r| r.terms.get(k).map_or(f32::NAN, |t| t.1)));
+    }
+    columns.extend([
+        Arc::new(Float32Array::from_iter(rows.iter().map(|r| r.validation_loss))) as ArrayRef,
         col(&|r| r.learning_rate),
         col(&|r| r.gradient_norm),
         col(&|r| r.steps_per_second),
         col(&|r| r.wall_seconds),
-    ];
+    ]);
     let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| bad(path, e.to_string()))?;
     let mut bytes = Vec::new();
     let mut writer =
@@ -712,7 +931,7 @@ fn write_metrics(path: &Path, rows: &[MetricRow]) -> Result<()> {
     write_atomic(path, &bytes)
 }
 
-/// Reads `metrics.parquet` back (for a resume).
+/// Reads `metrics.parquet` back (for a resume); the terms are its `loss_<name>` columns.
 pub fn read_metrics(path: &Path) -> Result<Vec<MetricRow>> {
     use arrow_array::{Array, Float32Array, UInt64Array};
     if !path.is_file() {
@@ -735,10 +954,15 @@ pub fn read_metrics(path: &Path) -> Result<Vec<MetricRow>> {
             .column_by_name("step")
             .and_then(|c| c.as_any().downcast_ref::<UInt64Array>().cloned())
             .ok_or_else(|| bad(path, "no step column"))?;
-        let (loss, contact, embedding, validation, lr, norm, rate, wall) = (
+        let names: Vec<String> = batch
+            .schema()
+            .fields()
+            .iter()
+            .filter_map(|field| field.name().strip_prefix("loss_").map(str::to_owned))
+            .collect();
+        let terms: Vec<Float32Array> = names.iter().map(|n| f(&format!("loss_{n}"))).collect::<Result<_>>()?;
+        let (loss, validation, lr, norm, rate, wall) = (
             f("loss")?,
-            f("loss_contact")?,
-            f("loss_embedding")?,
             f("validation_loss")?,
             f("learning_rate")?,
             f("gradient_norm")?,
@@ -749,8 +973,7 @@ pub fn read_metrics(path: &Path) -> Result<Vec<MetricRow>> {
             rows.push(MetricRow {
                 step: steps.value(r),
                 loss: loss.value(r),
-                loss_contact: contact.value(r),
-                loss_embedding: embedding.value(r),
+                terms: names.iter().zip(&terms).map(|(n, t)| (n.clone(), t.value(r))).collect(),
                 validation_loss: validation.is_valid(r).then(|| validation.value(r)),
                 learning_rate: lr.value(r),
                 gradient_norm: norm.value(r),

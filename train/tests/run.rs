@@ -51,11 +51,11 @@ fn train(config: TrainConfig, run_dir: &Path, resume: bool) -> run::Result<run::
     run::train_stage1(request, &mut |_| {})
 }
 
-fn losses(run_dir: &Path) -> Vec<(u64, f32, f32, f32, Option<f32>)> {
+fn losses(run_dir: &Path) -> Vec<(u64, f32, Vec<(String, f32)>, Option<f32>)> {
     run::read_metrics(&run_dir.join("metrics.parquet"))
         .unwrap()
         .into_iter()
-        .map(|m| (m.step, m.loss, m.loss_contact, m.loss_embedding, m.validation_loss))
+        .map(|m| (m.step, m.loss, m.terms.clone(), m.validation_loss))
         .collect()
 }
 
@@ -67,7 +67,7 @@ fn runs_are_reproducible_and_a_resumed_run_equals_the_uninterrupted_one() {
     let reference = losses(&whole);
     assert_eq!(reference.len(), 12);
     assert!(reference.iter().all(|r| r.1.is_finite()));
-    assert_eq!(reference.iter().filter(|r| r.4.is_some()).count(), 3, "validation at steps 4, 8, 12");
+    assert_eq!(reference.iter().filter(|r| r.3.is_some()).count(), 3, "validation at steps 4, 8, 12");
     // the same again, with another loader worker count: bitwise the same losses
     let again = temp("again");
     train(TrainConfig { loader_workers: 3, prefetch: 1, ..tiny() }, &again, false).unwrap();

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Stage-1 training step at the paper's sizes (batch 32, L 120, latent 512): flex
+# (`cargo bench -p train --bench step`, the training loop's own step on windows of the
+# sample's prep output) against the same model and step in PyTorch
+# (scripts/bench_train_step.py), at 1 and 2 threads, printed as a ratio per thread count;
+# plus the loader's windows/s against what the step consumes.
+# Usage: scripts/bench_train.sh [STEPS]   (timed steps per run, default 3, after one warm-up)
+# PyTorch comes from PyPI into a virtual environment of this script's own (about 6 GB of
+# CUDA wheels even for CPU use): BENCH_VENV (default target/bench-venv) or PYTHON to reuse one.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+steps="${1:-3}"
+if [[ -z "${PYTHON:-}" ]]; then
+  venv="${BENCH_VENV:-target/bench-venv}"
+  if [[ ! -x "$venv/bin/python" ]]; then
+    python3 -m venv "$venv"
+    "$venv/bin/pip" install --quiet --progress-bar off torch numpy
+  fi
+  PYTHON="$venv/bin/python"
+fi
+cargo build --release --quiet
+[[ -f out/sample/manifest.json ]] || target/release/manidext prep
+# the benchmark binary, built once (later source edits do not change a running benchmark)
+step_bin="$(cargo bench -p train --bench step --no-run 2>&1 | sed -nE 's/.*Executable .*\((.*)\).*/\1/p')"
+[[ -x "$step_bin" ]] || { echo "could not build the step benchmark" >&2; exit 1; }
+declare -A flex torch
+for threads in 1 2; do
+  echo "== threads $threads"
+  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STEPS=$steps "../$step_bin" | tee >(cat >&2) | grep '^flex step')"
+  flex[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
+  line="$("$PYTHON" scripts/bench_train_step.py --threads "$threads" --steps "$steps" | tee >(cat >&2) | grep '^pytorch')"
+  torch[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
+done
+echo
+echo "threads  flex s/step  pytorch s/step  flex/pytorch"
+for threads in 1 2; do
+  awk -v t="$threads" -v f="${flex[$threads]}" -v p="${torch[$threads]}" \
+    'BEGIN { printf "%7d  %11.3f  %14.3f  %12.2f\n", t, f, p, f / p }'
+done

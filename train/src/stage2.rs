@@ -1,0 +1,589 @@
+//! Stage 2 (paper §5.3, eq. 9; METHOD.md §6; TRAINING.md, Stage 2): both hands' 99-vectors
+//! `z = [left | right]` (198 per frame) diffused, conditioned on ψ, the contact information
+//! I = (C, E_map) and the residual `r_i = w_i (h_i(z_t) − o_{j*(i)})` of the current noisy
+//! hands (MANO of z_t, no gradient), each part switched by the config (the baselines of the
+//! paper's Tab. 2 are configs of this one stage).
+//!
+//! Masking augmentation (drawn from the step's counter generator): with `mask_sample`
+//! (0.2) a sample's contact information (C, E_map and the residual's weights) is zeroed,
+//! otherwise each frame's with `mask_frame` (0.3). It masks the condition only; the losses
+//! are always supervised by the ground truth.
+//!
+//! Losses over valid frames and present hands, each weighted by its λ:
+//! - data: `‖ẑ − z‖²`, the mean over the hands' values (MDM's masked L2);
+//! - joints: `‖F(ẑ) − F(z)‖²` over the 21 MANO joints, mean over coordinates;
+//! - velocity: the same of `F_{l+1} − F_l`, over pairs of valid frames;
+//! - attraction: `Σ_i w_i ‖h_i(ẑ) − h_i(z)‖ / Σ_i w_i` (0 when no weight);
+//! - consistency: `Σ_j C_j |‖h_{i*(j)}(ẑ) − o_j‖ − P2D(C_j)| / Σ_j C_j`, `P2D(C) =
+//!   √(−2σ_c² ln max(C, 1e−6))`, σ_c the prep's contact σ. `i*(j) = argmin_i ‖E_i −
+//!   E_map_j‖`: with the ground-truth maps E_map_j = E_{nearest_vertex(j)}, so i* is the
+//!   shards' `nearest_vertex` (for an embedding with distinct rows; checked at start);
+//! - penetration (from `pen_start`): object points inside the hand, i.e. with
+//!   `(h_nn − o_j)·n_nn > 0` for the nearest hand vertex h_nn and its normal n_nn (found
+//!   without gradient), contribute `‖o_j − h_nn‖` (h_nn gathered again with gradient);
+//!   the mean over inside points (0 when none).
+
+use crate::data::{Values, Window};
+use crate::mano::{HAND, JOINTS, Mano, Shaped};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use pipeline::geometry::rng::SplitMix64;
+use schemas::tables::frames;
+use schemas::{BPS_POINTS, HAND_BETAS, HAND_VERTICES};
+use serde::{Deserialize, Serialize};
+
+/// The columns stage 2 reads from the shards.
+pub const COLUMNS: [&str; 12] = [
+    frames::BPS,
+    frames::ANGULAR_VELOCITY,
+    frames::LINEAR_VELOCITY,
+    frames::ARTICULATION_VELOCITY,
+    frames::BPS_CENTER,
+    frames::CONTACT,
+    frames::NEAREST_VERTEX,
+    frames::HAND,
+    frames::BETAS,
+    frames::CORRESPONDENCE,
+    frames::CORRESPONDENCE_WEIGHT,
+    frames::HAND_PRESENT,
+];
+
+/// The loss terms, in `metrics.parquet` order (`loss_<term>`).
+pub const TERMS: [&str; 6] = ["data", "joints", "velocity", "attraction", "consistency", "penetration"];
+
+/// Values per frame of the target: both hands.
+pub const TARGET: usize = 2 * HAND;
+
+const POINTS: usize = 2 * BPS_POINTS;
+const V: usize = HAND_VERTICES;
+
+/// λ of the six terms (paper eq. 9; all 1 by default).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Stage2Weights {
+    pub data: f64,
+    pub joints: f64,
+    pub velocity: f64,
+    pub attraction: f64,
+    pub consistency: f64,
+    pub penetration: f64,
+}
+
+impl Default for Stage2Weights {
+    fn default() -> Self {
+        Stage2Weights { data: 1.0, joints: 1.0, velocity: 1.0, attraction: 1.0, consistency: 1.0, penetration: 1.0 }
+    }
+}
+
+impl Stage2Weights {
+    pub fn as_array(&self) -> [f64; 6] {
+        [self.data, self.joints, self.velocity, self.attraction, self.consistency, self.penetration]
+    }
+}
+
+/// Stage 2's settings (`[stage2]` of a training config). The defaults are ManiDext's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Stage2Config {
+    /// C in the condition.
+    pub contact: bool,
+    /// E_map in the condition.
+    pub embedding: bool,
+    /// The residual r_t in the condition.
+    pub residual: bool,
+    /// Probability that a sample's contact information is zeroed.
+    pub mask_sample: f64,
+    /// Otherwise, probability that a frame's is.
+    pub mask_frame: f64,
+    /// First step of the penetration loss: a fraction of the run's steps when ≤ 1 (paper:
+    /// 250k of 300k), else a step.
+    pub pen_start: f64,
+    /// Hand points gathered per chunk in the penetration's nearest-vertex search.
+    pub pen_chunk: usize,
+    pub loss: Stage2Weights,
+}
+
+impl Default for Stage2Config {
+    fn default() -> Self {
+        Stage2Config {
+            contact: true,
+            embedding: true,
+            residual: true,
+            mask_sample: 0.2,
+            mask_frame: 0.3,
+            pen_start: 250.0 / 300.0,
+            pen_chunk: 64,
+            loss: Stage2Weights::default(),
+        }
+    }
+}
+
+impl Stage2Config {
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, p) in [("mask_sample", self.mask_sample), ("mask_frame", self.mask_frame)] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(format!("stage2.{name} = {p} must lie in [0, 1]"));
+            }
+        }
+        if !(self.pen_start.is_finite() && self.pen_start >= 0.0) {
+            return Err(format!("stage2.pen_start = {} must be a fraction or a step", self.pen_start));
+        }
+        if self.pen_chunk == 0 {
+            return Err("stage2.pen_chunk must be positive".into());
+        }
+        if let Some((i, w)) = self.loss.as_array().iter().enumerate().find(|(_, w)| !(w.is_finite() && **w >= 0.0)) {
+            return Err(format!("stage2.loss.{} = {w} must be a non-negative number", TERMS[i]));
+        }
+        if self.residual && !self.embedding {
+            return Err("stage2.residual needs stage2.embedding: the residual's weights come from the maps".into());
+        }
+        Ok(())
+    }
+
+    /// Values per frame of the condition for an embedding of width `dim`.
+    pub fn condition_width(&self, dim: usize) -> usize {
+        crate::stage1::CONDITION
+            + if self.contact { POINTS } else { 0 }
+            + if self.embedding { POINTS * dim } else { 0 }
+            + if self.residual { 2 * V * 3 } else { 0 }
+    }
+
+    /// The step from which the penetration term counts, for a run of `steps`.
+    pub fn pen_start_step(&self, steps: u64) -> u64 {
+        if self.pen_start <= 1.0 { (self.pen_start * steps as f64).round() as u64 } else { self.pen_start as u64 }
+    }
+}
+
+/// The masking augmentation of one batch: per sample and frame, 1 where the contact
+/// information stays, 0 where it is zeroed.
+pub fn masking(rng: &mut SplitMix64, samples: usize, length: usize, p_sample: f64, p_frame: f64) -> Vec<f32> {
+    let mut keep = Vec::with_capacity(samples * length);
+    let mut u = || rng.next_53() / (1u64 << 53) as f64;
+    for _ in 0..samples {
+        let whole = u() < p_sample;
+        for _ in 0..length {
+            let frame = u() < p_frame;
+            keep.push(if whole || frame { 0.0 } else { 1.0 });
+        }
+    }
+    keep
+}
+
+/// `P2D(C) = √(−2σ² ln max(C, 1e−6))`: the distance at which the contact model gives C.
+pub fn p2d(c: f32, sigma: f64) -> f32 {
+    (-2.0 * sigma * sigma * f64::from(c).max(1e-6).ln()).max(0.0).sqrt() as f32
+}
+
+/// A batch as stage 2 trains on it (N = B·L hands per side).
+#[derive(Clone, Debug)]
+pub struct Stage2Batch {
+    /// z, `[B, L, 198]`, zero for padded frames and absent hands.
+    pub z: Tensor<3>,
+    /// ψ, `[B, L, 1546]`.
+    pub psi: Tensor<3>,
+    /// C `[B, L, 1024]` and E_map `[B, L, 1024·d]`, zero where unused.
+    pub contact: Tensor<3>,
+    pub embedding_map: Tensor<3>,
+    /// Object points o_q in the object frame, `[B·L·512, 3]`.
+    pub objects: Tensor<2>,
+    /// Per side: j*(i) as rows of `objects`, `[N·778]`; w_i `[N, 778]` (0 where unused).
+    pub correspondence: [Tensor<1, Int>; 2],
+    pub weights: [Tensor<2>; 2],
+    /// Per side: i*(j) = nearest_vertex as rows of the side's `[N·778, 3]` vertices, `[N·512]`.
+    pub nearest: [Tensor<1, Int>; 2],
+    /// Per side: C and P2D(C) per point `[N, 512]` (0 where unused).
+    pub side_contact: [Tensor<2>; 2],
+    pub p2d: [Tensor<2>; 2],
+    /// Per side: 1 for valid frames with the hand present, `[N]`; the count.
+    pub hand_mask: [Tensor<1>; 2],
+    pub hands: f64,
+    /// Per side: both frames l and l+1 used, `[B, L−1]`; the count.
+    pub pair_mask: [Tensor<2>; 2],
+    pub pairs: f64,
+    /// Per side: the hands' shapes (template and betas of the shards).
+    pub shaped: [Shaped; 2],
+    /// `[B, L]`, false on padded frames.
+    pub valid: Tensor<2, Bool>,
+}
+
+/// The loss terms of one batch, in [`TERMS`] order, and their weighted total.
+#[derive(Clone, Debug)]
+pub struct Stage2Loss {
+    pub total: Tensor<1>,
+    pub terms: Vec<Tensor<1>>,
+}
+
+/// Stage 2's constants on one device.
+#[derive(Clone, Debug)]
+pub struct Stage2 {
+    pub config: Stage2Config,
+    embedding: Tensor<2>,
+    dim: usize,
+    mano: [Mano; 2],
+    /// Per side: the model's v_template (778 × 3), for hands without a personal template.
+    v_template: [Vec<f32>; 2],
+    sigma: f64,
+}
+
+fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
+    match &w.columns[name].1 {
+        Values::F32(v) => v,
+        _ => panic!("{name} is read as f32"),
+    }
+}
+
+fn u16s<'a>(w: &'a Window, name: &str) -> &'a [u16] {
+    match &w.columns[name].1 {
+        Values::U16(v) => v,
+        _ => panic!("{name} is read as u16"),
+    }
+}
+
+/// What a window needs besides its columns: its dataset's BPS basis and its hands' templates.
+pub struct WindowContext<'a> {
+    pub basis: &'a [f32],
+    pub templates: [Option<&'a [f32]>; 2],
+}
+
+impl Stage2 {
+    /// `embedding`: 778 × `dim` (`PrepData::embedding`); `mano`: left, right; `sigma`: the
+    /// prep's contact σ.
+    pub fn new(
+        config: Stage2Config,
+        embedding: &[f32],
+        dim: usize,
+        mano: [Mano; 2],
+        sigma: f64,
+        device: &Device,
+    ) -> Result<Stage2, String> {
+        config.validate()?;
+        let vertices = embedding.len() / dim.max(1);
+        for m in &mano {
+            if m.num_vertices() != vertices || m.num_betas() != HAND_BETAS {
+                return Err(format!(
+                    "the {:?} hand model has {} vertices and {} betas; the embedding and the shards have {vertices} and {HAND_BETAS}",
+                    m.side,
+                    m.num_vertices(),
+                    m.num_betas()
+                ));
+            }
+        }
+        // i* = nearest_vertex needs distinct embedding rows
+        for i in 0..vertices {
+            for j in 0..i {
+                if embedding[i * dim..(i + 1) * dim] == embedding[j * dim..(j + 1) * dim] {
+                    return Err(format!("embedding rows {j} and {i} are equal: the correspondence is ambiguous"));
+                }
+            }
+        }
+        let v_template = [0, 1].map(|s| {
+            let t: Vec<f32> = mano[s].template().into_data().try_to_vec::<f32>().expect("f32 template");
+            t
+        });
+        Ok(Stage2 {
+            config,
+            embedding: Tensor::from_data(TensorData::new(embedding.to_vec(), [vertices, dim]), device),
+            dim,
+            mano,
+            v_template,
+            sigma,
+        })
+    }
+
+    pub fn condition_width(&self) -> usize {
+        self.config.condition_width(self.dim)
+    }
+
+    pub fn mano(&self) -> &[Mano; 2] {
+        &self.mano
+    }
+
+    /// Tensors of a batch of loader windows (read with [`COLUMNS`]).
+    pub fn batch(&self, windows: &[Window], contexts: &[WindowContext<'_>], device: &Device) -> Stage2Batch {
+        let (b, l) = (windows.len(), windows[0].valid.len());
+        let n = b * l;
+        let mut z = Vec::with_capacity(n * TARGET);
+        let mut psi = Vec::with_capacity(n * crate::stage1::CONDITION);
+        let mut contact = Vec::with_capacity(n * POINTS);
+        let mut ids = Vec::with_capacity(n * POINTS);
+        let mut objects = Vec::with_capacity(n * BPS_POINTS * 3);
+        let mut valid = Vec::with_capacity(n);
+        let mut corr: [Vec<i64>; 2] = [Vec::with_capacity(n * V), Vec::with_capacity(n * V)];
+        let mut weights: [Vec<f32>; 2] = [Vec::with_capacity(n * V), Vec::with_capacity(n * V)];
+        let mut nearest: [Vec<i64>; 2] = [Vec::with_capacity(n * BPS_POINTS), Vec::with_capacity(n * BPS_POINTS)];
+        let mut side_contact: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
+        let mut side_p2d: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
+        let mut hand_mask: [Vec<f32>; 2] = [Vec::with_capacity(n), Vec::with_capacity(n)];
+        let mut templates: [Vec<f32>; 2] = [Vec::with_capacity(n * V * 3), Vec::with_capacity(n * V * 3)];
+        let mut betas: [Vec<f32>; 2] = [Vec::with_capacity(n * HAND_BETAS), Vec::with_capacity(n * HAND_BETAS)];
+        for (w, context) in windows.iter().zip(contexts) {
+            let (bps, omega, v, alpha, center) = (
+                floats(w, frames::BPS),
+                floats(w, frames::ANGULAR_VELOCITY),
+                floats(w, frames::LINEAR_VELOCITY),
+                floats(w, frames::ARTICULATION_VELOCITY),
+                floats(w, frames::BPS_CENTER),
+            );
+            let (c, hand, beta) = (floats(w, frames::CONTACT), floats(w, frames::HAND), floats(w, frames::BETAS));
+            let weight = floats(w, frames::CORRESPONDENCE_WEIGHT);
+            let (near, cor) = (u16s(w, frames::NEAREST_VERTEX), u16s(w, frames::CORRESPONDENCE));
+            let Values::Bool(present) = &w.columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
+            for f in 0..l {
+                let frame = objects.len() / (BPS_POINTS * 3); // this frame's index in the batch
+                psi.extend_from_slice(&bps[f * 3 * BPS_POINTS..(f + 1) * 3 * BPS_POINTS]);
+                psi.extend_from_slice(&omega[f * 6..(f + 1) * 6]);
+                psi.extend_from_slice(&v[f * 3..(f + 1) * 3]);
+                psi.push(alpha[f]);
+                valid.push(w.valid[f]);
+                for q in 0..BPS_POINTS {
+                    for k in 0..3 {
+                        let at = q * 3 + k;
+                        objects.push(context.basis[at] + center[f * 3 + k] + bps[f * 3 * BPS_POINTS + at]);
+                    }
+                }
+                for h in 0..2 {
+                    let used = w.valid[f] && present[2 * f + h];
+                    hand_mask[h].push(if used { 1.0 } else { 0.0 });
+                    let vector = &hand[(2 * f + h) * HAND..(2 * f + h + 1) * HAND];
+                    if used {
+                        z.extend_from_slice(vector);
+                        betas[h].extend_from_slice(&beta[(2 * f + h) * HAND_BETAS..(2 * f + h + 1) * HAND_BETAS]);
+                    } else {
+                        z.extend(std::iter::repeat_n(0.0, HAND));
+                        betas[h].extend(std::iter::repeat_n(0.0, HAND_BETAS));
+                    }
+                    let template = context.templates[h].filter(|_| used).unwrap_or(&self.v_template[h]);
+                    templates[h].extend_from_slice(template);
+                    for q in 0..BPS_POINTS {
+                        let at = (2 * f + h) * BPS_POINTS + q;
+                        let value = if used { c[at] } else { 0.0 };
+                        contact.push(value);
+                        ids.push(if used { i64::from(near[at]) } else { 0 });
+                        side_contact[h].push(value);
+                        side_p2d[h].push(if used { p2d(value, self.sigma) } else { 0.0 });
+                        let vertex = if used { near[at] as usize } else { 0 };
+                        nearest[h].push((frame * V + vertex) as i64);
+                    }
+                    for i in 0..V {
+                        let at = (2 * f + h) * V + i;
+                        let wi = if used { weight[at] } else { 0.0 };
+                        weights[h].push(wi);
+                        let j = if used && wi > 0.0 { cor[at] as usize } else { 0 };
+                        corr[h].push((frame * BPS_POINTS + j.min(BPS_POINTS - 1)) as i64);
+                    }
+                }
+            }
+        }
+        let hands: f64 = hand_mask.iter().flatten().map(|&x| f64::from(x)).sum();
+        let mut pair_mask: [Vec<f32>; 2] = [Vec::with_capacity(b * (l - 1)), Vec::with_capacity(b * (l - 1))];
+        for (h, pairs) in pair_mask.iter_mut().enumerate() {
+            for s in 0..b {
+                for f in 0..l.saturating_sub(1) {
+                    pairs.push(hand_mask[h][s * l + f] * hand_mask[h][s * l + f + 1]);
+                }
+            }
+        }
+        let pairs: f64 = pair_mask.iter().flatten().map(|&x| f64::from(x)).sum();
+        let t3 = |v: Vec<f32>, w: usize| Tensor::<3>::from_data(TensorData::new(v, [b, l, w]), device);
+        let t2 = |v: Vec<f32>, shape: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, shape), device);
+        let t1 = |v: Vec<f32>| {
+            let len = v.len();
+            Tensor::<1>::from_data(TensorData::new(v, [len]), device)
+        };
+        let int = |v: Vec<i64>| {
+            let len = v.len();
+            Tensor::<1, Int>::from_data(TensorData::new(v, [len]), device)
+        };
+        let contact = t3(contact, POINTS);
+        let ids = int(ids);
+        let point_mask: Vec<f32> = hand_mask[0]
+            .iter()
+            .zip(&hand_mask[1])
+            .flat_map(|(&a, &b)| std::iter::repeat_n(a, BPS_POINTS).chain(std::iter::repeat_n(b, BPS_POINTS)))
+            .collect();
+        let point_mask = t3(point_mask, POINTS);
+        let embedding_map = self.embedding.clone().select(0, ids).reshape([b, l, POINTS * self.dim])
+            * point_mask.reshape([b, l, POINTS, 1]).repeat_dim(3, self.dim).reshape([b, l, POINTS * self.dim]);
+        let [t_left, t_right] = templates;
+        let [b_left, b_right] = betas;
+        let shape = |s: usize, t: Vec<f32>, beta: Vec<f32>| {
+            self.mano[s]
+                .shape(Some(Tensor::from_data(TensorData::new(t, [n, V, 3]), device)), t2(beta, [n, HAND_BETAS]))
+        };
+        let shaped = [shape(0, t_left, b_left), shape(1, t_right, b_right)];
+        let [c0, c1] = corr;
+        let [w0, w1] = weights;
+        let [n0, n1] = nearest;
+        let [s0, s1] = side_contact;
+        let [p0, p1] = side_p2d;
+        let [m0, m1] = hand_mask;
+        let [q0, q1] = pair_mask;
+        Stage2Batch {
+            z: t3(z, TARGET),
+            psi: t3(psi, crate::stage1::CONDITION),
+            contact,
+            embedding_map,
+            objects: t2(objects, [n * BPS_POINTS, 3]),
+            correspondence: [int(c0), int(c1)],
+            weights: [t2(w0, [n, V]), t2(w1, [n, V])],
+            nearest: [int(n0), int(n1)],
+            side_contact: [t2(s0, [n, BPS_POINTS]), t2(s1, [n, BPS_POINTS])],
+            p2d: [t2(p0, [n, BPS_POINTS]), t2(p1, [n, BPS_POINTS])],
+            hand_mask: [t1(m0), t1(m1)],
+            hands,
+            pair_mask: [t2(q0, [b, l.saturating_sub(1)]), t2(q1, [b, l.saturating_sub(1)])],
+            pairs,
+            shaped,
+            valid: Tensor::from_data(TensorData::new(valid, [b, l]), device),
+        }
+    }
+
+    /// One side's hands of `x` `[B, L, 198]` as `[N, 99]`.
+    fn side(x: &Tensor<3>, s: usize) -> Tensor<2> {
+        let [b, l, _] = x.dims();
+        x.clone().narrow(2, s * HAND, HAND).reshape([b * l, HAND])
+    }
+
+    /// The residual `r_i = w_i (h_i(z_t) − o_{j*(i)})` of both sides, `[B, L, 2·778·3]`,
+    /// with `keep` `[B, L]` (the masking augmentation) applied to the weights. No gradient.
+    pub fn residual(&self, z_t: &Tensor<3>, batch: &Stage2Batch, keep: &Tensor<2>) -> Tensor<3> {
+        let [b, l, _] = z_t.dims();
+        let n = b * l;
+        let keep = keep.clone().reshape([n, 1]);
+        let sides: Vec<Tensor<3>> = (0..2)
+            .map(|s| {
+                let hands = self.mano[s].forward(Self::side(&z_t.clone().detach(), s), &batch.shaped[s]).vertices;
+                let targets = batch.objects.clone().select(0, batch.correspondence[s].clone()).reshape([n, V, 3]);
+                let w = (batch.weights[s].clone() * keep.clone()).reshape([n, V, 1]);
+                ((hands - targets) * w).reshape([b, l, V * 3])
+            })
+            .collect();
+        Tensor::cat(sides, 2).detach()
+    }
+
+    /// The condition `[B, L, condition_width]` for noisy hands `z_t`.
+    pub fn condition(&self, z_t: &Tensor<3>, batch: &Stage2Batch, keep: &Tensor<2>) -> Tensor<3> {
+        let [b, l, _] = z_t.dims();
+        let mut parts = vec![batch.psi.clone()];
+        let frame_keep = keep.clone().reshape([b, l, 1]);
+        if self.config.contact {
+            parts.push(batch.contact.clone() * frame_keep.clone());
+        }
+        if self.config.embedding {
+            parts.push(batch.embedding_map.clone() * frame_keep);
+        }
+        if self.config.residual {
+            parts.push(self.residual(z_t, batch, keep));
+        }
+        Tensor::cat(parts, 2)
+    }
+
+    /// The six terms for a prediction `z_hat` against the batch, and their total; the
+    /// penetration term is computed only when `penetration` is true (else 0).
+    pub fn loss(&self, z_hat: Tensor<3>, batch: &Stage2Batch, penetration: bool) -> Stage2Loss {
+        let [b, l, _] = z_hat.dims();
+        let n = b * l;
+        let device = z_hat.device();
+        let zero = || Tensor::<1>::zeros([1], &device);
+        let weights = self.config.loss.as_array();
+        let hands = batch.hands.max(1.0);
+        let mut data = zero();
+        let mut joints = zero();
+        let mut velocity = zero();
+        let mut attraction_sum = zero();
+        let mut weight_sum = 0.0f64;
+        let mut consistency_sum = zero();
+        let mut contact_sum = zero();
+        let mut inside_sum = zero();
+        let mut inside_count = zero();
+        for s in 0..2 {
+            let mask = batch.hand_mask[s].clone();
+            let predicted = Self::side(&z_hat, s);
+            let target = Self::side(&batch.z, s);
+            data = data
+                + ((predicted.clone() - target.clone()).powi_scalar(2).sum_dim(1).reshape([n]) * mask.clone()).sum();
+            let posed = self.mano[s].forward(predicted, &batch.shaped[s]);
+            let truth = self.mano[s].forward(target, &batch.shaped[s]);
+            let (truth_vertices, truth_joints) = (truth.vertices.detach(), truth.joints.detach());
+            let joint_error = (posed.joints.clone() - truth_joints.clone()).powi_scalar(2);
+            joints = joints + (joint_error.sum_dim(2).sum_dim(1).reshape([n]) * mask.clone()).sum();
+            if l > 1 {
+                let step = |j: Tensor<3>| {
+                    let j = j.reshape([b, l, JOINTS * 3]);
+                    j.clone().narrow(1, 1, l - 1) - j.narrow(1, 0, l - 1)
+                };
+                let error = (step(posed.joints.clone()) - step(truth_joints)).powi_scalar(2).sum_dim(2);
+                velocity = velocity + (error.reshape([b, l - 1]) * batch.pair_mask[s].clone()).sum();
+            }
+            if weights[3] > 0.0 {
+                let distance = ((posed.vertices.clone() - truth_vertices).powi_scalar(2).sum_dim(2) + 1e-12)
+                    .sqrt()
+                    .reshape([n, V]);
+                let w = batch.weights[s].clone();
+                weight_sum += f64::from(w.clone().sum().into_data().try_to_vec::<f32>().expect("f32")[0]);
+                attraction_sum = attraction_sum + (distance * w).sum();
+            }
+            if weights[4] > 0.0 {
+                let flat = posed.vertices.clone().reshape([n * V, 3]);
+                let at = flat.select(0, batch.nearest[s].clone());
+                let objects = batch.objects.clone();
+                let distance = ((at - objects).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([n, BPS_POINTS]);
+                let c = batch.side_contact[s].clone();
+                consistency_sum = consistency_sum + ((distance - batch.p2d[s].clone()).abs() * c.clone()).sum();
+                contact_sum = contact_sum + c.sum();
+            }
+            if penetration && weights[5] > 0.0 {
+                let (sum, count) = self.penetration(&posed.vertices, &batch.objects, &mask, s);
+                inside_sum = inside_sum + sum;
+                inside_count = inside_count + count;
+            }
+        }
+        let data = data / (hands * HAND as f64);
+        let joints = joints / (hands * (JOINTS * 3) as f64);
+        let velocity = velocity / (batch.pairs.max(1.0) * (JOINTS * 3) as f64);
+        let attraction = if weight_sum > 0.0 { attraction_sum / weight_sum } else { zero() };
+        let consistency = consistency_sum / contact_sum.clamp_min(1e-12);
+        let penetration = inside_sum / inside_count.clamp_min(1.0);
+        let terms = vec![data, joints, velocity, attraction, consistency, penetration];
+        let total = terms.iter().zip(weights).fold(zero(), |t, (term, w)| t + term.clone() * w);
+        Stage2Loss { total, terms }
+    }
+
+    /// The penetration of one side: Σ over object points inside the hand of ‖o_j − h_nn‖,
+    /// and their count. The nearest vertex and the inside test use no gradient; the sum has
+    /// one through the chosen vertices.
+    fn penetration(
+        &self,
+        vertices: &Tensor<3>,
+        objects: &Tensor<2>,
+        mask: &Tensor<1>,
+        s: usize,
+    ) -> (Tensor<1>, Tensor<1>) {
+        let [n, v, _] = vertices.dims();
+        let device = vertices.device();
+        let fixed = vertices.clone().detach();
+        let normals = self.mano[s].normals(fixed.clone());
+        let points = objects.clone().reshape([n, BPS_POINTS, 3]);
+        let chunk = self.config.pen_chunk.max(1);
+        let mut nearest = Vec::new();
+        for start in (0..n).step_by(chunk) {
+            let len = chunk.min(n - start);
+            let h = fixed.clone().narrow(0, start, len);
+            let o = points.clone().narrow(0, start, len);
+            // ‖o − h‖² = ‖o‖² − 2 o·h + ‖h‖², [len, 512, V]
+            let cross = o.clone().matmul(h.clone().swap_dims(1, 2));
+            let d = o.powi_scalar(2).sum_dim(2) - cross * 2.0 + h.powi_scalar(2).sum_dim(2).reshape([len, 1, v]);
+            nearest.push(d.argmin(2).reshape([len * BPS_POINTS]));
+        }
+        let nearest = Tensor::cat(nearest, 0);
+        let offsets: Vec<i64> = (0..n).flat_map(|k| std::iter::repeat_n((k * v) as i64, BPS_POINTS)).collect();
+        let rows = nearest + Tensor::<1, Int>::from_data(TensorData::new(offsets, [n * BPS_POINTS]), &device);
+        let h_nn = vertices.clone().reshape([n * v, 3]).select(0, rows.clone());
+        let n_nn = normals.reshape([n * v, 3]).select(0, rows);
+        let o = objects.clone();
+        let inside =
+            ((h_nn.clone().detach() - o.clone()) * n_nn).sum_dim(1).greater_elem(0.0).float().reshape([n, BPS_POINTS])
+                * mask.clone().reshape([n, 1]);
+        let distance = ((o - h_nn).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([n, BPS_POINTS]);
+        ((distance * inside.clone()).sum(), inside.sum())
+    }
+}
