@@ -26,7 +26,7 @@ step_bin="$(cargo bench -p train --bench step --no-run 2>&1 | sed -nE 's/.*Execu
 declare -A flex torch
 for threads in 1 2; do
   echo "== threads $threads"
-  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STEPS=$steps "../$step_bin" | tee >(cat >&2) | grep '^flex step')"
+  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STEPS=$steps "../$step_bin" | tee >(cat >&2) | grep '^flex stage1 step')"
   flex[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
   line="$("$PYTHON" scripts/bench_train_step.py --threads "$threads" --steps "$steps" | tee >(cat >&2) | grep '^pytorch')"
   torch[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"

@@ -439,7 +439,7 @@ enum Command {
     Sql(SqlArgs),
     /// Dataset statistics report, built from SQL queries (--show-sql prints them).
     Stats(StatsArgs),
-    /// Train a diffusion stage from a prep output (stage 1 built; stage 2 not yet).
+    /// Train a diffusion stage from a prep output (stage1: maps; stage2: hands).
     Train {
         #[command(subcommand)]
         stage: TrainStage,
@@ -467,19 +467,20 @@ enum Command {
 enum TrainStage {
     /// Stage 1: contact and correspondence maps on the object.
     Stage1(TrainArgs),
-    /// Stage 2: hand poses with residual guidance (not built yet).
-    Stage2,
+    /// Stage 2: hand poses with residual guidance (ManiDext and the paper's baselines).
+    Stage2(TrainArgs),
 }
 
 #[derive(clap::Args)]
 struct TrainArgs {
-    /// TOML config (default: data/configs/stage1.toml, a tiny model on the embedded sample).
+    /// TOML config (default: data/configs/stage1.toml or stage2.toml, a tiny model on the
+    /// embedded sample; data/configs/stage2_*.toml: the paper's settings and baselines).
     #[arg(long)]
     config: Option<PathBuf>,
     /// The prep output to train from (default: the config's `data`).
     #[arg(long)]
     data: Option<PathBuf>,
-    /// The run folder (default: out/runs/stage1).
+    /// The run folder (default: out/runs/stage1 or out/runs/stage2).
     #[arg(long)]
     run: Option<PathBuf>,
     /// Train up to this many steps in all (default: the config's `steps`).
@@ -493,10 +494,10 @@ struct TrainArgs {
     device: String,
 }
 
-fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
+fn run_train(stage: u8, args: TrainArgs) -> Result<ExitCode> {
     use std::sync::atomic::{AtomicBool, Ordering};
     use train::run::{Progress, RunRequest, TrainConfig};
-    let config_path = args.config.clone().unwrap_or_else(|| embedded("data/configs/stage1.toml"));
+    let config_path = args.config.clone().unwrap_or_else(|| embedded(&format!("data/configs/stage{stage}.toml")));
     let mut config = TrainConfig::load(&config_path)?;
     if let Some(s) = args.steps {
         config.steps = s;
@@ -510,7 +511,7 @@ fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
             data.display()
         );
     }
-    let run = args.run.clone().unwrap_or_else(|| PathBuf::from("out/runs/stage1"));
+    let run = args.run.clone().unwrap_or_else(|| PathBuf::from(format!("out/runs/stage{stage}")));
     let device = train::device::open(&args.device).map_err(anyhow::Error::msg)?.autodiff();
     static STOP: AtomicBool = AtomicBool::new(false);
     ctrlc::set_handler(|| {
@@ -522,8 +523,10 @@ fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
     let interactive = std::io::stderr().is_terminal();
     let bar = if interactive { ProgressBar::new(config.steps) } else { ProgressBar::hidden() };
     bar.set_style(
-        ProgressStyle::with_template("stage1 {bar:40} {pos}/{len} steps  {msg}  ({elapsed} / eta {eta})")
-            .expect("progress template"),
+        ProgressStyle::with_template(&format!(
+            "stage{stage} {{bar:40}} {{pos}}/{{len}} steps  {{msg}}  ({{elapsed}} / eta {{eta}})"
+        ))
+        .expect("progress template"),
     );
     let mut last_line = Instant::now();
     let request = RunRequest {
@@ -534,10 +537,11 @@ fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
         device,
         stop: &STOP,
     };
-    let summary = train::run::train_stage1(request, &mut |event| match event {
+    let train = if stage == 1 { train::run::train_stage1 } else { train::run::train_stage2 };
+    let summary = train(request, &mut |event| match event {
         Progress::Start { from, to } => {
             bar.set_position(from);
-            eprintln!("train: stage 1 from step {from} to {to}; data {}, run {}", data.display(), run.display());
+            eprintln!("train: stage {stage} from step {from} to {to}; data {}, run {}", data.display(), run.display());
         }
         Progress::Step { step, total, loss, steps_per_second } => {
             bar.set_position(step);
@@ -556,7 +560,7 @@ fn run_train_stage1(args: TrainArgs) -> Result<ExitCode> {
     })?;
     bar.finish_and_clear();
     outln!(
-        "train: stage 1 {} at step {} (from {}); run in {}: run.json, metrics.parquet, checkpoints/{}",
+        "train: stage {stage} {} at step {} (from {}); run in {}: run.json, metrics.parquet, checkpoints/{}",
         if summary.interrupted { "stopped" } else { "finished" },
         summary.last_step,
         summary.first_step,
@@ -587,8 +591,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Embed(args) => run_embed(args),
         Command::Sql(args) => run_sql(args),
         Command::Stats(args) => run_stats(args),
-        Command::Train { stage: TrainStage::Stage1(args) } => run_train_stage1(args),
-        Command::Train { stage: TrainStage::Stage2 } => not_built("train stage2"),
+        Command::Train { stage: TrainStage::Stage1(args) } => run_train(1, args),
+        Command::Train { stage: TrainStage::Stage2(args) } => run_train(2, args),
         Command::Sample => not_built("sample"),
         Command::Eval => not_built("eval"),
         Command::View => not_built("view"),

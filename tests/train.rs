@@ -1,6 +1,6 @@
 //! `manidext train stage1` end to end: a prep of the sample, then a few steps at one and at
 //! two threads; the loss columns of `metrics.parquet` are bitwise the same, and `manidext
-//! sql --data RUN` reads them.
+//! sql --data RUN` reads them; then two steps of `manidext train stage2`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -81,6 +81,27 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
     }
     assert_eq!(tables[0].lines().filter(|l| !l.is_empty()).count(), 5, "a header and four steps: {}", tables[0]);
     assert_eq!(tables[0], tables[1]);
+    // stage 2 with its sample config (ManiDext, tiny), two steps
+    let run = dir.join("run-stage2");
+    let out = manidext(
+        &["train", "stage2", "--data", data.to_str().unwrap(), "--run", run.to_str().unwrap(), "--steps", "2"],
+        "2",
+    );
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("stage 2 finished at step 2"));
+    let sql = manidext(
+        &[
+            "sql",
+            "--data",
+            run.to_str().unwrap(),
+            "--format",
+            "csv",
+            "SELECT step, loss_data, loss_joints, loss_velocity, loss_attraction, loss_consistency, loss_penetration FROM metrics ORDER BY step",
+        ],
+        "2",
+    );
+    assert!(sql.status.success());
+    assert_eq!(String::from_utf8_lossy(&sql.stdout).lines().filter(|l| !l.is_empty()).count(), 3);
     // without a prep output: a clear error
     let out = manidext(&["train", "stage1", "--data", dir.join("nothing").to_str().unwrap()], "2");
     assert!(!out.status.success());

@@ -9,17 +9,21 @@
 //! at 1 and 2 threads next to the same model in PyTorch (`scripts/bench_train_step.py`).
 //! Settings (environment): `MANIDEXT_BENCH_DATA` (default `out/sample` at the repository
 //! root), `BENCH_STEPS` (timed steps, default 3; one warm-up step before them),
-//! `BENCH_BATCH` (32), `BENCH_LATENT` (512), `BENCH_LOADER_EPOCHS` (20).
+//! `BENCH_BATCH` (32), `BENCH_LATENT` (512), `BENCH_LOADER_EPOCHS` (20), `BENCH_STAGE` (1;
+//! 2: a stage-2 step of ManiDext's config, with the time of one MANO pass over the batch's
+//! hands and of the penetration search).
 
 use burn::optim::AdamConfig;
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
-use train::data::{self, Loader, LoaderOptions, PrepData, WindowRef};
+use train::data::{self, Loader, LoaderOptions, PrepData, Window, WindowRef};
 use train::diffusion::Schedule;
-use train::run::{Stage as _, TrainConfig, train_step};
+use train::mano::HAND;
+use train::run::{Stage, TrainConfig, train_step};
 use train::stage1::{self, Stage1};
+use train::stage2::{self, Stage2};
 
 fn setting(name: &str, default: usize) -> usize {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
@@ -74,26 +78,83 @@ fn main() {
         );
     }
 
-    // one step at the paper's sizes on real windows
-    let device = Device::flex().autodiff();
-    let stage = Stage1::new(&data.embedding, data.embedding_dim, &device);
+    let steps = setting("BENCH_STEPS", 3);
+    match setting("BENCH_STAGE", 1) {
+        1 => {
+            let device = Device::flex().autodiff();
+            let stage = Stage1::new(&data.embedding, data.embedding_dim, &device);
+            bench_steps(&stage, &config, &data, &chosen, steps, &threads, &device);
+        }
+        _ => {
+            let device = Device::flex().autodiff();
+            let stage = Stage2::open(&data, &config, &device).expect("stage 2 opens on the data");
+            stage2_parts(&stage, &config, &data, &chosen);
+            bench_steps(&stage, &config, &data, &chosen, steps, &threads, &device);
+        }
+    }
+}
+
+fn loaded(config: &TrainConfig, data: &Arc<PrepData>, chosen: &[usize], columns: &[&str], steps: usize) -> Vec<Window> {
+    let options = LoaderOptions { length: config.window, workers: 2, prefetch: 2, cache_bytes: 2048 << 20 };
+    let plan = batches(config, data, chosen, (config.batch_size.div_ceil(chosen.len()) * (steps + 1)) as u64);
+    let columns = columns.iter().map(|c| c.to_string()).collect();
+    Loader::new(data.clone(), columns, plan, &options)
+        .take(steps + 1)
+        .flat_map(|b| b.expect("a batch").windows)
+        .collect()
+}
+
+/// Stage 2's parts on one batch: a MANO pass over both sides' B·L hands (the step makes
+/// three: z_t, ẑ and z) and the penetration's nearest-vertex search.
+fn stage2_parts(stage: &Stage2, config: &TrainConfig, data: &Arc<PrepData>, chosen: &[usize]) {
+    let device = Device::flex();
+    let plain = Stage2::open(data, config, &device).expect("stage 2 opens");
+    let windows = loaded(config, data, chosen, &stage2::COLUMNS, 0);
+    let batch = plain.batch(&windows, &stage2::contexts(data, &windows), &device);
+    let [b, l, _] = batch.z.dims();
+    let started = Instant::now();
+    let posed: Vec<Tensor<3>> = (0..2)
+        .map(|s| {
+            let hands = batch.z.clone().narrow(2, s * HAND, HAND).reshape([b * l, HAND]);
+            plain.mano()[s].forward(hands, &batch.shaped[s]).vertices
+        })
+        .collect();
+    let _ = posed[1].clone().sum().into_data();
+    let mano = started.elapsed().as_secs_f64();
+    let started = Instant::now();
+    let mask = Tensor::<1>::ones([b * l], &device);
+    for (s, vertices) in posed.iter().enumerate() {
+        let (sum, _) = plain.penetration(vertices, &batch.objects, &mask, s);
+        let _ = sum.into_data();
+    }
+    let pen = started.elapsed().as_secs_f64();
+    println!(
+        "stage 2 parts ({} hands per side): one MANO pass (both sides, no grad) {mano:.3} s; penetration search and loss (both sides) {pen:.3} s",
+        b * l
+    );
+    let _ = stage;
+}
+
+/// Timed optimiser steps of `stage` at the config's sizes on real windows.
+fn bench_steps<S: Stage>(
+    stage: &S,
+    config: &TrainConfig,
+    data: &Arc<PrepData>,
+    chosen: &[usize],
+    steps: usize,
+    threads: &str,
+    device: &Device,
+) {
     let schedule = Schedule::cosine(config.diffusion_steps);
     let (input, condition) = stage.widths();
     let denoiser = config.denoiser(input, condition);
     device.seed(7);
-    let mut model = denoiser.init(&device).expect("paper sizes are valid");
+    let mut model = denoiser.init(device).expect("paper sizes are valid");
     let mut optimizer = AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init();
-    let options = LoaderOptions { length: config.window, workers: 2, prefetch: 2, cache_bytes: 2048 << 20 };
-    let plan = batches(
-        &config,
-        &data,
-        &chosen,
-        (config.batch_size.div_ceil(chosen.len()) * (setting("BENCH_STEPS", 3) + 1)) as u64,
-    );
-    let steps = setting("BENCH_STEPS", 3);
-    let loaded: Vec<_> = Loader::new(data.clone(), columns, plan, &options).take(steps + 1).collect();
+    let windows = loaded(config, data, chosen, S::COLUMNS, steps);
     println!(
-        "step: batch {} × L {} × input {} (condition {}), latent {}, {} layers, {} heads, ff {}",
+        "{} step: batch {} × L {} × input {} (condition {}), latent {}, {} layers, {} heads, ff {}",
+        S::NAME,
         config.batch_size,
         config.window,
         denoiser.input,
@@ -104,12 +165,11 @@ fn main() {
         denoiser.feed_forward
     );
     let mut times = Vec::new();
-    for (step, batch) in loaded.into_iter().enumerate() {
-        let batch = batch.expect("a batch");
+    for (step, batch) in windows.chunks_exact(config.batch_size).enumerate() {
         let started = Instant::now();
         let outcome;
         (model, outcome) =
-            train_step(model, &mut optimizer, &stage, &schedule, &config, step as u64, &batch.windows, &data, &device);
+            train_step(model, &mut optimizer, stage, &schedule, config, step as u64, batch, data, device);
         let outcome = outcome.expect("a finite loss");
         let seconds = started.elapsed().as_secs_f64();
         println!(
@@ -124,7 +184,8 @@ fn main() {
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
     let min = times.iter().copied().fold(f64::INFINITY, f64::min);
     println!(
-        "flex step threads={threads}: mean {mean:.3} s, min {min:.3} s over {} steps; consumes {:.1} windows/s",
+        "flex {} step threads={threads}: mean {mean:.3} s, min {min:.3} s over {} steps; consumes {:.1} windows/s",
+        S::NAME,
         times.len(),
         config.batch_size as f64 / mean
     );

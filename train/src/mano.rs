@@ -147,17 +147,15 @@ impl Mano {
         let weights: Vec<f64> = model.weights.iter().flatten().copied().collect();
         // tree depths
         let mut depth = [0usize; NUM_JOINTS];
-        for j in 0..NUM_JOINTS {
-            let mut d = 0;
+        for (j, slot) in depth.iter_mut().enumerate() {
             let mut at = j;
             while let Some(p) = model.parents[at] {
-                d += 1;
+                *slot += 1;
                 at = p;
-                if d > NUM_JOINTS {
+                if *slot > NUM_JOINTS {
                     return Err("the hand model's kinematic tree has a cycle".into());
                 }
             }
-            depth[j] = d;
         }
         let roots: Vec<usize> = (0..NUM_JOINTS).filter(|&j| depth[j] == 0).collect();
         if roots != [0] {

@@ -13,7 +13,7 @@ use crate::data::{self, DataIdentity, Loader, LoaderOptions, PrepData, WindowRef
 use crate::diffusion::{DIFFUSION_STEPS, Schedule};
 use crate::model::{Denoiser, DenoiserConfig};
 use crate::stage1::{self, Stage1, Stage1Weights};
-use crate::stage2::{self, Stage2, Stage2Config, WindowContext};
+use crate::stage2::{self, Stage2, Stage2Config};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::store::{BurnpackStore, ModuleSnapshot, SafetensorsStore};
@@ -484,16 +484,7 @@ impl Stage for Stage2 {
         config: &TrainConfig,
         device: &Device,
     ) -> (Tensor<1>, Vec<Tensor<1>>) {
-        let contexts: Vec<WindowContext<'_>> = windows
-            .iter()
-            .map(|w| {
-                let entry = &data.sequences[w.at.sequence];
-                WindowContext {
-                    basis: &data.bases[&entry.dataset],
-                    templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].as_slice())),
-                }
-            })
-            .collect();
+        let contexts = stage2::contexts(data, windows);
         let batch = self.batch(windows, &contexts, device);
         let [b, l, _] = batch.z.dims();
         let keep = match augment {

@@ -244,6 +244,20 @@ pub struct WindowContext<'a> {
     pub templates: [Option<&'a [f32]>; 2],
 }
 
+/// The context of each window: its dataset's basis, its hands' templates.
+pub fn contexts<'a>(data: &'a crate::data::PrepData, windows: &[Window]) -> Vec<WindowContext<'a>> {
+    windows
+        .iter()
+        .map(|w| {
+            let entry = &data.sequences[w.at.sequence];
+            WindowContext {
+                basis: &data.bases[&entry.dataset],
+                templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].as_slice())),
+            }
+        })
+        .collect()
+}
+
 impl Stage2 {
     /// `embedding`: 778 × `dim` (`PrepData::embedding`); `mano`: left, right; `sigma`: the
     /// prep's contact σ.
@@ -551,7 +565,7 @@ impl Stage2 {
     /// The penetration of one side: Σ over object points inside the hand of ‖o_j − h_nn‖,
     /// and their count. The nearest vertex and the inside test use no gradient; the sum has
     /// one through the chosen vertices.
-    fn penetration(
+    pub fn penetration(
         &self,
         vertices: &Tensor<3>,
         objects: &Tensor<2>,

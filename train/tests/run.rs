@@ -38,6 +38,10 @@ fn temp(name: &str) -> PathBuf {
 static DEVICE: Mutex<()> = Mutex::new(());
 
 fn train(config: TrainConfig, run_dir: &Path, resume: bool) -> run::Result<run::RunSummary> {
+    train_stage(1, config, run_dir, resume)
+}
+
+fn train_stage(stage: u8, config: TrainConfig, run_dir: &Path, resume: bool) -> run::Result<run::RunSummary> {
     let _one_at_a_time = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
     let stop = AtomicBool::new(false);
     let request = RunRequest {
@@ -48,10 +52,13 @@ fn train(config: TrainConfig, run_dir: &Path, resume: bool) -> run::Result<run::
         device: Device::flex().autodiff(),
         stop: &stop,
     };
-    run::train_stage1(request, &mut |_| {})
+    if stage == 1 { run::train_stage1(request, &mut |_| {}) } else { run::train_stage2(request, &mut |_| {}) }
 }
 
-fn losses(run_dir: &Path) -> Vec<(u64, f32, Vec<(String, f32)>, Option<f32>)> {
+/// step, loss, its terms, validation loss
+type Row = (u64, f32, Vec<(String, f32)>, Option<f32>);
+
+fn losses(run_dir: &Path) -> Vec<Row> {
     run::read_metrics(&run_dir.join("metrics.parquet"))
         .unwrap()
         .into_iter()
@@ -137,4 +144,62 @@ fn a_loss_that_is_not_finite_stops_the_run_with_its_step() {
     assert!(text.contains("loss is") && text.contains("step "), "{text}");
     assert!(!dir.join("metrics.parquet").exists(), "nothing newer than the last good checkpoint (none)");
     let _ = std::fs::remove_dir_all(dir);
+}
+
+/// A tiny stage-2 run: penetration from step 3, masking as the paper's.
+fn tiny2() -> TrainConfig {
+    let mut c = TrainConfig { steps: 6, checkpoint_every: 3, validate_every: 3, ..tiny() };
+    c.stage2.pen_start = 3.0;
+    c
+}
+
+#[test]
+fn stage2_runs_are_reproducible_and_resumable() {
+    let whole = temp("s2-whole");
+    train_stage(2, tiny2(), &whole, false).unwrap();
+    let reference = losses(&whole);
+    assert_eq!(reference.len(), 6);
+    let names: Vec<&str> = reference[0].2.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, train::stage2::TERMS);
+    let penetration = |r: &Row| r.2[5].1;
+    assert!(reference[..3].iter().all(|r| penetration(r) == 0.0), "no penetration term before pen_start");
+    assert!(reference.iter().all(|r| r.1.is_finite() && r.2.iter().all(|t| t.1.is_finite())));
+    let again = temp("s2-again");
+    train_stage(2, TrainConfig { loader_workers: 3, ..tiny2() }, &again, false).unwrap();
+    assert_eq!(losses(&again), reference);
+    let parts = temp("s2-parts");
+    train_stage(2, TrainConfig { steps: 3, ..tiny2() }, &parts, false).unwrap();
+    let resumed = train_stage(2, tiny2(), &parts, true).unwrap();
+    assert_eq!((resumed.first_step, resumed.last_step), (3, 6));
+    assert_eq!(losses(&parts), reference, "resumed = uninterrupted, from step 3 on");
+    // a stage-1 run folder is not resumed as stage 2
+    let text = train_stage(1, tiny2(), &parts, true).unwrap_err().to_string();
+    assert!(text.contains("stage2") && text.contains("stage1"), "{text}");
+    for dir in [whole, again, parts] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
+
+#[test]
+fn every_baseline_config_trains() {
+    let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/configs");
+    for name in ["stage2", "stage2_mdm", "stage2_cmap", "stage2_cemap", "stage2_cemap_star", "stage2_manidext"] {
+        let mut config = TrainConfig::load(&configs.join(format!("{name}.toml"))).unwrap();
+        // the file's stage-2 settings at a tiny size, a few steps, penetration included
+        let small = tiny2();
+        config.model = small.model.clone();
+        config.batch_size = 2;
+        config.validation_split = "test".into();
+        config.validation_windows = 2;
+        config.stage2.pen_start = 0.0;
+        config.steps = 2;
+        config.checkpoint_every = 2;
+        config.validate_every = 2;
+        let dir = temp(name);
+        train_stage(2, config, &dir, false).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let rows = losses(&dir);
+        assert_eq!(rows.len(), 2, "{name}");
+        assert!(rows.iter().all(|r| r.1.is_finite()), "{name}: {rows:?}");
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }
