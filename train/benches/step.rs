@@ -86,6 +86,9 @@ fn main() {
             bench_steps(&stage, &config, &data, &chosen, steps, &threads, &device);
         }
         _ => {
+            // every term, penetration included (the paper's last 50k of 300k steps)
+            config.stage2.pen_start = 0.0;
+            config.hand_model.get_or_insert(root.join("data/hand_model"));
             let device = Device::flex().autodiff();
             let stage = Stage2::open(&data, &config, &device).expect("stage 2 opens on the data");
             stage2_parts(&stage, &config, &data, &chosen);

@@ -75,6 +75,7 @@ pub struct Mano {
     /// `[V, F]`: 1 where the vertex is a corner of the face.
     incidence: Tensor<2>,
     tips: Tensor<1, Int>,
+    faces: Vec<[u32; 3]>,
 }
 
 fn ints(values: &[usize], device: &Device) -> Tensor<1, Int> {
@@ -208,6 +209,7 @@ impl Mano {
             corners: [corner(0), corner(1), corner(2)],
             incidence: floats(incidence, [v, f], device),
             tips: ints(&fingertips, device),
+            faces: model.faces.clone(),
         })
     }
 
@@ -217,6 +219,11 @@ impl Mano {
 
     pub fn num_betas(&self) -> usize {
         self.betas
+    }
+
+    /// The triangles (vertex ids).
+    pub fn faces(&self) -> &[[u32; 3]] {
+        &self.faces
     }
 
     /// The model's own template, `[V, 3]`.

@@ -20,8 +20,8 @@
 //!   shards' `nearest_vertex` (for an embedding with distinct rows; checked at start);
 //! - penetration (from `pen_start`): object points inside the hand, i.e. with
 //!   `(h_nn − o_j)·n_nn > 0` for the nearest hand vertex h_nn and its normal n_nn (found
-//!   without gradient), contribute `‖o_j − h_nn‖` (h_nn gathered again with gradient);
-//!   the mean over inside points (0 when none).
+//!   without gradient, by an exact kd-tree search on the CPU), contribute `‖o_j − h_nn‖`
+//!   (h_nn gathered again with gradient); the mean over inside points (0 when none).
 
 use crate::data::{Values, Window};
 use crate::mano::{HAND, JOINTS, Mano, Shaped};
@@ -97,8 +97,6 @@ pub struct Stage2Config {
     /// First step of the penetration loss: a fraction of the run's steps when ≤ 1 (paper:
     /// 250k of 300k), else a step.
     pub pen_start: f64,
-    /// Hand points gathered per chunk in the penetration's nearest-vertex search.
-    pub pen_chunk: usize,
     pub loss: Stage2Weights,
 }
 
@@ -111,7 +109,6 @@ impl Default for Stage2Config {
             mask_sample: 0.2,
             mask_frame: 0.3,
             pen_start: 250.0 / 300.0,
-            pen_chunk: 64,
             loss: Stage2Weights::default(),
         }
     }
@@ -126,9 +123,6 @@ impl Stage2Config {
         }
         if !(self.pen_start.is_finite() && self.pen_start >= 0.0) {
             return Err(format!("stage2.pen_start = {} must be a fraction or a step", self.pen_start));
-        }
-        if self.pen_chunk == 0 {
-            return Err("stage2.pen_chunk must be positive".into());
         }
         if let Some((i, w)) = self.loss.as_array().iter().enumerate().find(|(_, w)| !(w.is_finite() && **w >= 0.0)) {
             return Err(format!("stage2.loss.{} = {w} must be a non-negative number", TERMS[i]));
@@ -242,6 +236,28 @@ fn u16s<'a>(w: &'a Window, name: &str) -> &'a [u16] {
 pub struct WindowContext<'a> {
     pub basis: &'a [f32],
     pub templates: [Option<&'a [f32]>; 2],
+}
+
+/// Unit area-weighted vertex normals of a mesh (the sum of the adjacent faces' normals,
+/// normalised), in f64 on the CPU.
+pub fn vertex_normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Vec<[f64; 3]> {
+    let mut sums = vec![[0.0f64; 3]; vertices.len()];
+    for f in faces {
+        let [a, b, c] = f.map(|i| vertices[i as usize]);
+        let (u, w) = ([0, 1, 2].map(|k| b[k] - a[k]), [0, 1, 2].map(|k| c[k] - a[k]));
+        let normal = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
+        for &i in f {
+            for k in 0..3 {
+                sums[i as usize][k] += normal[k];
+            }
+        }
+    }
+    sums.iter()
+        .map(|s| {
+            let norm = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt().max(1e-30);
+            s.map(|x| x / norm)
+        })
+        .collect()
 }
 
 /// The context of each window: its dataset's basis, its hands' templates.
@@ -563,8 +579,11 @@ impl Stage2 {
     }
 
     /// The penetration of one side: Σ over object points inside the hand of ‖o_j − h_nn‖,
-    /// and their count. The nearest vertex and the inside test use no gradient; the sum has
-    /// one through the chosen vertices.
+    /// and their count. The nearest vertex (an exact kd-tree search, ties to the lower
+    /// vertex id), its normal and the inside test are computed on the CPU without gradient,
+    /// per hand in parallel and in a fixed order (deterministic); the sum has a gradient
+    /// through the chosen vertices, gathered again on the device. Hands with `mask` 0 are
+    /// skipped.
     pub fn penetration(
         &self,
         vertices: &Tensor<3>,
@@ -572,32 +591,47 @@ impl Stage2 {
         mask: &Tensor<1>,
         s: usize,
     ) -> (Tensor<1>, Tensor<1>) {
+        use rayon::prelude::*;
         let [n, v, _] = vertices.dims();
         let device = vertices.device();
-        let fixed = vertices.clone().detach();
-        let normals = self.mano[s].normals(fixed.clone());
-        let points = objects.clone().reshape([n, BPS_POINTS, 3]);
-        let chunk = self.config.pen_chunk.max(1);
-        let mut nearest = Vec::new();
-        for start in (0..n).step_by(chunk) {
-            let len = chunk.min(n - start);
-            let h = fixed.clone().narrow(0, start, len);
-            let o = points.clone().narrow(0, start, len);
-            // ‖o − h‖² = ‖o‖² − 2 o·h + ‖h‖², [len, 512, V]
-            let cross = o.clone().matmul(h.clone().swap_dims(1, 2));
-            let d = o.powi_scalar(2).sum_dim(2) - cross * 2.0 + h.powi_scalar(2).sum_dim(2).reshape([len, 1, v]);
-            nearest.push(d.argmin(2).reshape([len * BPS_POINTS]));
+        let cpu = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().expect("f32");
+        let fixed = cpu(vertices.clone().detach().reshape([n * v, 3]));
+        let points = cpu(objects.clone());
+        let used = mask.clone().into_data().try_to_vec::<f32>().expect("f32");
+        let faces = self.mano[s].faces();
+        let found: Vec<(Vec<i64>, Vec<i64>)> = (0..n)
+            .into_par_iter()
+            .map(|k| {
+                if used[k] == 0.0 {
+                    return (Vec::new(), Vec::new());
+                }
+                let hand: Vec<[f64; 3]> =
+                    (0..v).map(|i| [0, 1, 2].map(|c| f64::from(fixed[(k * v + i) * 3 + c]))).collect();
+                let normals = vertex_normals(&hand, faces);
+                let tree = pipeline::geometry::kdtree::KdTree::new(&hand);
+                let (mut vertex_rows, mut point_rows) = (Vec::new(), Vec::new());
+                for q in 0..BPS_POINTS {
+                    let o = [0, 1, 2].map(|c| f64::from(points[(k * BPS_POINTS + q) * 3 + c]));
+                    let (i, _) = tree.nearest(&o).expect("a hand has vertices");
+                    let inward: f64 = (0..3).map(|c| (hand[i][c] - o[c]) * normals[i][c]).sum();
+                    if inward > 0.0 {
+                        vertex_rows.push((k * v + i) as i64);
+                        point_rows.push((k * BPS_POINTS + q) as i64);
+                    }
+                }
+                (vertex_rows, point_rows)
+            })
+            .collect();
+        let vertex_rows: Vec<i64> = found.iter().flat_map(|f| f.0.iter().copied()).collect();
+        let point_rows: Vec<i64> = found.iter().flat_map(|f| f.1.iter().copied()).collect();
+        let count = vertex_rows.len();
+        if count == 0 {
+            return (Tensor::zeros([1], &device), Tensor::zeros([1], &device));
         }
-        let nearest = Tensor::cat(nearest, 0);
-        let offsets: Vec<i64> = (0..n).flat_map(|k| std::iter::repeat_n((k * v) as i64, BPS_POINTS)).collect();
-        let rows = nearest + Tensor::<1, Int>::from_data(TensorData::new(offsets, [n * BPS_POINTS]), &device);
-        let h_nn = vertices.clone().reshape([n * v, 3]).select(0, rows.clone());
-        let n_nn = normals.reshape([n * v, 3]).select(0, rows);
-        let o = objects.clone();
-        let inside =
-            ((h_nn.clone().detach() - o.clone()) * n_nn).sum_dim(1).greater_elem(0.0).float().reshape([n, BPS_POINTS])
-                * mask.clone().reshape([n, 1]);
-        let distance = ((o - h_nn).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([n, BPS_POINTS]);
-        ((distance * inside.clone()).sum(), inside.sum())
+        let int = |r: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(r, [count]), &device);
+        let h_nn = vertices.clone().reshape([n * v, 3]).select(0, int(vertex_rows));
+        let o = objects.clone().select(0, int(point_rows));
+        let distance = ((o - h_nn).powi_scalar(2).sum_dim(1) + 1e-12).sqrt();
+        (distance.sum(), Tensor::from_data(TensorData::new(vec![count as f32], [1]), &device))
     }
 }
