@@ -4,12 +4,16 @@
 # sample's prep output) against the same model and step in PyTorch
 # (scripts/bench_train_step.py), at 1 and 2 threads, printed as a ratio per thread count;
 # plus the loader's windows/s against what the step consumes.
-# Usage: scripts/bench_train.sh [STEPS]   (timed steps per run, default 3, after one warm-up)
+# Then the same for a stage-2 step (ManiDext: MANO passes, residual, six losses) against
+# scripts/bench_train_step2.py, with the time spent in the MANO passes and the penetration.
+# Usage: scripts/bench_train.sh [STEPS] [STAGE2_STEPS]   (timed steps per run after one
+# warm-up: default 3 and 1; STAGE2_STEPS=0 skips stage 2)
 # PyTorch comes from PyPI into a virtual environment of this script's own (about 6 GB of
 # CUDA wheels even for CPU use): BENCH_VENV (default target/bench-venv) or PYTHON to reuse one.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps="${1:-3}"
+steps2="${2:-1}"
 if [[ -z "${PYTHON:-}" ]]; then
   venv="${BENCH_VENV:-target/bench-venv}"
   if [[ ! -x "$venv/bin/python" ]]; then
@@ -36,4 +40,20 @@ echo "threads  flex s/step  pytorch s/step  flex/pytorch"
 for threads in 1 2; do
   awk -v t="$threads" -v f="${flex[$threads]}" -v p="${torch[$threads]}" \
     'BEGIN { printf "%7d  %11.3f  %14.3f  %12.2f\n", t, f, p, f / p }'
+done
+
+[[ "$steps2" -gt 0 ]] || exit 0
+declare -A flex2 torch2
+for threads in 1 2; do
+  echo "== stage 2, threads $threads"
+  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STAGE=2 BENCH_STEPS=$steps2 "../$step_bin" | tee >(cat >&2) | grep '^flex stage2 step')"
+  flex2[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
+  line="$(cd scripts && "$PYTHON" bench_train_step2.py --threads "$threads" --steps "$steps2" | tee >(cat >&2) | grep '^pytorch')"
+  torch2[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
+done
+echo
+echo "stage 2: threads  flex s/step  pytorch s/step  flex/pytorch"
+for threads in 1 2; do
+  awk -v t="$threads" -v f="${flex2[$threads]}" -v p="${torch2[$threads]}" \
+    'BEGIN { printf "%16d  %11.3f  %14.3f  %12.2f\n", t, f, p, f / p }'
 done

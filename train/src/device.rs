@@ -18,12 +18,19 @@ pub fn open(name: &str) -> Result<Device, String> {
         "vulkan" => vulkan::open(),
         #[cfg(feature = "cuda")]
         "cuda" => Ok(Device::cuda(0)),
-        "vulkan" | "cuda" => Err(format!(
-            "--device {name}: this binary was built without the `{name}` feature \
-             (cargo build --release --features {name})"
-        )),
+        #[cfg(not(feature = "vulkan"))]
+        "vulkan" => Err(unbuilt(name)),
+        #[cfg(not(feature = "cuda"))]
+        "cuda" => Err(unbuilt(name)),
         other => Err(format!("--device {other:?}: expected one of {}", NAMES.join(", "))),
     }
+}
+
+#[cfg(not(all(feature = "vulkan", feature = "cuda")))]
+fn unbuilt(name: &str) -> String {
+    format!(
+        "--device {name}: this binary was built without the `{name}` feature (cargo build --release --features {name})"
+    )
 }
 
 #[cfg(feature = "vulkan")]

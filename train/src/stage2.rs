@@ -238,6 +238,65 @@ pub struct WindowContext<'a> {
     pub templates: [Option<&'a [f32]>; 2],
 }
 
+/// Stage 2's correspondences from maps that come from elsewhere (stage 1's samples), by
+/// METHOD.md §4's rule: for each hand vertex i, `j*(i) = argmin_j ‖E_i − E_map_j‖` over the
+/// object points with `C_j > 0.5` (equal distances to the largest `C_j`, then the lowest j),
+/// `w_i = exp(−‖E_i − E_map_{j*}‖) · C_{j*}`; with no point above 0.5 every weight is 0
+/// (and j* = 0). `embedding` is E (V × d), `contact` C (P), `embedding_map` E_map (P × d).
+pub fn correspondence_from_maps(
+    embedding: &[f32],
+    dim: usize,
+    contact: &[f32],
+    embedding_map: &[f32],
+) -> (Vec<u16>, Vec<f32>) {
+    let v = embedding.len() / dim;
+    let mut order: Vec<usize> = (0..contact.len()).filter(|&j| contact[j] > 0.5).collect();
+    // tie-break order: a later candidate replaces only at a strictly smaller distance
+    order.sort_by(|&a, &b| contact[b].total_cmp(&contact[a]).then(a.cmp(&b)));
+    let mut correspondence = vec![0u16; v];
+    let mut weight = vec![0f32; v];
+    if order.is_empty() {
+        return (correspondence, weight);
+    }
+    for i in 0..v {
+        let e = &embedding[i * dim..(i + 1) * dim];
+        let mut best = (usize::MAX, f64::INFINITY);
+        for &j in &order {
+            let m = &embedding_map[j * dim..(j + 1) * dim];
+            let d: f64 = e.iter().zip(m).map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2)).sum::<f64>().sqrt();
+            if d < best.1 {
+                best = (j, d);
+            }
+        }
+        correspondence[i] = best.0 as u16;
+        weight[i] = ((-best.1).exp() * f64::from(contact[best.0])) as f32;
+    }
+    (correspondence, weight)
+}
+
+/// `i*(j) = argmin_i ‖E_i − E_map_j‖` for each object point (ties to the lowest i): the
+/// hand vertex the consistency loss measures from, for maps that come from elsewhere.
+pub fn nearest_embedding(embedding: &[f32], dim: usize, embedding_map: &[f32]) -> Vec<u16> {
+    let v = embedding.len() / dim;
+    embedding_map
+        .chunks_exact(dim)
+        .map(|m| {
+            let mut best = (0usize, f64::INFINITY);
+            for i in 0..v {
+                let d: f64 = embedding[i * dim..(i + 1) * dim]
+                    .iter()
+                    .zip(m)
+                    .map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2))
+                    .sum();
+                if d < best.1 {
+                    best = (i, d);
+                }
+            }
+            best.0 as u16
+        })
+        .collect()
+}
+
 /// Unit area-weighted vertex normals of a mesh (the sum of the adjacent faces' normals,
 /// normalised), in f64 on the CPU.
 pub fn vertex_normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Vec<[f64; 3]> {

@@ -372,3 +372,45 @@ fn a_tiny_model_overfits_one_sequence() {
     assert!(last * 10.0 < first, "stage-2 loss {first} → {last}");
     let _ = model.num_params();
 }
+
+#[test]
+fn correspondences_from_the_true_maps_equal_the_shards() {
+    // maps given as values (as stage 1's samples will be): C and E_map = E[nearest_vertex]
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let dim = data.embedding_dim;
+    let w = windows(&data, &[("arctic/s01/box_use", 0), ("grab/s1/cylinder", 0)]);
+    let (mut frames_checked, mut weighted) = (0, 0);
+    for win in &w {
+        let present = match &win.columns["hand_present"].1 {
+            Values::Bool(p) => p.clone(),
+            _ => panic!(),
+        };
+        let (c, near) = (f32s(win, "contact"), u16s(win, "nearest_vertex"));
+        let (corr, weight) = (u16s(win, "correspondence"), f32s(win, "correspondence_weight"));
+        let frames = win.valid.iter().filter(|v| **v).count();
+        for f in (0..frames).step_by(5) {
+            for h in 0..2 {
+                if !present[2 * f + h] {
+                    continue;
+                }
+                let at = (2 * f + h) * 512;
+                let contact = &c[at..at + 512];
+                let map: Vec<f32> = near[at..at + 512]
+                    .iter()
+                    .flat_map(|&i| data.embedding[i as usize * dim..(i as usize + 1) * dim].iter().copied())
+                    .collect();
+                let (j, wi) = stage2::correspondence_from_maps(&data.embedding, dim, contact, &map);
+                let stored = (2 * f + h) * 778;
+                assert_eq!(j, corr[stored..stored + 778], "frame {f} hand {h}: j*");
+                for (a, b) in wi.iter().zip(&weight[stored..stored + 778]) {
+                    assert!((a - b).abs() < 1e-6, "frame {f} hand {h}: w {a} vs {b}");
+                }
+                weighted += wi.iter().filter(|x| **x > 0.0).count();
+                // i*(j) from the map: the nearest vertex itself
+                assert_eq!(stage2::nearest_embedding(&data.embedding, dim, &map), near[at..at + 512]);
+                frames_checked += 1;
+            }
+        }
+    }
+    assert!(frames_checked >= 10 && weighted > 0, "{frames_checked} hands, {weighted} weights > 0");
+}
