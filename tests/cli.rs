@@ -23,11 +23,19 @@ fn help_lists_the_planned_subcommands() {
 
 #[test]
 fn unbuilt_subcommands_say_so_and_fail() {
-    for sub in ["train", "sample", "eval", "view"] {
+    for sub in ["sample", "eval", "view"] {
         let out = manidext().arg(sub).output().unwrap();
         assert_eq!(out.status.code(), Some(2), "{sub}");
         assert!(String::from_utf8_lossy(&out.stderr).contains("not built yet"), "{sub}");
     }
+}
+
+#[test]
+fn train_without_a_stage_names_both() {
+    let out = manidext().arg("train").output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(text.contains("stage1") && text.contains("stage2"), "{text}");
 }
 
 #[test]

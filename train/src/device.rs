@@ -102,4 +102,19 @@ mod tests {
         #[cfg(not(feature = "vulkan"))]
         assert!(open("vulkan").unwrap_err().contains("--features vulkan"));
     }
+
+    /// In a vulkan build: a machine without a Vulkan GPU gets a plain error, not burn's
+    /// panic; one with a GPU gets a device that computes.
+    #[cfg(feature = "vulkan")]
+    #[test]
+    fn vulkan_opens_or_says_why_not() {
+        match open("vulkan") {
+            Ok(device) => {
+                let x = burn::tensor::Tensor::<1>::from_data([1.0f32, 2.0, 3.0], &device);
+                let sum = x.sum().into_data().try_to_vec::<f32>().unwrap()[0];
+                assert_eq!(sum, 6.0);
+            }
+            Err(e) => assert!(e.contains("no Vulkan GPU") && e.contains("--device flex"), "{e}"),
+        }
+    }
 }

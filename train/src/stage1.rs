@@ -104,6 +104,7 @@ impl Stage1 {
     /// Tensors of a batch of loader windows (read with [`COLUMNS`]).
     pub fn batch(&self, windows: &[Window], device: &Device) -> Stage1Batch {
         let (batch, length) = (windows.len(), windows[0].valid.len());
+        let vertices = self.embedding.dims()[0] as u16;
         let mut condition = Vec::with_capacity(batch * length * CONDITION);
         let mut contact = Vec::with_capacity(batch * length * POINTS);
         let mut ids = Vec::with_capacity(batch * length * POINTS);
@@ -133,8 +134,9 @@ impl Stage1 {
                     contact.push(if used { value } else { 0.0 });
                     point_mask.push(if used { 1.0f32 } else { 0.0 });
                     touch_mask.push(if used && value > 0.5 { 1.0f32 } else { 0.0 });
-                    // absent hands carry 65535: any valid row, it is masked out
-                    let id = nearest[l * POINTS + q];
+                    // absent hands carry 65535: any valid row, it is masked out; an id past
+                    // the embedding (a damaged shard) is clamped rather than read out of bounds
+                    let id = nearest[l * POINTS + q].min(vertices - 1);
                     ids.push(if used { i64::from(id) } else { 0 });
                 }
             }

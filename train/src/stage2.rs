@@ -446,10 +446,12 @@ impl Stage2 {
                         let at = (2 * f + h) * BPS_POINTS + q;
                         let value = if used { c[at] } else { 0.0 };
                         contact.push(value);
-                        ids.push(if used { i64::from(near[at]) } else { 0 });
+                        // ids past the hand (a damaged shard) are clamped, never read out of bounds
+                        let near_at = near[at].min(V as u16 - 1);
+                        ids.push(if used { i64::from(near_at) } else { 0 });
                         side_contact[h].push(value);
                         side_p2d[h].push(if used { p2d(value, self.sigma) } else { 0.0 });
-                        let vertex = if used { near[at] as usize } else { 0 };
+                        let vertex = if used { near_at as usize } else { 0 };
                         nearest[h].push((frame * V + vertex) as i64);
                     }
                     for i in 0..V {
