@@ -6,7 +6,8 @@
 //! worker threads with a reorder buffer, a byte-budgeted cache), [`diffusion`] (MDM's
 //! schedule, forward process, posterior, respacing and ancestral sampling loop),
 //! [`model`] (the denoiser), [`device`] (`--device`) and [`run`] (the loop, checkpoints,
-//! metrics). Stage 1 is [`stage1`].
+//! metrics, generic over [`run::Stage`]). The stages: [`stage1`] (contact and embedding
+//! maps) and [`stage2`] (both hands, with [`mano`]: MANO on tensors).
 
 pub mod data;
 pub mod device;
