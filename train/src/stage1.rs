@@ -90,6 +90,21 @@ fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
     }
 }
 
+/// Appends ψ of frame `l` of a window (BPS offsets, ω, v, α: [`CONDITION`] values), as
+/// both stages condition on it.
+pub fn push_condition(w: &Window, l: usize, out: &mut Vec<f32>) {
+    let (bps, omega, v, alpha) = (
+        floats(w, frames::BPS),
+        floats(w, frames::ANGULAR_VELOCITY),
+        floats(w, frames::LINEAR_VELOCITY),
+        floats(w, frames::ARTICULATION_VELOCITY),
+    );
+    out.extend_from_slice(&bps[l * 3 * BPS_POINTS..(l + 1) * 3 * BPS_POINTS]);
+    out.extend_from_slice(&omega[l * 6..(l + 1) * 6]);
+    out.extend_from_slice(&v[l * 3..(l + 1) * 3]);
+    out.push(alpha[l]);
+}
+
 impl Stage1 {
     /// `embedding`: 778 × `dim` values, row-major (`PrepData::embedding`).
     pub fn new(embedding: &[f32], dim: usize, device: &Device) -> Stage1 {
@@ -112,20 +127,11 @@ impl Stage1 {
         let mut touch_mask = Vec::with_capacity(batch * length * POINTS);
         let mut valid = Vec::with_capacity(batch * length);
         for w in windows {
-            let (bps, omega, v, alpha) = (
-                floats(w, frames::BPS),
-                floats(w, frames::ANGULAR_VELOCITY),
-                floats(w, frames::LINEAR_VELOCITY),
-                floats(w, frames::ARTICULATION_VELOCITY),
-            );
             let c = floats(w, frames::CONTACT);
             let Values::U16(nearest) = &w.columns[frames::NEAREST_VERTEX].1 else { panic!("nearest_vertex is u16") };
             let Values::Bool(present) = &w.columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
             for l in 0..length {
-                condition.extend_from_slice(&bps[l * 3 * BPS_POINTS..(l + 1) * 3 * BPS_POINTS]);
-                condition.extend_from_slice(&omega[l * 6..(l + 1) * 6]);
-                condition.extend_from_slice(&v[l * 3..(l + 1) * 3]);
-                condition.push(alpha[l]);
+                push_condition(w, l, &mut condition);
                 valid.push(w.valid[l]);
                 for q in 0..POINTS {
                     let h = q / BPS_POINTS;

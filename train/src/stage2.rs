@@ -405,23 +405,14 @@ impl Stage2 {
         let mut templates: [Vec<f32>; 2] = [Vec::with_capacity(n * V * 3), Vec::with_capacity(n * V * 3)];
         let mut betas: [Vec<f32>; 2] = [Vec::with_capacity(n * HAND_BETAS), Vec::with_capacity(n * HAND_BETAS)];
         for (w, context) in windows.iter().zip(contexts) {
-            let (bps, omega, v, alpha, center) = (
-                floats(w, frames::BPS),
-                floats(w, frames::ANGULAR_VELOCITY),
-                floats(w, frames::LINEAR_VELOCITY),
-                floats(w, frames::ARTICULATION_VELOCITY),
-                floats(w, frames::BPS_CENTER),
-            );
+            let (bps, center) = (floats(w, frames::BPS), floats(w, frames::BPS_CENTER));
             let (c, hand, beta) = (floats(w, frames::CONTACT), floats(w, frames::HAND), floats(w, frames::BETAS));
             let weight = floats(w, frames::CORRESPONDENCE_WEIGHT);
             let (near, cor) = (u16s(w, frames::NEAREST_VERTEX), u16s(w, frames::CORRESPONDENCE));
             let Values::Bool(present) = &w.columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
             for f in 0..l {
                 let frame = objects.len() / (BPS_POINTS * 3); // this frame's index in the batch
-                psi.extend_from_slice(&bps[f * 3 * BPS_POINTS..(f + 1) * 3 * BPS_POINTS]);
-                psi.extend_from_slice(&omega[f * 6..(f + 1) * 6]);
-                psi.extend_from_slice(&v[f * 3..(f + 1) * 3]);
-                psi.push(alpha[f]);
+                crate::stage1::push_condition(w, f, &mut psi);
                 valid.push(w.valid[f]);
                 for q in 0..BPS_POINTS {
                     for k in 0..3 {

@@ -9,22 +9,13 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use common::prepared;
 use std::sync::Arc;
-use train::data::{self, Loader, LoaderOptions, PrepData, Window, WindowRef};
+use train::data::{self, PrepData, Window};
 use train::diffusion::{DIFFUSION_STEPS, Schedule};
 use train::model::DenoiserConfig;
 use train::stage1::{self, COLUMNS, CONDITION, Stage1, Stage1Weights};
 
 fn windows(data: &Arc<PrepData>, picks: &[(&str, usize)]) -> Vec<Window> {
-    let refs: Vec<WindowRef> = picks
-        .iter()
-        .map(|(prefix, start)| WindowRef {
-            sequence: data.sequences.iter().position(|s| s.id.starts_with(prefix)).unwrap(),
-            start: *start,
-        })
-        .collect();
-    let options = LoaderOptions { length: 120, workers: 1, prefetch: 1, cache_bytes: 0 };
-    let columns = COLUMNS.iter().map(|c| c.to_string()).collect();
-    Loader::new(data.clone(), columns, vec![refs], &options).next().unwrap().unwrap().windows
+    common::windows_of(data, picks, 120, &COLUMNS)
 }
 
 fn scalar(t: Tensor<1>) -> f64 {

@@ -16,7 +16,7 @@ use pipeline::geometry::rng::SplitMix64;
 use pipeline::geometry::rotation;
 use pipeline::hand::{ForwardOptions, HandParams, ManoModel, Orient, Pose, SMPLX_FINGERTIPS};
 use std::sync::Arc;
-use train::data::{Loader, LoaderOptions, PrepData, Values, Window, WindowRef};
+use train::data::{PrepData, Values, Window};
 use train::diffusion::{DIFFUSION_STEPS, Schedule};
 use train::mano::{HAND, Mano};
 use train::model::DenoiserConfig;
@@ -29,16 +29,8 @@ fn windows(data: &Arc<PrepData>, picks: &[(&str, usize)]) -> Vec<Window> {
 
 /// Windows of `length` frames with stage 2's columns and `extra` ones.
 fn windows_of(data: &Arc<PrepData>, picks: &[(&str, usize)], length: usize, extra: &[&str]) -> Vec<Window> {
-    let refs: Vec<WindowRef> = picks
-        .iter()
-        .map(|(prefix, start)| WindowRef {
-            sequence: data.sequences.iter().position(|s| s.id.starts_with(prefix)).unwrap(),
-            start: *start,
-        })
-        .collect();
-    let options = LoaderOptions { length, workers: 1, prefetch: 1, cache_bytes: 0 };
-    let columns = COLUMNS.iter().chain(extra).map(|c| c.to_string()).collect();
-    Loader::new(data.clone(), columns, vec![refs], &options).next().unwrap().unwrap().windows
+    let columns: Vec<&str> = COLUMNS.iter().chain(extra).copied().collect();
+    common::windows_of(data, picks, length, &columns)
 }
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f64> {

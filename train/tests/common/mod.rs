@@ -20,3 +20,24 @@ pub fn prepared() -> PathBuf {
     })
     .clone()
 }
+
+/// One batch of loader windows of `length` frames reading `columns`: for each pick, the first
+/// sequence whose id starts with the prefix, from the given frame.
+pub fn windows_of(
+    data: &std::sync::Arc<train::data::PrepData>,
+    picks: &[(&str, usize)],
+    length: usize,
+    columns: &[&str],
+) -> Vec<train::data::Window> {
+    use train::data::{Loader, LoaderOptions, WindowRef};
+    let refs: Vec<WindowRef> = picks
+        .iter()
+        .map(|(prefix, start)| WindowRef {
+            sequence: data.sequences.iter().position(|s| s.id.starts_with(prefix)).unwrap(),
+            start: *start,
+        })
+        .collect();
+    let options = LoaderOptions { length, workers: 1, prefetch: 1, cache_bytes: 0 };
+    let columns = columns.iter().map(|c| c.to_string()).collect();
+    Loader::new(data.clone(), columns, vec![refs], &options).next().unwrap().unwrap().windows
+}
