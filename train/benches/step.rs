@@ -91,7 +91,7 @@ fn main() {
             config.hand_model.get_or_insert(root.join("data/hand_model"));
             let device = Device::flex().autodiff();
             let stage = Stage2::open(&data, &config, &device).expect("stage 2 opens on the data");
-            stage2_parts(&stage, &config, &data, &chosen);
+            stage2_parts(&config, &data, &chosen);
             bench_steps(&stage, &config, &data, &chosen, steps, &threads, &device);
         }
     }
@@ -109,7 +109,7 @@ fn loaded(config: &TrainConfig, data: &Arc<PrepData>, chosen: &[usize], columns:
 
 /// Stage 2's parts on one batch: a MANO pass over both sides' B·L hands (the step makes
 /// three: z_t, ẑ and z) and the penetration's nearest-vertex search.
-fn stage2_parts(stage: &Stage2, config: &TrainConfig, data: &Arc<PrepData>, chosen: &[usize]) {
+fn stage2_parts(config: &TrainConfig, data: &Arc<PrepData>, chosen: &[usize]) {
     let device = Device::flex();
     let plain = Stage2::open(data, config, &device).expect("stage 2 opens");
     let windows = loaded(config, data, chosen, &stage2::COLUMNS, 0);
@@ -135,7 +135,6 @@ fn stage2_parts(stage: &Stage2, config: &TrainConfig, data: &Arc<PrepData>, chos
         "stage 2 parts ({} hands per side): one MANO pass (both sides, no grad) {mano:.3} s; penetration search and loss (both sides) {pen:.3} s",
         b * l
     );
-    let _ = stage;
 }
 
 /// Timed optimiser steps of `stage` at the config's sizes on real windows.
