@@ -444,10 +444,12 @@ enum Command {
         #[command(subcommand)]
         stage: TrainStage,
     },
-    /// Sample hands for an object trajectory from a trained run (not built yet).
-    Sample,
-    /// Evaluate samples (Pen, V-Contact, V-MPVPE) (not built yet).
-    Eval,
+    /// Two-stage inference: maps (stage 1), then hands (stage 2), for the data's sequences
+    /// or a trajectory file, into a generated folder (table `generated` for `sql`).
+    Sample(SampleArgs),
+    /// The paper's metrics (Pen, V-Contact, V-MPVPE, penetration rate) of a generated
+    /// folder beside the data's own hands; eval.parquet and a table like the paper's Tab. 2.
+    Eval(EvalArgs),
     /// Export a sequence to MCAP for Foxglove (not built yet).
     View,
     /// Print the structure of an .npy, .npz, pickle, torch or mesh file; nothing is executed.
@@ -575,6 +577,181 @@ fn run_train(stage: u8, args: TrainArgs) -> Result<ExitCode> {
     Ok(if summary.interrupted { ExitCode::from(130) } else { ExitCode::SUCCESS })
 }
 
+#[derive(clap::Args)]
+struct SampleArgs {
+    /// The stage-1 run folder (maps).
+    #[arg(long, default_value = "out/runs/stage1")]
+    stage1: PathBuf,
+    /// The stage-2 run folder (hands).
+    #[arg(long, default_value = "out/runs/stage2")]
+    stage2: PathBuf,
+    /// The prep output both runs were trained on.
+    #[arg(long, default_value = "out/sample")]
+    data: PathBuf,
+    /// Sequences to sample (default: every sequence of --split).
+    #[arg(long, num_args = 1..)]
+    sequence: Vec<String>,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// A new object trajectory instead (see the README: "Trajectory files").
+    #[arg(long, conflicts_with_all = ["sequence"])]
+    trajectory: Option<PathBuf>,
+    /// Respaced diffusion steps of both stages (default: each run's sample_steps).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Samples per sequence; sample k uses seed --seed + k.
+    #[arg(long, default_value_t = 1)]
+    samples: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frames shared by consecutive windows of a long sequence (default: a quarter window).
+    #[arg(long)]
+    overlap: Option<usize>,
+    /// Stage 2 from the ground truth's contact and embedding maps (for V-MPVPE).
+    #[arg(long)]
+    gt_contact: bool,
+    /// The generated folder.
+    #[arg(long, default_value = "out/generated")]
+    out: PathBuf,
+    /// flex (CPU, default), vulkan or cuda (builds with those features only).
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+fn run_sample(args: SampleArgs) -> Result<ExitCode> {
+    use train::sample::{SampleOptions, SampleProgress, Sampler, SequenceInput};
+    let data = train::data::PrepData::open(&args.data)?;
+    let device = train::device::open(&args.device).map_err(anyhow::Error::msg)?.autodiff();
+    let options = SampleOptions {
+        steps: args.steps,
+        samples: args.samples,
+        seed: args.seed,
+        overlap: args.overlap,
+        gt_contact: args.gt_contact,
+    };
+    let sampler = Sampler::open(&args.stage1, &args.stage2, &data, &device, options)?;
+    let inputs: Vec<SequenceInput> = match &args.trajectory {
+        Some(file) => {
+            anyhow::ensure!(!args.gt_contact, "--gt-contact needs the data's sequences, not a trajectory file");
+            vec![train::trajectory::read(file, &data)?]
+        }
+        None => train::sample::choose(&data, &args.sequence, &args.split)?
+            .into_iter()
+            .map(|i| SequenceInput::from_data(&data, i))
+            .collect::<Result<_, _>>()?,
+    };
+    let [r1, r2] = sampler.run_refs();
+    eprintln!(
+        "sample: {} sequence(s) × {} sample(s); stage 1 {} (step {}, {} steps), stage 2 {} (step {}, {} steps){}",
+        inputs.len(),
+        args.samples,
+        r1.dir.display(),
+        r1.checkpoint_step,
+        r1.steps,
+        r2.dir.display(),
+        r2.checkpoint_step,
+        r2.steps,
+        if args.gt_contact { "; stage 2 from the ground truth's maps" } else { "" }
+    );
+    let manifest = train::sample::generate(&sampler, &data, &inputs, &args.out, &mut |event| match event {
+        SampleProgress::Sequence { index, total, id, frames, kept, seconds } => {
+            if kept {
+                eprintln!("sample: [{}/{total}] {id}: kept (already generated)", index + 1);
+            } else {
+                let all = seconds.iter().sum::<f64>();
+                eprintln!(
+                    "sample: [{}/{total}] {id}: {frames} frames × {}, {all:.1} s (stage 1 {:.1} s, maps {:.1} s, stage 2 {:.1} s)",
+                    index + 1,
+                    args.samples,
+                    seconds[0],
+                    seconds[1],
+                    seconds[2]
+                );
+            }
+        }
+    })?;
+    let [f1, f2, all] = manifest.speed.fps();
+    if manifest.speed.frames > 0 {
+        outln!(
+            "sample: {} frames in {} sequence(s) into {}; {:.1} frames/s (stage 1 {:.1}, stage 2 {:.1}) on {}",
+            manifest.speed.frames,
+            manifest.sequences.len(),
+            args.out.display(),
+            all,
+            f1,
+            f2,
+            args.device
+        );
+    } else {
+        outln!("sample: every sequence was already in {}", args.out.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// A generated folder (`manidext sample --out`).
+    #[arg(long, default_value = "out/generated")]
+    generated: PathBuf,
+    /// The prep output (default: the one the generated folder names).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// The MANO folder (default: the one the data names).
+    #[arg(long)]
+    hand_model: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = EvalFormat::Table)]
+    format: EvalFormat,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum EvalFormat {
+    Table,
+    Json,
+}
+
+fn run_eval(args: EvalArgs) -> Result<ExitCode> {
+    use train::eval::{EvalOptions, evaluate, summarise, table, write_scores};
+    let manifest = train::generated::GeneratedManifest::read(&args.generated)?;
+    let data_dir = args.data.clone().unwrap_or_else(|| manifest.data.dir.clone());
+    let data = train::data::PrepData::open(&data_dir)?;
+    let device = train::device::open("flex").map_err(anyhow::Error::msg)?;
+    let options = EvalOptions { hand_model: args.hand_model.clone(), ..EvalOptions::default() };
+    let started = Instant::now();
+    let (manifest, rows) = evaluate(&args.generated, &data, &device, &options, &mut |k, n, id| {
+        if k < n {
+            eprintln!("eval: [{}/{n}] {id}", k + 1);
+        }
+    })?;
+    let path = args.generated.join("eval.parquet");
+    write_scores(&path, &rows)?;
+    let summary = summarise(&rows);
+    match args.format {
+        EvalFormat::Table => {
+            out!("{}", table(&summary, manifest.gt_contact));
+            outln!("eval: {} rows in {} ({:.1} s)", rows.len(), path.display(), started.elapsed().as_secs_f64());
+        }
+        EvalFormat::Json => {
+            let json: Vec<serde_json::Value> = summary
+                .iter()
+                .map(|(dataset, method, count, s)| {
+                    serde_json::json!({
+                        "dataset": dataset, "method": method, "rows": count, "frames": s.frames,
+                        "pen_cm3": s.pen(), "v_contact": s.v_contact(), "v_mpvpe_cm": s.v_mpvpe(),
+                        "penetration_rate": s.penetration_rate(),
+                    })
+                })
+                .collect();
+            outln!(
+                "{}",
+                serde_json::to_string_pretty(
+                    &serde_json::json!({ "summary": json, "gt_contact": manifest.gt_contact })
+                )?
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn not_built(name: &str) -> Result<ExitCode> {
     eprintln!("manidext {name}: not built yet (planned in DESIGN.md; see the open issues)");
     Ok(ExitCode::from(2))
@@ -593,8 +770,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Stats(args) => run_stats(args),
         Command::Train { stage: TrainStage::Stage1(args) } => run_train(1, args),
         Command::Train { stage: TrainStage::Stage2(args) } => run_train(2, args),
-        Command::Sample => not_built("sample"),
-        Command::Eval => not_built("eval"),
+        Command::Sample(args) => run_sample(args),
+        Command::Eval(args) => run_eval(args),
         Command::View => not_built("view"),
     }
 }

@@ -61,6 +61,9 @@ pub struct SequenceEntry {
     pub id: String,
     pub dataset: String,
     pub split: String,
+    /// The object's id in `objects.parquet` (with `dataset`).
+    pub object: String,
+    pub fps: f64,
     pub frames: usize,
     pub shard: PathBuf,
     pub row_group: usize,
@@ -216,6 +219,8 @@ impl PrepData {
             let ids = typed::<StringArray>(b, sequences::SEQUENCE_ID, &path)?;
             let datasets = typed::<StringArray>(b, sequences::DATASET, &path)?;
             let splits = typed::<StringArray>(b, sequences::SPLIT, &path)?;
+            let objects = typed::<StringArray>(b, sequences::OBJECT, &path)?;
+            let fps = typed::<Float32Array>(b, sequences::FPS, &path)?;
             let counts = typed::<UInt32Array>(b, sequences::FRAMES, &path)?;
             let shards = typed::<StringArray>(b, sequences::SHARD, &path)?;
             let groups = typed::<UInt32Array>(b, sequences::ROW_GROUP, &path)?;
@@ -252,6 +257,8 @@ impl PrepData {
                     id: ids.value(r).to_owned(),
                     dataset: datasets.value(r).to_owned(),
                     split: splits.value(r).to_owned(),
+                    object: objects.value(r).to_owned(),
+                    fps: f64::from(fps.value(r)),
                     frames: counts.value(r) as usize,
                     shard,
                     row_group: groups.value(r) as usize,
@@ -372,12 +379,16 @@ pub enum Values {
 }
 
 impl Values {
-    fn len(&self) -> usize {
+    pub fn len(&self) -> usize {
         match self {
             Values::F32(v) => v.len(),
             Values::U16(v) => v.len(),
             Values::Bool(v) => v.len(),
         }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
     }
 
     fn bytes(&self) -> usize {
@@ -389,7 +400,7 @@ impl Values {
     }
 
     /// Frames `start..start + valid` of a column of `width`, zero past the end, `length` frames.
-    fn window(&self, width: usize, start: usize, valid: usize, length: usize) -> Values {
+    pub fn window(&self, width: usize, start: usize, valid: usize, length: usize) -> Values {
         fn cut<T: Copy + Default>(v: &[T], width: usize, start: usize, valid: usize, length: usize) -> Vec<T> {
             let mut out = vec![T::default(); width * length];
             out[..width * valid].copy_from_slice(&v[width * start..width * (start + valid)]);
@@ -402,6 +413,9 @@ impl Values {
         }
     }
 }
+
+/// Decoded columns by name: (values per frame, values).
+pub type Columns = BTreeMap<String, (usize, Values)>;
 
 /// The decoded columns of one whole sequence.
 #[derive(Debug)]

@@ -12,8 +12,14 @@
 pub mod data;
 pub mod device;
 pub mod diffusion;
+pub mod eval;
+pub mod generated;
 pub mod mano;
 pub mod model;
+pub mod objects;
 pub mod run;
+pub mod sample;
+pub mod solid;
 pub mod stage1;
 pub mod stage2;
+pub mod trajectory;

@@ -98,6 +98,9 @@ pub struct TrainConfig {
     pub adam_epsilon: f64,
     /// Diffusion steps of the base schedule (T).
     pub diffusion_steps: usize,
+    /// Steps `manidext sample` takes by default (the base schedule respaced to K ≤ T;
+    /// K = T samples with the base schedule itself); `--steps` overrides it.
+    pub sample_steps: usize,
     pub train_split: String,
     pub validation_split: String,
     pub checkpoint_every: u64,
@@ -133,6 +136,7 @@ impl Default for TrainConfig {
             learning_rate: 1e-4,
             adam_epsilon: 1e-8,
             diffusion_steps: DIFFUSION_STEPS,
+            sample_steps: DIFFUSION_STEPS,
             train_split: "train".into(),
             validation_split: "val".into(),
             checkpoint_every: 10_000,
@@ -187,6 +191,12 @@ impl TrainConfig {
         if self.diffusion_steps < 2 {
             return fail("diffusion_steps must be at least 2".into());
         }
+        if self.sample_steps < 2 || self.sample_steps > self.diffusion_steps {
+            return fail(format!(
+                "sample_steps is {}: expected 2 to diffusion_steps ({})",
+                self.sample_steps, self.diffusion_steps
+            ));
+        }
         if let Some(t) = self.validation_t.iter().find(|&&t| t >= self.diffusion_steps) {
             return fail(format!("validation_t holds {t}, beyond diffusion_steps = {}", self.diffusion_steps));
         }
@@ -220,6 +230,7 @@ impl TrainConfig {
         shaping.loader_workers = 0;
         shaping.prefetch = 0;
         shaping.cache_mb = 0;
+        shaping.sample_steps = 0; // sampling only
         shaping.hand_model = None; // the model itself is checked by its content hash
         hex(&Sha256::digest(serde_json::to_vec(&shaping).expect("config serialises")))
     }
@@ -346,7 +357,7 @@ fn scalar(t: Tensor<1>) -> f64 {
 }
 
 /// Mixes a seed with a step for the device generator.
-fn mix(seed: u64, step: u64) -> u64 {
+pub fn mix(seed: u64, step: u64) -> u64 {
     data::counter_rng(&[seed, step, 0x5eed]).next_u64()
 }
 
@@ -882,6 +893,48 @@ fn load_checkpoint(
     let mut pack = BurnpackStore::from_bytes(Some(Bytes::from_bytes_vec(model_bytes)));
     model.load_from(&mut pack).map_err(|e| bad(&dir.join("model.bpk"), format!("{e:?}")))?;
     Ok((state, model, optim_bytes))
+}
+
+/// `run.json` of a run folder.
+pub fn read_record(run: &Path) -> Result<RunRecord> {
+    let path = run.join(RUN_JSON);
+    let text = std::fs::read(&path).map_err(|_| bad(run, "not a training run (run.json is missing)"))?;
+    serde_json::from_slice(&text).map_err(|e| bad(&path, e.to_string()))
+}
+
+/// A trained run opened for sampling: the newest complete checkpoint's model, without
+/// autodiff (no dropout).
+pub struct TrainedRun {
+    pub dir: PathBuf,
+    pub record: RunRecord,
+    pub checkpoint: PathBuf,
+    pub step: u64,
+    /// sha256 of the checkpoint's `model.bpk`.
+    pub model_sha256: String,
+    pub model: Denoiser,
+}
+
+/// Opens the run at `dir` as stage `S` on `data`: refused when it trains the other stage,
+/// was trained on other data (naming what differs) or has no complete checkpoint. The
+/// stage's constants and the model live on `device`'s inner (non-autodiff) backend.
+pub fn open_trained<S: Stage>(dir: &Path, data: &PrepData, device: &Device) -> Result<(TrainedRun, S)> {
+    let record = read_record(dir)?;
+    if record.stage != S::NAME {
+        return Err(bad(dir, format!("the run trains {}, but {} is asked for here", record.stage, S::NAME)));
+    }
+    data.check_identity(&record.data)?;
+    let checkpoint =
+        newest_checkpoint(dir)?.ok_or_else(|| bad(dir, "the run has no complete checkpoint yet (train it first)"))?;
+    let inner = device.clone().inner();
+    let stage = S::open(data, &record.config, &inner)?;
+    let (input, condition) = stage.widths();
+    let model = record.config.denoiser(input, condition).init(device).map_err(RunError::Config)?;
+    let (state, model, _) = load_checkpoint(&checkpoint, &record, model)?;
+    let model_sha256 = state.files.iter().find(|(n, _)| n == "model.bpk").map(|(_, h)| h.clone()).unwrap_or_default();
+    Ok((
+        TrainedRun { dir: dir.to_owned(), record, checkpoint, step: state.step, model_sha256, model: model.valid() },
+        stage,
+    ))
 }
 
 fn write_metrics(path: &Path, rows: &[MetricRow]) -> Result<()> {

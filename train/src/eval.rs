@@ -1,0 +1,506 @@
+//! The paper's metrics (§6.3, Tab. 1–3; METHOD.md §7) on a generated folder, beside the
+//! same metrics of the data's own hands (the ground-truth-versus-ground-truth sanity row).
+//!
+//! Per frame, in the object frame (articulation applied), for each present hand posed by
+//! MANO (its shard's betas and template):
+//! - **Pen** (cm³): the volume the hand shares with the object, both voxelised at 5 mm on
+//!   one grid (voxel centres inside both solids; [`crate::solid`]); MANO's open wrist is
+//!   closed first by a fan around each boundary loop's centroid. An object of two parts is
+//!   the union of its parts' solids. Summed over the hands, averaged over frames.
+//! - **V-Contact**: among the (frame, hand) pairs whose stage-1 max contact probability
+//!   exceeds 0.8, the share in contact: a hand vertex within 5 mm of an object vertex (the
+//!   prep's distance, `frames.min_distance`) or inside the object.
+//! - **V-MPVPE** (cm): the mean distance between generated and ground-truth vertices over
+//!   the vertices whose ground-truth contact probability `exp(−d²/(2σ_c²))` exceeds 0.8 (d:
+//!   the ground-truth vertex's distance to the nearest object vertex), for hands generated
+//!   from the ground truth's contact information (`sample --gt-contact`); absent otherwise.
+//! - **Penetration rate** (the first of TRAINING.md's HOI4D scores, on MANO vertices): the
+//!   share of hand vertices more than 5 mm inside the object (inside, and farther than 5 mm
+//!   from its surface), of T·778 per hand.
+//!
+//! Totals are pooled over frames (Pen, penetration rate), pairs (V-Contact) and vertices
+//! (V-MPVPE) of every sequence and sample of a dataset.
+
+use crate::data::{Columns, DataError, PrepData, Values};
+use crate::generated::{self, GeneratedManifest};
+use crate::mano::{HAND, Mano};
+use crate::objects::Object;
+use crate::run::{Result, RunError};
+use crate::sample::SequenceInput;
+use crate::solid::{Closure, Solid, shared_voxels};
+use burn::tensor::{Device, Tensor, TensorData};
+use schemas::tables::frames;
+use schemas::{BPS_POINTS, HAND_BETAS, HAND_VERTICES};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+const V: usize = HAND_VERTICES;
+
+/// The metrics' settings (METHOD.md §7's values by default).
+#[derive(Clone, Debug)]
+pub struct EvalOptions {
+    /// Voxel edge of Pen (m).
+    pub voxel: f64,
+    /// Stage-1 max contact above which a frame's hand is expected in contact (V-Contact),
+    /// and ground-truth vertex contact above which a vertex counts in V-MPVPE.
+    pub contact_probability: f64,
+    /// In contact: a vertex within this distance of the object (m).
+    pub contact_distance: f64,
+    /// Penetration rate: vertices deeper than this inside the object (m).
+    pub depth: f64,
+    /// The hand model (default: the one the data names).
+    pub hand_model: Option<PathBuf>,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions { voxel: 0.005, contact_probability: 0.8, contact_distance: 0.005, depth: 0.005, hand_model: None }
+    }
+}
+
+/// Sums of one sequence's frames (one sample, or the ground truth).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Score {
+    pub frames: u64,
+    /// Σ over frames of the shared volume of every present hand with the object (cm³).
+    pub pen_cm3: f64,
+    /// (frame, hand) pairs with max C > 0.8, and those of them in contact.
+    pub contact_pairs: u64,
+    pub contact_hits: u64,
+    /// Σ of the vertex errors (cm) and the vertices counted (V-MPVPE).
+    pub mpvpe_cm: f64,
+    pub mpvpe_vertices: u64,
+    /// Vertices deeper than `depth`, and the vertices of present hands.
+    pub deep_vertices: u64,
+    pub hand_vertices: u64,
+}
+
+impl Score {
+    pub fn add(&mut self, o: &Score) {
+        self.frames += o.frames;
+        self.pen_cm3 += o.pen_cm3;
+        self.contact_pairs += o.contact_pairs;
+        self.contact_hits += o.contact_hits;
+        self.mpvpe_cm += o.mpvpe_cm;
+        self.mpvpe_vertices += o.mpvpe_vertices;
+        self.deep_vertices += o.deep_vertices;
+        self.hand_vertices += o.hand_vertices;
+    }
+
+    /// Pen (cm³, mean per frame).
+    pub fn pen(&self) -> f64 {
+        self.pen_cm3 / self.frames.max(1) as f64
+    }
+
+    pub fn v_contact(&self) -> Option<f64> {
+        (self.contact_pairs > 0).then(|| self.contact_hits as f64 / self.contact_pairs as f64)
+    }
+
+    pub fn v_mpvpe(&self) -> Option<f64> {
+        (self.mpvpe_vertices > 0).then(|| self.mpvpe_cm / self.mpvpe_vertices as f64)
+    }
+
+    pub fn penetration_rate(&self) -> f64 {
+        self.deep_vertices as f64 / self.hand_vertices.max(1) as f64
+    }
+}
+
+/// The object of one frame as the metrics query it.
+pub struct ObjectFrame<'a> {
+    pub object: &'a Object,
+    pub parts: Vec<pipeline::posing::Rigid>,
+    /// One solid per part.
+    pub solids: Vec<Solid>,
+}
+
+impl<'a> ObjectFrame<'a> {
+    /// `object` at articulation `angle`; faces go to the part of their first vertex.
+    pub fn new(object: &'a Object, angle: f64) -> ObjectFrame<'a> {
+        let parts = object.parts(angle);
+        let posed = object.model.posed(&parts);
+        let count = object.model.parts.len();
+        let solids = (0..count)
+            .map(|p| {
+                let faces: Vec<[u32; 3]> = object
+                    .model
+                    .faces
+                    .iter()
+                    .filter(|f| object.model.part_of_vertex[f[0] as usize] as usize == p)
+                    .copied()
+                    .collect();
+                Solid::new(posed.clone(), faces, 0.005)
+            })
+            .collect();
+        ObjectFrame { object, parts, solids }
+    }
+
+    fn inside(&self, p: &[f64; 3]) -> bool {
+        self.solids.iter().any(|s| s.contains(p))
+    }
+}
+
+/// One frame's hands: per side, the posed vertices (None: absent), the stage-1 max
+/// contact, and the ground truth's vertices (for V-MPVPE).
+pub struct FrameHands<'a> {
+    pub hands: [Option<&'a [[f64; 3]]>; 2],
+    pub max_contact: [f64; 2],
+    pub truth: [Option<&'a [[f64; 3]]>; 2],
+}
+
+/// The metrics of one frame.
+pub fn frame_score(
+    object: &ObjectFrame<'_>,
+    hands: &FrameHands<'_>,
+    closures: &[Closure; 2],
+    sigma: f64,
+    options: &EvalOptions,
+) -> Score {
+    let mut score = Score { frames: 1, ..Default::default() };
+    for (h, closure) in closures.iter().enumerate() {
+        let Some(vertices) = hands.hands[h] else { continue };
+        score.hand_vertices += vertices.len() as u64;
+        // Pen: the closed hand against the object's parts
+        let closed = Solid::new(closure.close(vertices), closure.faces.clone(), 0.005);
+        let any: Vec<&Solid> = object.solids.iter().collect();
+        let voxels = shared_voxels(&[&closed], &any, options.voxel);
+        score.pen_cm3 += voxels as f64 * (options.voxel * 100.0).powi(3);
+        // inside vertices, and those deeper than `depth`
+        let inside: Vec<bool> = vertices.iter().map(|v| object.inside(v)).collect();
+        for (v, &is_in) in vertices.iter().zip(&inside) {
+            if is_in
+                && object.solids.iter().map(|s| s.surface_distance(v)).fold(f64::INFINITY, f64::min) > options.depth
+            {
+                score.deep_vertices += 1;
+            }
+        }
+        // V-Contact
+        if hands.max_contact[h] > options.contact_probability {
+            score.contact_pairs += 1;
+            let near = object.object.model.min_distance2(&object.parts, vertices).sqrt() <= options.contact_distance;
+            if near || inside.iter().any(|&x| x) {
+                score.contact_hits += 1;
+            }
+        }
+        // V-MPVPE on the ground truth's contact regions
+        if let Some(truth) = hands.truth[h] {
+            for (g, t) in vertices.iter().zip(truth) {
+                let (_, d2) = object.object.model.nearest(&object.parts, t);
+                if (-d2 / (2.0 * sigma * sigma)).exp() > options.contact_probability {
+                    let e: f64 = (0..3).map(|a| (g[a] - t[a]).powi(2)).sum::<f64>().sqrt();
+                    score.mpvpe_cm += e * 100.0;
+                    score.mpvpe_vertices += 1;
+                }
+            }
+        }
+    }
+    score
+}
+
+/// MANO of both sides on one device, for posing the shards' hands.
+pub struct Hands {
+    pub mano: [Mano; 2],
+    pub closures: [Closure; 2],
+    device: Device,
+}
+
+impl Hands {
+    pub fn new(models: &pipeline::hand::HandModels, device: &Device) -> Result<Hands> {
+        let mano = |m: &pipeline::hand::ManoModel| {
+            Mano::new(m, pipeline::hand::SMPLX_FINGERTIPS, device).map_err(RunError::Config)
+        };
+        let closure = |m: &pipeline::hand::ManoModel| {
+            Closure::new(m.v_template.len(), &m.faces).map_err(|e| RunError::Config(format!("hand mesh: {e}")))
+        };
+        Ok(Hands {
+            mano: [mano(&models.left)?, mano(&models.right)?],
+            closures: [closure(&models.left)?, closure(&models.right)?],
+            device: device.clone(),
+        })
+    }
+
+    /// Posed vertices of side `s` for every frame (frames × 778), from `hand` (frames × 198),
+    /// `betas` (frames × 20) and the side's template; absent hands give None.
+    pub fn pose(
+        &self,
+        s: usize,
+        hand: &[f32],
+        betas: &[f32],
+        template: Option<&[f32]>,
+        present: &[bool],
+    ) -> PosedFrames {
+        let n = present.len() / 2;
+        let mut out = vec![None; n];
+        const CHUNK: usize = 256;
+        for start in (0..n).step_by(CHUNK) {
+            let end = (start + CHUNK).min(n);
+            let m = end - start;
+            let mut h = Vec::with_capacity(m * HAND);
+            let mut b = Vec::with_capacity(m * HAND_BETAS);
+            for f in start..end {
+                let used = present[2 * f + s];
+                let at = (2 * f + s) * HAND;
+                if used {
+                    h.extend_from_slice(&hand[at..at + HAND]);
+                    b.extend_from_slice(&betas[(2 * f + s) * HAND_BETAS..(2 * f + s + 1) * HAND_BETAS]);
+                } else {
+                    h.extend(std::iter::repeat_n(0.0, HAND));
+                    b.extend(std::iter::repeat_n(0.0, HAND_BETAS));
+                }
+            }
+            let template = template.map(|t| {
+                let all: Vec<f32> = (0..m).flat_map(|_| t.iter().copied()).collect();
+                Tensor::<3>::from_data(TensorData::new(all, [m, V, 3]), &self.device)
+            });
+            let shaped =
+                self.mano[s].shape(template, Tensor::from_data(TensorData::new(b, [m, HAND_BETAS]), &self.device));
+            let posed = self.mano[s].forward(Tensor::from_data(TensorData::new(h, [m, HAND]), &self.device), &shaped);
+            let v: Vec<f32> = posed.vertices.into_data().try_to_vec::<f32>().expect("f32");
+            for f in start..end {
+                if present[2 * f + s] {
+                    let k = f - start;
+                    out[f] = Some((0..V).map(|i| [0, 1, 2].map(|a| f64::from(v[(k * V + i) * 3 + a]))).collect());
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Per frame, a side's posed vertices (None: absent).
+pub type PosedFrames = Vec<Option<Vec<[f64; 3]>>>;
+
+/// One row of `eval.parquet`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SequenceScore {
+    pub sequence_id: String,
+    pub dataset: String,
+    /// `generated` or `ground truth`.
+    pub method: String,
+    /// The sample index (None for the ground truth).
+    pub sample: Option<u32>,
+    pub score: Score,
+}
+
+/// Scores one sequence's frames: `hand`, `betas`, `present` per frame, the per-frame
+/// stage-1 contact `contact` (frames × 1024), the articulation, and optionally the
+/// ground truth's posed hands.
+#[allow(clippy::too_many_arguments)]
+pub fn score_frames(
+    hands: &Hands,
+    object: &Object,
+    columns: &Columns,
+    templates: [Option<&[f32]>; 2],
+    truth: Option<&[PosedFrames; 2]>,
+    sigma: f64,
+    options: &EvalOptions,
+) -> Score {
+    use rayon::prelude::*;
+    let floats = |name: &str| match &columns[name].1 {
+        Values::F32(v) => v.as_slice(),
+        _ => panic!("{name} is f32"),
+    };
+    let Values::Bool(present) = &columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
+    let (hand, betas, contact, angle) =
+        (floats(frames::HAND), floats(frames::BETAS), floats(frames::CONTACT), floats(frames::ARTICULATION));
+    let n = present.len() / 2;
+    let posed = [0, 1].map(|s| hands.pose(s, hand, betas, templates[s], present));
+    let rigid = matches!(object.articulation, pipeline::datasets::Articulation::Rigid);
+    let fixed = rigid.then(|| ObjectFrame::new(object, 0.0));
+    let scores: Vec<Score> = (0..n)
+        .into_par_iter()
+        .map(|f| {
+            let own;
+            let frame = match &fixed {
+                Some(o) => o,
+                None => {
+                    own = ObjectFrame::new(object, f64::from(angle[f]));
+                    &own
+                }
+            };
+            let max_contact = [0, 1].map(|h| {
+                contact[f * 2 * BPS_POINTS + h * BPS_POINTS..f * 2 * BPS_POINTS + (h + 1) * BPS_POINTS]
+                    .iter()
+                    .fold(0.0f64, |m, &c| m.max(f64::from(c)))
+            });
+            let input = FrameHands {
+                hands: [0, 1].map(|h| posed[h][f].as_deref()),
+                max_contact,
+                truth: [0, 1].map(|h| truth.and_then(|t| t[h][f].as_deref())),
+            };
+            frame_score(frame, &input, &hands.closures, sigma, options)
+        })
+        .collect();
+    let mut total = Score::default();
+    for s in &scores {
+        total.add(s);
+    }
+    total
+}
+
+/// Evaluates a generated folder against its data: per sequence and sample, and the data's
+/// own hands (the ground truth row) for the sequences that come from the data.
+pub fn evaluate(
+    generated_dir: &Path,
+    data: &PrepData,
+    device: &Device,
+    options: &EvalOptions,
+    progress: &mut dyn FnMut(usize, usize, &str),
+) -> Result<(GeneratedManifest, Vec<SequenceScore>)> {
+    let manifest = GeneratedManifest::read(generated_dir)?;
+    if manifest.data.manifest_sha256 != data.identity.manifest_sha256 {
+        return Err(RunError::Config(format!(
+            "{} was generated from data with manifest sha256 {}, but {} has {}",
+            generated_dir.display(),
+            manifest.data.manifest_sha256,
+            data.dir.display(),
+            data.identity.manifest_sha256
+        )));
+    }
+    let config = crate::run::TrainConfig { hand_model: options.hand_model.clone(), ..Default::default() };
+    let models = crate::run::hand_model_of(data, &config)?;
+    let hands = Hands::new(&models, device)?;
+    let objects = crate::objects::read_objects(&data.dir)?;
+    let sigma = data.manifest.config.contact_sigma;
+    let mut rows = Vec::new();
+    for (k, sequence) in manifest.sequences.iter().enumerate() {
+        progress(k, manifest.sequences.len(), &sequence.id);
+        let object =
+            objects.get(&(sequence.dataset.clone(), sequence.object.clone())).ok_or_else(|| DataError::Bad {
+                path: data.dir.join("objects.parquet"),
+                message: format!("no object {}/{} (of {})", sequence.dataset, sequence.object, sequence.id),
+            })?;
+        let templates: [Option<&[f32]>; 2] =
+            [0, 1].map(|h| sequence.hand_template[h].as_ref().and_then(|id| data.templates.get(id)).map(Vec::as_slice));
+        // the ground truth, when the sequence is the data's
+        let truth = if sequence.source == "data" {
+            let index = data
+                .sequences
+                .iter()
+                .position(|s| s.id == sequence.id)
+                .ok_or_else(|| RunError::Config(format!("{} is not in {}", sequence.id, data.dir.display())))?;
+            let input = SequenceInput::from_data(data, index)?;
+            let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
+            let posed = [0, 1]
+                .map(|s| hands.pose(s, input.floats(frames::HAND), input.floats(frames::BETAS), templates[s], present));
+            let score = score_frames(&hands, object, &input.columns, templates, Some(&posed), sigma, options);
+            rows.push(SequenceScore {
+                sequence_id: sequence.id.clone(),
+                dataset: sequence.dataset.clone(),
+                method: "ground truth".into(),
+                sample: None,
+                score,
+            });
+            Some(posed)
+        } else {
+            None
+        };
+        let path = generated_dir.join(&sequence.shard);
+        let shard = generated::read_shard(&path, sequence.frames)?;
+        for (sample, _, columns) in &shard.samples {
+            let truth = truth.as_ref().filter(|_| manifest.gt_contact);
+            let score = score_frames(&hands, object, columns, templates, truth, sigma, options);
+            rows.push(SequenceScore {
+                sequence_id: sequence.id.clone(),
+                dataset: sequence.dataset.clone(),
+                method: "generated".into(),
+                sample: Some(*sample),
+                score,
+            });
+        }
+    }
+    progress(manifest.sequences.len(), manifest.sequences.len(), "");
+    Ok((manifest, rows))
+}
+
+/// Pooled per (dataset, method), in dataset order, the ground truth first.
+pub fn summarise(rows: &[SequenceScore]) -> Vec<(String, String, usize, Score)> {
+    let mut pooled: BTreeMap<(String, u8, String), (usize, Score)> = BTreeMap::new();
+    for r in rows {
+        let order = u8::from(r.method != "ground truth");
+        let slot = pooled.entry((r.dataset.clone(), order, r.method.clone())).or_default();
+        slot.0 += 1;
+        slot.1.add(&r.score);
+    }
+    pooled.into_iter().map(|((d, _, m), (count, s))| (d, m, count, s)).collect()
+}
+
+/// The summary as a table shaped like the paper's Tab. 2.
+pub fn table(summary: &[(String, String, usize, Score)], gt_contact: bool) -> String {
+    let cell = |v: Option<f64>, digits: usize| v.map_or("-".to_owned(), |x| format!("{x:.digits$}"));
+    let mut out = format!(
+        "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10}\n",
+        "dataset", "method", "rows", "frames", "Pen cm3 ↓", "V-Contact ↑", "V-MPVPE cm ↓", "PenRate ↓"
+    );
+    for (dataset, method, count, s) in summary {
+        out.push_str(&format!(
+            "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10}\n",
+            dataset,
+            method,
+            count,
+            s.frames,
+            format!("{:.3}", s.pen()),
+            cell(s.v_contact(), 3),
+            cell(s.v_mpvpe(), 3),
+            format!("{:.4}", s.penetration_rate()),
+        ));
+    }
+    if !gt_contact {
+        out.push_str("V-MPVPE needs hands generated from the ground truth's contact: `manidext sample --gt-contact`\n");
+    }
+    out
+}
+
+/// `eval.parquet`: one row per sequence and method/sample, the sums and the metrics.
+pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
+    use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+    use arrow_schema::{DataType, Field, Schema};
+    let f = |name: &str, ty: DataType, nullable: bool| Field::new(name, ty, nullable);
+    let schema = std::sync::Arc::new(Schema::new(vec![
+        f("sequence_id", DataType::Utf8, false),
+        f("dataset", DataType::Utf8, false),
+        f("method", DataType::Utf8, false),
+        f("sample", DataType::UInt32, true),
+        f("frames", DataType::UInt64, false),
+        f("pen_cm3", DataType::Float64, false),
+        f("v_contact", DataType::Float64, true),
+        f("v_mpvpe_cm", DataType::Float64, true),
+        f("penetration_rate", DataType::Float64, false),
+        f("contact_pairs", DataType::UInt64, false),
+        f("contact_hits", DataType::UInt64, false),
+        f("mpvpe_vertices", DataType::UInt64, false),
+        f("deep_vertices", DataType::UInt64, false),
+        f("hand_vertices", DataType::UInt64, false),
+    ]));
+    let s = |g: &dyn Fn(&SequenceScore) -> String| -> ArrayRef {
+        std::sync::Arc::new(StringArray::from_iter_values(rows.iter().map(g)))
+    };
+    let u = |g: &dyn Fn(&Score) -> u64| -> ArrayRef {
+        std::sync::Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| g(&r.score))))
+    };
+    let x = |g: &dyn Fn(&Score) -> Option<f64>| -> ArrayRef {
+        std::sync::Arc::new(Float64Array::from_iter(rows.iter().map(|r| g(&r.score))))
+    };
+    let columns: Vec<ArrayRef> = vec![
+        s(&|r| r.sequence_id.clone()),
+        s(&|r| r.dataset.clone()),
+        s(&|r| r.method.clone()),
+        std::sync::Arc::new(UInt32Array::from_iter(rows.iter().map(|r| r.sample))),
+        u(&|s| s.frames),
+        x(&|s| Some(s.pen())),
+        x(&Score::v_contact),
+        x(&Score::v_mpvpe),
+        x(&|s| Some(s.penetration_rate())),
+        u(&|s| s.contact_pairs),
+        u(&|s| s.contact_hits),
+        u(&|s| s.mpvpe_vertices),
+        u(&|s| s.deep_vertices),
+        u(&|s| s.hand_vertices),
+    ];
+    let bad = |e: String| RunError::Bad { path: path.to_owned(), message: e };
+    let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| bad(e.to_string()))?;
+    let mut bytes = Vec::new();
+    let mut writer = parquet::arrow::ArrowWriter::try_new(&mut bytes, schema, None).map_err(|e| bad(e.to_string()))?;
+    writer.write(&batch).map_err(|e| bad(e.to_string()))?;
+    writer.close().map_err(|e| bad(e.to_string()))?;
+    pipeline::prep::sink::write_atomic(path, &bytes).map_err(|e| bad(e.to_string()))
+}

@@ -1,0 +1,711 @@
+//! Two-stage inference (paper §5.1; METHOD.md §6, Sampling): from an object trajectory
+//! (ψ per frame), stage 1 samples the contact and embedding maps (C, E_map), METHOD.md §4
+//! derives the correspondences j*, w from them, and stage 2 samples both hands with the
+//! residual `w_i (h_i(z_t) − o_{j*(i)})` recomputed from the current noisy hands at every
+//! denoising step. Nothing of the ground truth's hands or contact enters unless asked
+//! (`gt_contact`: stage 2 takes the data's own C and E_map, the setting of V-MPVPE).
+//!
+//! **Long sequences** are generated in windows of the stage's L frames; consecutive
+//! windows share `overlap` frames (default L/4; the last window is aligned to the end and
+//! may share more). A window is sampled with the frames it shares with the previous one
+//! *inpainted*: at every denoising step k those frames of x_k are replaced by the previous
+//! window's result noised to step k (`q_sample`), so the new frames are generated seeing
+//! them. The window's own values then take over along a linear crossfade over the shared
+//! frames (weight (f+1)/(known+1) on the new window at shared frame f), so the stitched
+//! sequence moves from the previous window's values to the new one's without a jump at
+//! either end of the overlap. Both stages stitch this way (stage 1 its maps, stage 2 the
+//! 6D and translation values; a crossfaded 6D is decoded by Gram–Schmidt as any other).
+//!
+//! **Randomness**: sample k of a sequence has seed `seed + k`; its noise at (stage, window,
+//! step) comes from the device generator seeded with a counter hash of (that seed, the
+//! sequence id, stage, window, step, purpose), drawn one sample at a time, so a sample does
+//! not depend on how many are drawn beside it.
+
+use crate::data::{self, Columns, PrepData, Values, Window, WindowRef};
+use crate::diffusion::Schedule;
+use crate::generated::{RunRef, Sample};
+use crate::model::Denoiser;
+use crate::run::{self, Result, RunError, TrainedRun};
+use crate::stage1::Stage1;
+use crate::stage2::{self, Stage2, WindowContext};
+use burn::tensor::{Bool, Device, Distribution, Tensor, TensorData};
+use schemas::tables::frames;
+use schemas::{BPS_POINTS, HAND_VERTICES};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+const POINTS: usize = 2 * BPS_POINTS;
+const V: usize = HAND_VERTICES;
+const ABSENT: u16 = u16::MAX;
+
+/// Sampling settings.
+#[derive(Clone, Debug)]
+pub struct SampleOptions {
+    /// Respaced steps K of both stages; None: each run's `sample_steps`.
+    pub steps: Option<usize>,
+    pub samples: usize,
+    /// Sample k is drawn with seed `seed + k`.
+    pub seed: u64,
+    /// Frames shared by consecutive windows; None: a quarter of each stage's window.
+    pub overlap: Option<usize>,
+    /// Stage 2 from the ground truth's C and E_map instead of stage 1's samples.
+    pub gt_contact: bool,
+}
+
+/// The columns an input sequence carries (every frame).
+pub const INPUT_COLUMNS: [&str; 15] = [
+    frames::BPS,
+    frames::ANGULAR_VELOCITY,
+    frames::LINEAR_VELOCITY,
+    frames::ARTICULATION_VELOCITY,
+    frames::BPS_CENTER,
+    frames::CONTACT,
+    frames::NEAREST_VERTEX,
+    frames::HAND,
+    frames::BETAS,
+    frames::CORRESPONDENCE,
+    frames::CORRESPONDENCE_WEIGHT,
+    frames::HAND_PRESENT,
+    frames::ARTICULATION,
+    frames::OBJECT_ROTATION,
+    frames::OBJECT_TRANSLATION,
+];
+
+/// A sequence to generate hands for: its object trajectory as per-frame columns (ψ, the
+/// BPS centre, the object's pose), the hands' shapes and presence, and (from the data) the
+/// ground truth's columns, which only `gt_contact` reads.
+#[derive(Clone, Debug)]
+pub struct SequenceInput {
+    pub id: String,
+    pub dataset: String,
+    pub split: String,
+    pub object: String,
+    pub fps: f64,
+    pub frames: usize,
+    /// `data`, or `trajectory:<file>`.
+    pub source: String,
+    /// [`INPUT_COLUMNS`] → (width, values), `frames` rows each.
+    pub columns: Columns,
+    /// The dataset's BPS basis (512 × 3).
+    pub basis: Vec<f32>,
+    pub hand_template: [Option<String>; 2],
+    pub templates: [Option<Vec<f32>>; 2],
+}
+
+impl SequenceInput {
+    /// Sequence `index` of the data.
+    pub fn from_data(data: &PrepData, index: usize) -> Result<SequenceInput> {
+        let entry = &data.sequences[index];
+        let decoded = data::decode_sequence(entry, &INPUT_COLUMNS)?;
+        Ok(SequenceInput {
+            id: entry.id.clone(),
+            dataset: entry.dataset.clone(),
+            split: entry.split.clone(),
+            object: entry.object.clone(),
+            fps: entry.fps,
+            frames: decoded.frames,
+            source: "data".into(),
+            columns: decoded.columns,
+            basis: data.bases[&entry.dataset].clone(),
+            hand_template: entry.hand_template.clone(),
+            templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].clone())),
+        })
+    }
+
+    pub fn floats(&self, name: &str) -> &[f32] {
+        match &self.columns[name].1 {
+            Values::F32(v) => v,
+            _ => panic!("{name} is f32"),
+        }
+    }
+
+    pub fn present(&self) -> &[bool] {
+        match &self.columns[frames::HAND_PRESENT].1 {
+            Values::Bool(v) => v,
+            _ => panic!("hand_present is bool"),
+        }
+    }
+
+    /// `length` frames from `start` as a loader window (zero-padded past the end), with
+    /// `replace`'s columns instead of the input's.
+    fn window(&self, start: usize, length: usize, replace: &Columns) -> Window {
+        let valid = self.frames.saturating_sub(start).min(length);
+        let columns = self
+            .columns
+            .iter()
+            .map(|(name, (width, values))| {
+                let (width, values) = replace.get(name).map_or((*width, values), |(w, v)| (*w, v));
+                (name.clone(), (width, values.window(width, start, valid, length)))
+            })
+            .collect();
+        Window { at: WindowRef { sequence: 0, start }, valid: (0..length).map(|l| l < valid).collect(), columns }
+    }
+}
+
+/// The windows of a sequence of `frames` frames: (first frame, frames shared with the
+/// previous window). Consecutive windows share `overlap` frames; the last one ends at the
+/// sequence's end (and may share more); a sequence of at most `length` frames is one window.
+pub fn window_plan(frames: usize, length: usize, overlap: usize) -> Vec<(usize, usize)> {
+    assert!(overlap < length, "the overlap must be shorter than the window");
+    let mut plan = vec![(0, 0)];
+    let mut end = length;
+    while end < frames {
+        let start = (end - overlap).min(frames - length);
+        plan.push((start, end - start));
+        end = start + length;
+    }
+    plan
+}
+
+/// Writes a window's first `valid` frames (`width` values each) into `out` from frame
+/// `start`: over the first `known` frames (already in `out`) a linear crossfade, weight
+/// `(f + 1)/(known + 1)` on the window at shared frame f; the window's values after them.
+pub fn stitch(out: &mut [f32], width: usize, window: &[f32], start: usize, known: usize, valid: usize) {
+    for f in 0..valid {
+        let a = if f < known { (f + 1) as f32 / (known + 1) as f32 } else { 1.0 };
+        let (to, from) = (&mut out[(start + f) * width..(start + f + 1) * width], &window[f * width..(f + 1) * width]);
+        for (o, w) in to.iter_mut().zip(from) {
+            *o = (1.0 - a) * *o + a * w;
+        }
+    }
+}
+
+/// The ancestral sampling loop over one batch of windows `[S, L, W]`, with the first
+/// `known` frames inpainted from `known_x0` (replaced at every step by `q_sample` of it).
+#[allow(clippy::too_many_arguments)]
+fn denoise(
+    model: &Denoiser,
+    schedule: &Schedule,
+    shape: [usize; 3],
+    valid: &Tensor<2, Bool>,
+    known: Option<(Tensor<3>, Tensor<3>)>,
+    condition: &mut dyn FnMut(&Tensor<3>) -> Tensor<3>,
+    post: &dyn Fn(Tensor<3>) -> Tensor<3>,
+    noise: &dyn Fn(usize, u64) -> Tensor<3>,
+) -> Tensor<3> {
+    let [s, l, w] = shape;
+    let frame_mask = valid.clone().float().reshape([s, l, 1]).repeat_dim(2, w);
+    let mut x = noise(schedule.len(), 0) * frame_mask.clone();
+    for k in (0..schedule.len()).rev() {
+        if let Some((x0, mask)) = &known {
+            let at_k = schedule.q_sample(x0.clone(), &vec![k; s], noise(k, 1));
+            x = x.clone() * (mask.ones_like() - mask.clone()) + at_k * mask.clone();
+        }
+        let c = condition(&x);
+        let x0_hat = post(model.forward(x.clone(), &vec![schedule.timesteps[k]; s], c, valid.clone()));
+        let eps = if k == 0 { x.zeros_like() } else { noise(k, 2) };
+        x = schedule.p_sample(x0_hat, x, k, eps) * frame_mask.clone();
+    }
+    x
+}
+
+fn to_vec(t: Tensor<3>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().expect("f32")
+}
+
+/// Stage 1's maps of one frame and hand turned into stage 2's inputs (METHOD.md §4):
+/// i*(j) per point and (j*(i), w_i) per hand vertex.
+fn derive(embedding: &[f32], dim: usize, contact: &[f32], embedding_map: &[f32]) -> (Vec<u16>, Vec<u16>, Vec<f32>) {
+    let nearest = stage2::nearest_embedding(embedding, dim, embedding_map);
+    let (correspondence, weight) = stage2::correspondence_from_maps(embedding, dim, contact, embedding_map);
+    (nearest, correspondence, weight)
+}
+
+/// One frame's stage-2 inputs: C, i*, j*, w.
+type Derived = (Vec<f32>, Vec<u16>, Vec<u16>, Vec<f32>);
+
+/// Both trained stages on one device.
+pub struct Sampler {
+    pub stage1: TrainedRun,
+    pub stage2: TrainedRun,
+    first: Stage1,
+    second: Stage2,
+    schedules: [Schedule; 2],
+    overlaps: [usize; 2],
+    embedding: Vec<f32>,
+    dim: usize,
+    device: Device,
+    pub options: SampleOptions,
+}
+
+impl Sampler {
+    /// Opens both runs on `data`. Refused: a stage-1 folder that holds a stage-2 run (and
+    /// the reverse), runs trained on different data (both values named), data other than
+    /// theirs, steps or overlap out of range.
+    pub fn open(
+        stage1_dir: &Path,
+        stage2_dir: &Path,
+        data: &PrepData,
+        device: &Device,
+        options: SampleOptions,
+    ) -> Result<Sampler> {
+        let (r1, r2) = (run::read_record(stage1_dir)?, run::read_record(stage2_dir)?);
+        for (what, a, b) in [
+            ("embedding hash", &r1.data.embedding_hash, &r2.data.embedding_hash),
+            ("data manifest sha256", &r1.data.manifest_sha256, &r2.data.manifest_sha256),
+        ] {
+            if a != b {
+                return Err(RunError::Config(format!(
+                    "the runs were trained on different data: stage 1 ({}) has {what} {a}, stage 2 ({}) has {b}",
+                    stage1_dir.display(),
+                    stage2_dir.display()
+                )));
+            }
+        }
+        if options.samples == 0 {
+            return Err(RunError::Config("--samples must be at least 1".into()));
+        }
+        let (stage1, first) = run::open_trained::<Stage1>(stage1_dir, data, device)?;
+        let (stage2, second) = run::open_trained::<Stage2>(stage2_dir, data, device)?;
+        let schedule = |r: &TrainedRun| -> Result<Schedule> {
+            let c = &r.record.config;
+            let base = Schedule::cosine(c.diffusion_steps);
+            let k = options.steps.unwrap_or(c.sample_steps);
+            if k == c.diffusion_steps { Ok(base) } else { base.respaced(k).map_err(RunError::Config) }
+        };
+        let schedules = [schedule(&stage1)?, schedule(&stage2)?];
+        let overlap = |r: &TrainedRun| -> Result<usize> {
+            let l = r.record.config.window;
+            let o = options.overlap.unwrap_or(l / 4);
+            if o >= l {
+                return Err(RunError::Config(format!("--overlap {o} must be below the window ({l} frames)")));
+            }
+            Ok(o)
+        };
+        let overlaps = [overlap(&stage1)?, overlap(&stage2)?];
+        Ok(Sampler {
+            stage1,
+            stage2,
+            first,
+            second,
+            schedules,
+            overlaps,
+            embedding: data.embedding.clone(),
+            dim: data.embedding_dim,
+            device: device.clone().inner(),
+            options,
+        })
+    }
+
+    /// What the manifest records of each run.
+    pub fn run_refs(&self) -> [RunRef; 2] {
+        [(&self.stage1, 0), (&self.stage2, 1)].map(|(r, s)| RunRef {
+            dir: r.dir.clone(),
+            stage: r.record.stage.clone(),
+            config_hash: r.record.config_hash.clone(),
+            checkpoint_step: r.step,
+            model_sha256: r.model_sha256.clone(),
+            steps: self.schedules[s].len(),
+            window: r.record.config.window,
+            overlap: self.overlaps[s],
+        })
+    }
+
+    fn seeds(&self) -> Vec<u64> {
+        (0..self.options.samples as u64).map(|k| self.options.seed.wrapping_add(k)).collect()
+    }
+
+    /// The noise of all samples `[S, L, W]` at (stage, window, step, purpose).
+    fn noise(&self, sequence: u64, stage: u64, window: u64, shape: [usize; 2], step: usize, purpose: u64) -> Tensor<3> {
+        let parts: Vec<Tensor<3>> = self
+            .seeds()
+            .iter()
+            .map(|&seed| {
+                let key = data::counter_rng(&[seed, sequence, stage, window, step as u64, purpose]).next_u64();
+                self.device.seed(key);
+                Tensor::<3>::random([1, shape[0], shape[1]], Distribution::Normal(0.0, 1.0), &self.device)
+            })
+            .collect();
+        Tensor::cat(parts, 0)
+    }
+
+    /// The first `known` frames of each sample's stitched values from `start`, as a
+    /// `[S, L, W]` tensor and its frame mask.
+    fn known(
+        &self,
+        stitched: &[Vec<f32>],
+        width: usize,
+        length: usize,
+        start: usize,
+        known: usize,
+    ) -> (Tensor<3>, Tensor<3>) {
+        let s = stitched.len();
+        let mut x0 = vec![0f32; s * length * width];
+        let mut mask = vec![0f32; s * length * width];
+        for (k, values) in stitched.iter().enumerate() {
+            let at = k * length * width;
+            x0[at..at + known * width].copy_from_slice(&values[start * width..(start + known) * width]);
+            mask[at..at + known * width].fill(1.0);
+        }
+        let t = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [s, length, width]), &self.device);
+        (t(x0), t(mask))
+    }
+
+    /// Stage 1's maps `[C | E_map]` of every frame, per sample (frames × 1024·(1+d)).
+    fn sample_maps(&self, input: &SequenceInput, sequence: u64) -> Vec<Vec<f32>> {
+        let (n, length, width) = (input.frames, self.stage1.record.config.window, self.first.target_width());
+        let s = self.options.samples;
+        let mut stitched = vec![vec![0f32; n * width]; s];
+        for (k, &(start, known)) in window_plan(n, length, self.overlaps[0]).iter().enumerate() {
+            let window = input.window(start, length, &BTreeMap::new());
+            let valid_frames = window.valid.iter().filter(|&&v| v).count();
+            let batch = self.first.batch(&vec![window; s], &self.device);
+            let known_x0 = (known > 0).then(|| self.known(&stitched, width, length, start, known));
+            let condition = batch.condition.clone();
+            let x = denoise(
+                &self.stage1.model,
+                &self.schedules[0],
+                [s, length, width],
+                &batch.valid,
+                known_x0,
+                &mut |_| condition.clone(),
+                &|x0| self.first.to_sample(x0),
+                &|step, purpose| self.noise(sequence, 1, k as u64, [length, width], step, purpose),
+            );
+            let values = to_vec(x);
+            for (j, out) in stitched.iter_mut().enumerate() {
+                stitch(out, width, &values[j * length * width..(j + 1) * length * width], start, known, valid_frames);
+            }
+        }
+        for out in &mut stitched {
+            for f in 0..n {
+                for c in &mut out[f * width..f * width + POINTS] {
+                    *c = c.clamp(0.0, 1.0);
+                }
+            }
+        }
+        stitched
+    }
+
+    /// The ground truth's maps in stage 1's layout (for `gt_contact`).
+    fn ground_truth_maps(&self, input: &SequenceInput) -> Vec<Vec<f32>> {
+        let (n, d) = (input.frames, self.dim);
+        let contact = input.floats(frames::CONTACT);
+        let Values::U16(nearest) = &input.columns[frames::NEAREST_VERTEX].1 else { panic!("u16") };
+        let present = input.present();
+        let mut maps = vec![0f32; n * POINTS * (1 + d)];
+        for f in 0..n {
+            let row = &mut maps[f * POINTS * (1 + d)..(f + 1) * POINTS * (1 + d)];
+            for q in 0..POINTS {
+                if !present[2 * f + q / BPS_POINTS] {
+                    continue;
+                }
+                row[q] = contact[f * POINTS + q];
+                let id = (nearest[f * POINTS + q] as usize).min(V - 1);
+                row[POINTS + q * d..POINTS + (q + 1) * d].copy_from_slice(&self.embedding[id * d..(id + 1) * d]);
+            }
+        }
+        vec![maps; self.options.samples]
+    }
+
+    /// Stage 2's inputs from one sample's maps: C (0 where absent), i*, j*, w per frame.
+    fn stage2_columns(&self, input: &SequenceInput, maps: &[f32]) -> Columns {
+        use rayon::prelude::*;
+        let (n, d) = (input.frames, self.dim);
+        let present = input.present();
+        let per_frame: Vec<Derived> = (0..n)
+            .into_par_iter()
+            .map(|f| {
+                let row = &maps[f * POINTS * (1 + d)..(f + 1) * POINTS * (1 + d)];
+                let mut out = (vec![0f32; POINTS], vec![ABSENT; POINTS], vec![ABSENT; 2 * V], vec![0f32; 2 * V]);
+                for h in 0..2 {
+                    if !present[2 * f + h] {
+                        continue;
+                    }
+                    let c = &row[h * BPS_POINTS..(h + 1) * BPS_POINTS];
+                    let e = &row[POINTS + h * BPS_POINTS * d..POINTS + (h + 1) * BPS_POINTS * d];
+                    let (nearest, correspondence, weight) = derive(&self.embedding, d, c, e);
+                    out.0[h * BPS_POINTS..(h + 1) * BPS_POINTS].copy_from_slice(c);
+                    out.1[h * BPS_POINTS..(h + 1) * BPS_POINTS].copy_from_slice(&nearest);
+                    out.2[h * V..(h + 1) * V].copy_from_slice(&correspondence);
+                    out.3[h * V..(h + 1) * V].copy_from_slice(&weight);
+                }
+                out
+            })
+            .collect();
+        let mut columns = BTreeMap::new();
+        columns.insert(
+            frames::CONTACT.to_owned(),
+            (POINTS, Values::F32(per_frame.iter().flat_map(|p| p.0.iter().copied()).collect())),
+        );
+        columns.insert(
+            frames::NEAREST_VERTEX.to_owned(),
+            (POINTS, Values::U16(per_frame.iter().flat_map(|p| p.1.iter().copied()).collect())),
+        );
+        columns.insert(
+            frames::CORRESPONDENCE.to_owned(),
+            (2 * V, Values::U16(per_frame.iter().flat_map(|p| p.2.iter().copied()).collect())),
+        );
+        columns.insert(
+            frames::CORRESPONDENCE_WEIGHT.to_owned(),
+            (2 * V, Values::F32(per_frame.iter().flat_map(|p| p.3.iter().copied()).collect())),
+        );
+        // the ground truth's hands never reach stage 2
+        columns.insert(frames::HAND.to_owned(), (stage2::TARGET, Values::F32(vec![0.0; n * stage2::TARGET])));
+        columns
+    }
+
+    /// Every sample of one sequence, with the seconds of stage 1, the derivation of the
+    /// correspondences, and stage 2.
+    pub fn sample(&self, input: &SequenceInput) -> Result<(Vec<Sample>, [f64; 3])> {
+        if input.frames == 0 {
+            return Err(RunError::Config(format!("{}: no frames to sample", input.id)));
+        }
+        let sequence = crate::generated::fnv(input.id.as_bytes());
+        let clock = std::time::Instant::now();
+        let maps =
+            if self.options.gt_contact { self.ground_truth_maps(input) } else { self.sample_maps(input, sequence) };
+        let stage1_seconds = clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        let replaced: Vec<Columns> = maps.iter().map(|m| self.stage2_columns(input, m)).collect();
+        let maps_seconds = clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        let (n, length, width) = (input.frames, self.stage2.record.config.window, stage2::TARGET);
+        let s = self.options.samples;
+        let mut hands = vec![vec![0f32; n * width]; s];
+        let context = WindowContext { basis: &input.basis, templates: [0, 1].map(|h| input.templates[h].as_deref()) };
+        for (k, &(start, known)) in window_plan(n, length, self.overlaps[1]).iter().enumerate() {
+            let windows: Vec<Window> = replaced.iter().map(|r| input.window(start, length, r)).collect();
+            let valid_frames = windows[0].valid.iter().filter(|&&v| v).count();
+            let contexts: Vec<WindowContext<'_>> =
+                (0..s).map(|_| WindowContext { basis: context.basis, templates: context.templates }).collect();
+            let batch = self.second.batch(&windows, &contexts, &self.device);
+            let keep = Tensor::<2>::ones([s, length], &self.device);
+            let known_x0 = (known > 0).then(|| self.known(&hands, width, length, start, known));
+            let x = denoise(
+                &self.stage2.model,
+                &self.schedules[1],
+                [s, length, width],
+                &batch.valid,
+                known_x0,
+                &mut |x_t| self.second.condition(x_t, &batch, &keep),
+                &|x0| x0,
+                &|step, purpose| self.noise(sequence, 2, k as u64, [length, width], step, purpose),
+            );
+            let values = to_vec(x);
+            for (j, out) in hands.iter_mut().enumerate() {
+                stitch(out, width, &values[j * length * width..(j + 1) * length * width], start, known, valid_frames);
+            }
+        }
+        let stage2_seconds = clock.elapsed().as_secs_f64();
+        let present = input.present();
+        let samples = hands
+            .into_iter()
+            .zip(replaced)
+            .zip(self.seeds())
+            .enumerate()
+            .map(|(k, ((mut hand, mut columns), seed))| {
+                for f in 0..n {
+                    for h in 0..2 {
+                        if !present[2 * f + h] {
+                            let at = (2 * f + h) * crate::mano::HAND;
+                            hand[at..at + crate::mano::HAND].fill(f32::NAN);
+                        }
+                    }
+                }
+                let mut take = |name: &str| columns.remove(name).expect("derived").1;
+                let (
+                    Values::F32(contact),
+                    Values::U16(nearest_vertex),
+                    Values::U16(correspondence),
+                    Values::F32(weight),
+                ) = (
+                    take(frames::CONTACT),
+                    take(frames::NEAREST_VERTEX),
+                    take(frames::CORRESPONDENCE),
+                    take(frames::CORRESPONDENCE_WEIGHT),
+                )
+                else {
+                    unreachable!("built with these types")
+                };
+                Sample {
+                    sample: k as u32,
+                    seed,
+                    hand,
+                    contact,
+                    nearest_vertex,
+                    correspondence,
+                    correspondence_weight: weight,
+                }
+            })
+            .collect();
+        Ok((samples, [stage1_seconds, maps_seconds, stage2_seconds]))
+    }
+}
+
+/// Edit distance (Levenshtein) of two strings, by characters.
+pub fn edit_distance(a: &str, b: &str) -> usize {
+    let (a, b): (Vec<char>, Vec<char>) = (a.chars().collect(), b.chars().collect());
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.iter().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let above = row[j + 1];
+            row[j + 1] = (diagonal + usize::from(ca != cb)).min(row[j] + 1).min(above + 1);
+            diagonal = above;
+        }
+    }
+    row[b.len()]
+}
+
+/// Up to five of `have` nearest `wanted` (those containing it first, then by edit distance).
+pub fn near_matches<'a>(wanted: &str, have: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
+    let mut scored: Vec<(usize, &str)> =
+        have.map(|h| (if h.contains(wanted) { 0 } else { 1 + edit_distance(wanted, h) }, h)).collect();
+    scored.sort();
+    scored.into_iter().take(5).map(|(_, h)| h).collect()
+}
+
+/// The data sequences asked for: `ids` (each must exist; an unknown one is an error
+/// listing near matches), else every sequence of `split`.
+pub fn choose(data: &PrepData, ids: &[String], split: &str) -> Result<Vec<usize>> {
+    if ids.is_empty() {
+        return Ok(data.split(split)?);
+    }
+    ids.iter()
+        .map(|id| {
+            data.sequences.iter().position(|s| &s.id == id).ok_or_else(|| {
+                let near = near_matches(id, data.sequences.iter().map(|s| s.id.as_str()));
+                RunError::Config(format!(
+                    "no sequence {id:?} in {}; near matches: {}",
+                    data.dir.display(),
+                    near.join(", ")
+                ))
+            })
+        })
+        .collect()
+}
+
+/// What `generate` writes, per sequence, as it goes.
+pub enum SampleProgress<'a> {
+    Sequence { index: usize, total: usize, id: &'a str, frames: usize, kept: bool, seconds: [f64; 3] },
+}
+
+/// Samples every input into `out` (see [`crate::generated`]): one shard per sequence,
+/// written atomically as soon as it is done, then `generated.json`. A shard already
+/// there with the same key (the same runs, data, options and input) is kept, so an
+/// interrupted call resumes with what is missing.
+pub fn generate(
+    sampler: &Sampler,
+    data: &PrepData,
+    inputs: &[SequenceInput],
+    out: &Path,
+    progress: &mut dyn FnMut(SampleProgress<'_>),
+) -> Result<crate::generated::GeneratedManifest> {
+    use crate::generated::{self as g, GeneratedManifest, GeneratedSequence};
+    use sha2::{Digest, Sha256};
+    let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
+    let io = |p: &Path| {
+        let p = p.to_owned();
+        move |e: std::io::Error| RunError::Bad { path: p.clone(), message: e.to_string() }
+    };
+    let shards = out.join(g::SHARDS);
+    std::fs::create_dir_all(&shards).map_err(io(&shards))?;
+    let [stage1, stage2] = sampler.run_refs();
+    let options = &sampler.options;
+    let mut sequences = Vec::new();
+    let mut speed = g::Speed { device: format!("{:?}", sampler.device), ..Default::default() };
+    for (index, input) in inputs.iter().enumerate() {
+        let name = g::shard_name(&input.id);
+        let path = shards.join(&name);
+        // everything the rows depend on
+        let mut key = Sha256::new();
+        for part in
+            [&stage1.model_sha256, &stage2.model_sha256, &data.identity.manifest_sha256, &input.id, &input.source]
+        {
+            key.update(part.as_bytes());
+            key.update([0]);
+        }
+        key.update(
+            format!(
+                "{:?} {:?} {} {} {} {} {}",
+                stage1,
+                stage2,
+                options.samples,
+                options.seed,
+                options.gt_contact,
+                input.frames,
+                g::META_KEY
+            )
+            .as_bytes(),
+        );
+        for (name, (_, values)) in &input.columns {
+            key.update(name.as_bytes());
+            match values {
+                Values::F32(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
+                Values::U16(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
+                Values::Bool(v) => v.iter().for_each(|x| key.update([u8::from(*x)])),
+            }
+        }
+        let key = hex(&key.finalize());
+        let kept = g::shard_key(&path).as_deref() == Some(key.as_str());
+        let mut seconds = [0.0; 3];
+        if !kept {
+            let (samples, s) = sampler.sample(input)?;
+            seconds = s;
+            speed.frames += (input.frames * samples.len()) as u64;
+            speed.stage1_seconds += s[0];
+            speed.maps_seconds += s[1];
+            speed.stage2_seconds += s[2];
+            let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
+            let keys = g::FrameKeys {
+                id: &input.id,
+                dataset: &input.dataset,
+                split: &input.split,
+                object: &input.object,
+                frames: input.frames,
+                articulation: input.floats(frames::ARTICULATION),
+                rotation: input.floats(frames::OBJECT_ROTATION),
+                translation: input.floats(frames::OBJECT_TRANSLATION),
+                betas: input.floats(frames::BETAS),
+                present,
+            };
+            let bytes = g::shard_bytes(&keys, &samples, &key)?;
+            pipeline::prep::sink::write_atomic(&path, &bytes)
+                .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
+        }
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        sequences.push(GeneratedSequence {
+            id: input.id.clone(),
+            dataset: input.dataset.clone(),
+            split: input.split.clone(),
+            object: input.object.clone(),
+            frames: input.frames,
+            fps: input.fps,
+            source: input.source.clone(),
+            hand_template: input.hand_template.clone(),
+            shard: format!("{}/{name}", g::SHARDS),
+            sha256: hex(&Sha256::digest(&bytes)),
+            samples: options.samples,
+        });
+        progress(SampleProgress::Sequence {
+            index,
+            total: inputs.len(),
+            id: &input.id,
+            frames: input.frames,
+            kept,
+            seconds,
+        });
+    }
+    let manifest = GeneratedManifest {
+        kind: "generated".into(),
+        schema_version: schemas::SCHEMA_VERSION.into(),
+        data: g::DataRef {
+            dir: std::path::absolute(&data.dir).unwrap_or_else(|_| data.dir.clone()),
+            manifest_sha256: data.identity.manifest_sha256.clone(),
+            embedding_hash: data.identity.embedding_hash.clone(),
+        },
+        stage1,
+        stage2,
+        samples: options.samples,
+        seed: options.seed,
+        gt_contact: options.gt_contact,
+        sequences,
+        speed,
+    };
+    let path = out.join(g::MANIFEST);
+    pipeline::prep::sink::write_atomic(&path, &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))
+        .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
+    Ok(manifest)
+}

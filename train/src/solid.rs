@@ -1,0 +1,260 @@
+//! Closed triangle meshes as solids, for the metrics (METHOD.md §7): inside tests by ray
+//! parity, voxelisation on a fixed grid, the volume two solids share, and the closing of
+//! a mesh's boundary loops (MANO's open wrist) so that the hand is a solid.
+//!
+//! Grid: voxel centres at `(i + ½)·h` on every axis (h = 5 mm for Pen), in the frame the
+//! meshes are given in (the object frame), so two solids are voxelised on the same
+//! centres. A centre is inside a mesh when a ray from it along +z crosses the mesh an odd
+//! number of times; the ray's (x, y) is shifted by a fixed irrational fraction of a
+//! nanometre so that it never passes exactly through an edge or a vertex of meshes whose
+//! coordinates are round numbers.
+
+use std::collections::BTreeMap;
+
+/// The shift of every ray's (x, y) (metres): keeps rays off edges and vertices.
+const JITTER: [f64; 2] = [1.234_567e-9, 2.718_281e-9];
+
+/// A closed triangle mesh with its triangles binned by their (x, y) bounds.
+#[derive(Clone, Debug)]
+pub struct Solid {
+    vertices: Vec<[f64; 3]>,
+    faces: Vec<[u32; 3]>,
+    pub lower: [f64; 3],
+    pub upper: [f64; 3],
+    cell: f64,
+    bins: BTreeMap<(i64, i64), Vec<u32>>,
+}
+
+impl Solid {
+    /// `cell`: the bin size in x and y (a few mm for hands and household objects).
+    pub fn new(vertices: Vec<[f64; 3]>, faces: Vec<[u32; 3]>, cell: f64) -> Solid {
+        let mut lower = [f64::INFINITY; 3];
+        let mut upper = [f64::NEG_INFINITY; 3];
+        for v in &vertices {
+            for a in 0..3 {
+                lower[a] = lower[a].min(v[a]);
+                upper[a] = upper[a].max(v[a]);
+            }
+        }
+        let mut bins: BTreeMap<(i64, i64), Vec<u32>> = BTreeMap::new();
+        for (k, f) in faces.iter().enumerate() {
+            let p = f.map(|i| vertices[i as usize]);
+            let (x0, x1) = (p[0][0].min(p[1][0]).min(p[2][0]), p[0][0].max(p[1][0]).max(p[2][0]));
+            let (y0, y1) = (p[0][1].min(p[1][1]).min(p[2][1]), p[0][1].max(p[1][1]).max(p[2][1]));
+            for i in (x0 / cell).floor() as i64..=(x1 / cell).floor() as i64 {
+                for j in (y0 / cell).floor() as i64..=(y1 / cell).floor() as i64 {
+                    bins.entry((i, j)).or_default().push(k as u32);
+                }
+            }
+        }
+        Solid { vertices, faces, lower, upper, cell, bins }
+    }
+
+    /// The z of every crossing of the vertical line through (x, y) (shifted by the
+    /// jitter) with the mesh, sorted.
+    pub fn crossings(&self, x: f64, y: f64) -> Vec<f64> {
+        let (x, y) = (x + JITTER[0], y + JITTER[1]);
+        let key = ((x / self.cell).floor() as i64, (y / self.cell).floor() as i64);
+        let mut out = Vec::new();
+        let Some(faces) = self.bins.get(&key) else { return out };
+        for &k in faces {
+            let [a, b, c] = self.faces[k as usize].map(|i| self.vertices[i as usize]);
+            // barycentric coordinates of (x, y) in the projected triangle
+            let det = (b[1] - c[1]) * (a[0] - c[0]) + (c[0] - b[0]) * (a[1] - c[1]);
+            if det == 0.0 {
+                continue; // vertical: no crossing
+            }
+            let l0 = ((b[1] - c[1]) * (x - c[0]) + (c[0] - b[0]) * (y - c[1])) / det;
+            let l1 = ((c[1] - a[1]) * (x - c[0]) + (a[0] - c[0]) * (y - c[1])) / det;
+            let l2 = 1.0 - l0 - l1;
+            if l0 >= 0.0 && l1 >= 0.0 && l2 >= 0.0 {
+                out.push(l0 * a[2] + l1 * b[2] + l2 * c[2]);
+            }
+        }
+        out.sort_by(f64::total_cmp);
+        out
+    }
+
+    /// Whether `p` is inside (an odd number of crossings above it).
+    pub fn contains(&self, p: &[f64; 3]) -> bool {
+        if (0..3).any(|a| p[a] < self.lower[a] || p[a] > self.upper[a]) {
+            return false;
+        }
+        self.crossings(p[0], p[1]).iter().filter(|&&z| z > p[2]).count() % 2 == 1
+    }
+
+    /// The distance from `p` to the mesh's surface (the nearest point of any triangle).
+    pub fn surface_distance(&self, p: &[f64; 3]) -> f64 {
+        self.faces
+            .iter()
+            .map(|f| point_triangle_distance2(p, f.map(|i| self.vertices[i as usize])))
+            .fold(f64::INFINITY, f64::min)
+            .sqrt()
+    }
+}
+
+/// Voxels of size `h` whose centres lie inside every one of `all` and inside at least one
+/// of `any` (an object of several parts is the union of its parts' solids).
+pub fn shared_voxels(all: &[&Solid], any: &[&Solid], h: f64) -> u64 {
+    let mut lower = [f64::NEG_INFINITY; 3];
+    let mut upper = [f64::INFINITY; 3];
+    for s in all {
+        for a in 0..3 {
+            lower[a] = lower[a].max(s.lower[a]);
+            upper[a] = upper[a].min(s.upper[a]);
+        }
+    }
+    let (mut any_lower, mut any_upper) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for s in any {
+        for a in 0..3 {
+            any_lower[a] = any_lower[a].min(s.lower[a]);
+            any_upper[a] = any_upper[a].max(s.upper[a]);
+        }
+    }
+    for a in 0..3 {
+        lower[a] = lower[a].max(any_lower[a]);
+        upper[a] = upper[a].min(any_upper[a]);
+        if lower[a] > upper[a] {
+            return 0;
+        }
+    }
+    // centres (i + ½)h within [lower, upper]
+    let range = |a: usize| ((lower[a] / h - 0.5).ceil() as i64, (upper[a] / h - 0.5).floor() as i64);
+    let ([x0, x1], [y0, y1], [z0, z1]) = ([range(0).0, range(0).1], [range(1).0, range(1).1], [range(2).0, range(2).1]);
+    let inside = |crossings: &[f64], z: f64| crossings.iter().filter(|&&c| c > z).count() % 2 == 1;
+    let mut count = 0u64;
+    for i in x0..=x1 {
+        let x = (i as f64 + 0.5) * h;
+        for j in y0..=y1 {
+            let y = (j as f64 + 0.5) * h;
+            let every: Vec<Vec<f64>> = all.iter().map(|s| s.crossings(x, y)).collect();
+            if every.iter().any(Vec::is_empty) {
+                continue;
+            }
+            let some: Vec<Vec<f64>> = any.iter().map(|s| s.crossings(x, y)).collect();
+            for k in z0..=z1 {
+                let z = (k as f64 + 0.5) * h;
+                if every.iter().all(|c| inside(c, z)) && some.iter().any(|c| inside(c, z)) {
+                    count += 1;
+                }
+            }
+        }
+    }
+    count
+}
+
+/// Squared distance from `p` to triangle `t` (Ericson, Real-Time Collision Detection §5.1.5).
+pub fn point_triangle_distance2(p: &[f64; 3], t: [[f64; 3]; 3]) -> f64 {
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let [a, b, c] = t;
+    let (ab, ac, ap) = (sub(b, a), sub(c, a), sub(*p, a));
+    let (d1, d2) = (dot(ab, ap), dot(ac, ap));
+    let closest = |q: [f64; 3]| {
+        let d = sub(*p, q);
+        dot(d, d)
+    };
+    let along = |o: [f64; 3], e: [f64; 3], s: f64| [o[0] + s * e[0], o[1] + s * e[1], o[2] + s * e[2]];
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return closest(a);
+    }
+    let bp = sub(*p, b);
+    let (d3, d4) = (dot(ab, bp), dot(ac, bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return closest(b);
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return closest(along(a, ab, d1 / (d1 - d3)));
+    }
+    let cp = sub(*p, c);
+    let (d5, d6) = (dot(ab, cp), dot(ac, cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return closest(c);
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return closest(along(a, ac, d2 / (d2 - d6)));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        let bc = sub(c, b);
+        return closest(along(b, bc, (d4 - d3) / ((d4 - d3) + (d5 - d6))));
+    }
+    let denom = 1.0 / (va + vb + vc);
+    let (v, w) = (vb * denom, vc * denom);
+    closest([a[0] + ab[0] * v + ac[0] * w, a[1] + ab[1] * v + ac[1] * w, a[2] + ab[2] * v + ac[2] * w])
+}
+
+/// How a mesh's boundary loops are closed: one new vertex per loop (the centroid of its
+/// vertices, appended after the mesh's own) and a fan of faces around it, each oriented
+/// against its boundary edge so that the closed mesh stays consistently oriented.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Closure {
+    pub vertices: usize,
+    /// Each loop's vertex ids, in boundary order.
+    pub loops: Vec<Vec<u32>>,
+    /// The mesh's faces and the fans.
+    pub faces: Vec<[u32; 3]>,
+}
+
+impl Closure {
+    /// The loops of the boundary edges (edges of one face) of a consistently oriented mesh.
+    pub fn new(vertices: usize, faces: &[[u32; 3]]) -> Result<Closure, String> {
+        let mut directed = std::collections::HashSet::new();
+        for f in faces {
+            for k in 0..3 {
+                directed.insert((f[k], f[(k + 1) % 3]));
+            }
+        }
+        // a boundary edge a→b has no b→a; the loop walks from b on
+        let mut next: BTreeMap<u32, u32> = BTreeMap::new();
+        for &(a, b) in &directed {
+            if !directed.contains(&(b, a)) && next.insert(a, b).is_some() {
+                return Err(format!("vertex {a} starts two boundary edges: the boundary is not simple loops"));
+            }
+        }
+        let mut loops = Vec::new();
+        let mut seen = std::collections::HashSet::new();
+        for &start in next.keys() {
+            if seen.contains(&start) {
+                continue;
+            }
+            let mut ring = vec![start];
+            seen.insert(start);
+            let mut at = next[&start];
+            while at != start {
+                if !seen.insert(at) {
+                    return Err(format!("boundary vertex {at} is on two loops"));
+                }
+                ring.push(at);
+                at = *next.get(&at).ok_or_else(|| format!("the boundary stops at vertex {at}"))?;
+            }
+            loops.push(ring);
+        }
+        let mut closed = faces.to_vec();
+        for (l, ring) in loops.iter().enumerate() {
+            let centre = (vertices + l) as u32;
+            for k in 0..ring.len() {
+                let (a, b) = (ring[k], ring[(k + 1) % ring.len()]);
+                closed.push([b, a, centre]);
+            }
+        }
+        Ok(Closure { vertices, loops, faces: closed })
+    }
+
+    /// The mesh's vertices and the loops' centroids.
+    pub fn close(&self, vertices: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        let mut out = vertices.to_vec();
+        for ring in &self.loops {
+            let mut c = [0.0; 3];
+            for &i in ring {
+                for a in 0..3 {
+                    c[a] += vertices[i as usize][a] / ring.len() as f64;
+                }
+            }
+            out.push(c);
+        }
+        out
+    }
+}

@@ -1,0 +1,209 @@
+//! Trajectory files: an object motion that is in no dataset, for `manidext sample
+//! --trajectory FILE`. A UTF-8 text file:
+//!
+//! ```text
+//! # comments and blank lines are skipped
+//! object = arctic/box          # dataset/object_id of the data's objects.parquet
+//! fps = 30                     # optional (default 30)
+//! hands = both                 # optional: both (default), left or right
+//! id = my/box/lift             # optional: the sequence id of the output (default: the file name)
+//! # then one line per frame, 13 numbers: the world rotation of the object's base part
+//! # row-major (r00 r01 r02 r10 r11 r12 r20 r21 r22), its translation in metres
+//! # (tx ty tz) and the articulation angle in radians (0 for rigid objects)
+//! 1 0 0  0 1 0  0 0 1   0.0 0.0 0.5   0.0
+//! ```
+//!
+//! The condition ψ of every frame is computed as prep computes it (METHOD.md §1, §3): the
+//! relative motion `ω, v, α` from consecutive poses and the BPS of the object at the
+//! frame's articulation against the dataset's basis. A rotation that is not orthonormal
+//! with determinant 1 (within 1e-4), a value that is not a finite number, a row of another
+//! length or an unknown object is refused with the line and the field.
+
+use crate::data::{Columns, DataError, PrepData, Values};
+use crate::sample::{INPUT_COLUMNS, SequenceInput};
+use nalgebra::{Matrix3, Vector3};
+use pipeline::stages::bps::{self, Basis};
+use pipeline::stages::canon::{self, ObjectPose};
+use schemas::tables::frames;
+use schemas::{BPS_POINTS, HAND_BETAS, HAND_VERTICES};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+const FIELDS: [&str; 13] =
+    ["r00", "r01", "r02", "r10", "r11", "r12", "r20", "r21", "r22", "tx", "ty", "tz", "articulation"];
+/// The most frames a file may hold (a bound on what it makes us allocate).
+pub const MAX_FRAMES: usize = 1 << 20;
+
+fn bad(path: &Path, line: usize, message: impl std::fmt::Display) -> DataError {
+    DataError::Bad { path: path.to_owned(), message: format!("line {line}: {message}") }
+}
+
+/// A parsed trajectory file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Trajectory {
+    pub dataset: String,
+    pub object: String,
+    pub fps: f64,
+    pub hands: [bool; 2],
+    pub id: String,
+    pub poses: Vec<ObjectPose>,
+}
+
+/// Parses a trajectory file's text (`path` names it in errors); `objects` are the known
+/// (dataset, object id) pairs.
+pub fn parse(path: &Path, text: &str, objects: &[(String, String)]) -> Result<Trajectory, DataError> {
+    let mut object: Option<(String, String)> = None;
+    let mut fps = 30.0;
+    let mut hands = [true, true];
+    let mut id = path.file_stem().map(|s| format!("trajectory/{}", s.to_string_lossy())).unwrap_or_default();
+    let mut poses = Vec::new();
+    for (k, raw) in text.lines().enumerate() {
+        let line = k + 1;
+        let content = raw.split('#').next().unwrap_or("").trim();
+        if content.is_empty() {
+            continue;
+        }
+        if let Some((key, value)) = content.split_once('=') {
+            if !poses.is_empty() {
+                return Err(bad(path, line, format!("{} = …: settings come before the frames", key.trim())));
+            }
+            let value = value.trim();
+            match key.trim() {
+                "object" => {
+                    let (d, o) =
+                        value.split_once('/').ok_or_else(|| bad(path, line, "object: expected dataset/object_id"))?;
+                    if !objects.iter().any(|(a, b)| a == d && b == o) {
+                        let names: Vec<String> = objects.iter().map(|(a, b)| format!("{a}/{b}")).collect();
+                        let near = crate::sample::near_matches(value, names.iter().map(String::as_str));
+                        return Err(bad(
+                            path,
+                            line,
+                            format!("object: no {value} in objects.parquet; near: {}", near.join(", ")),
+                        ));
+                    }
+                    object = Some((d.to_owned(), o.to_owned()));
+                }
+                "fps" => {
+                    fps = value
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|f| f.is_finite() && *f > 0.0)
+                        .ok_or_else(|| bad(path, line, format!("fps: {value:?} is not a positive number")))?
+                }
+                "hands" => {
+                    hands = match value {
+                        "both" => [true, true],
+                        "left" => [true, false],
+                        "right" => [false, true],
+                        _ => return Err(bad(path, line, format!("hands: {value:?} is not both, left or right"))),
+                    }
+                }
+                "id" if !value.is_empty() => id = value.to_owned(),
+                other => return Err(bad(path, line, format!("unknown setting {other:?} (object, fps, hands, id)"))),
+            }
+            continue;
+        }
+        let values: Vec<&str> = content.split_whitespace().collect();
+        if values.len() != FIELDS.len() {
+            return Err(bad(path, line, format!("{} numbers; a frame has 13: {}", values.len(), FIELDS.join(" "))));
+        }
+        let mut x = [0f64; 13];
+        for (f, v) in values.iter().enumerate() {
+            x[f] = v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| {
+                bad(path, line, format!("field {} ({}): {v:?} is not a finite number", f + 1, FIELDS[f]))
+            })?;
+        }
+        let r = Matrix3::new(x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8]);
+        let error = (r.transpose() * r - Matrix3::identity()).abs().max();
+        if error > 1e-4 || (r.determinant() - 1.0).abs() > 1e-4 {
+            return Err(bad(
+                path,
+                line,
+                format!(
+                    "fields 1–9 (r00 … r22): not a rotation (max |RᵀR − I| = {error:.2e}, det = {:.6})",
+                    r.determinant()
+                ),
+            ));
+        }
+        if poses.len() >= MAX_FRAMES {
+            return Err(bad(path, line, format!("more than {MAX_FRAMES} frames")));
+        }
+        poses.push(ObjectPose { rotation: r, translation: Vector3::new(x[9], x[10], x[11]), articulation: x[12] });
+    }
+    let (dataset, object) = object.ok_or_else(|| bad(path, 1, "no `object = dataset/object_id` line"))?;
+    if poses.is_empty() {
+        return Err(bad(path, text.lines().count().max(1), "no frames"));
+    }
+    Ok(Trajectory { dataset, object, fps, hands, id, poses })
+}
+
+/// Reads a trajectory file into a sampler input: ψ as prep computes it, the model's mean
+/// shape (zero betas, its own template) for the hands.
+pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
+    let text = std::fs::read(path).map_err(|source| DataError::Io { path: path.to_owned(), source })?;
+    let text = String::from_utf8(text)
+        .map_err(|e| DataError::Bad { path: path.to_owned(), message: format!("not UTF-8 text: {e}") })?;
+    let objects = crate::objects::read_objects(&data.dir)?;
+    let names: Vec<(String, String)> = objects.keys().cloned().collect();
+    let t = parse(path, &text, &names)?;
+    let object = &objects[&(t.dataset.clone(), t.object.clone())];
+    let basis_values = data.bases.get(&t.dataset).ok_or_else(|| DataError::Bad {
+        path: path.to_owned(),
+        message: format!("the data has no BPS basis for {}", t.dataset),
+    })?;
+    let basis = Basis {
+        radius: 0.0,
+        seed: 0,
+        points: basis_values.chunks_exact(3).map(|p| [p[0], p[1], p[2]].map(f64::from)).collect(),
+    };
+    let n = t.poses.len();
+    let motion = canon::object_motion(&t.poses);
+    let mut columns: Columns = BTreeMap::new();
+    let mut put = |name: &str, width: usize, values: Values| {
+        columns.insert(name.to_owned(), (width, values));
+    };
+    let mut bps_values = Vec::with_capacity(n * 3 * BPS_POINTS);
+    let mut centres = Vec::with_capacity(n * 3);
+    let mut previous: Option<bps::BpsFrame> = None;
+    for pose in &t.poses {
+        let frame = bps::frame_with_hint(&basis, &object.model, &object.parts(pose.articulation), previous.as_ref());
+        bps_values.extend(frame.deltas.iter().flatten().map(|&x| x as f32));
+        centres.extend(frame.center.iter().map(|&x| x as f32));
+        previous = Some(frame);
+    }
+    let f32s = |v: Vec<f64>| Values::F32(v.into_iter().map(|x| x as f32).collect());
+    put(frames::BPS, 3 * BPS_POINTS, Values::F32(bps_values));
+    put(frames::BPS_CENTER, 3, Values::F32(centres));
+    put(frames::ANGULAR_VELOCITY, 6, f32s(motion.iter().flat_map(|m| m.angular_velocity).collect()));
+    put(frames::LINEAR_VELOCITY, 3, f32s(motion.iter().flat_map(|m| m.linear_velocity).collect()));
+    put(frames::ARTICULATION_VELOCITY, 1, f32s(motion.iter().map(|m| m.articulation_velocity).collect()));
+    put(frames::ARTICULATION, 1, f32s(t.poses.iter().map(|p| p.articulation).collect()));
+    put(
+        frames::OBJECT_ROTATION,
+        9,
+        f32s(t.poses.iter().flat_map(|p| (0..9).map(|k| p.rotation[(k / 3, k % 3)])).collect()),
+    );
+    put(frames::OBJECT_TRANSLATION, 3, f32s(t.poses.iter().flat_map(|p| p.translation.iter().copied()).collect()));
+    put(frames::HAND_PRESENT, 2, Values::Bool((0..n).flat_map(|_| t.hands).collect()));
+    put(frames::BETAS, 2 * HAND_BETAS, Values::F32(vec![0.0; n * 2 * HAND_BETAS]));
+    // no ground truth: what the sampler never reads without gt_contact
+    put(frames::HAND, 2 * crate::mano::HAND, Values::F32(vec![0.0; n * 2 * crate::mano::HAND]));
+    put(frames::CONTACT, 2 * BPS_POINTS, Values::F32(vec![0.0; n * 2 * BPS_POINTS]));
+    put(frames::NEAREST_VERTEX, 2 * BPS_POINTS, Values::U16(vec![u16::MAX; n * 2 * BPS_POINTS]));
+    put(frames::CORRESPONDENCE, 2 * HAND_VERTICES, Values::U16(vec![u16::MAX; n * 2 * HAND_VERTICES]));
+    put(frames::CORRESPONDENCE_WEIGHT, 2 * HAND_VERTICES, Values::F32(vec![0.0; n * 2 * HAND_VERTICES]));
+    debug_assert!(INPUT_COLUMNS.iter().all(|c| columns.contains_key(*c)));
+    Ok(SequenceInput {
+        id: t.id.clone(),
+        dataset: t.dataset.clone(),
+        split: "trajectory".into(),
+        object: t.object.clone(),
+        fps: t.fps,
+        frames: n,
+        source: format!("trajectory:{}", path.display()),
+        columns,
+        basis: basis_values.clone(),
+        hand_template: [None, None],
+        templates: [None, None],
+    })
+}
