@@ -23,7 +23,7 @@ fn help_lists_the_planned_subcommands() {
 
 #[test]
 fn unbuilt_subcommands_say_so_and_fail() {
-    for sub in ["sample", "eval", "view"] {
+    for sub in ["view"] {
         let out = manidext().arg(sub).output().unwrap();
         assert_eq!(out.status.code(), Some(2), "{sub}");
         assert!(String::from_utf8_lossy(&out.stderr).contains("not built yet"), "{sub}");

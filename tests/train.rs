@@ -1,6 +1,7 @@
 //! `manidext train stage1` end to end: a prep of the sample, then a few steps at one and at
 //! two threads; the loss columns of `metrics.parquet` are bitwise the same, and `manidext
-//! sql --data RUN` reads them; then two steps of `manidext train stage2`.
+//! sql --data RUN` reads them; then two steps of `manidext train stage2`, `manidext sample`
+//! and `manidext eval` of both runs, and SQL over the generated and the real frames.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -102,6 +103,81 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
     );
     assert!(sql.status.success());
     assert_eq!(String::from_utf8_lossy(&sql.stdout).lines().filter(|l| !l.is_empty()).count(), 3);
+    // sample both stages (4 respaced steps, two samples) and evaluate
+    let generated = dir.join("generated");
+    let run1 = dir.join("run-1");
+    let sample_args = [
+        "sample",
+        "--stage1",
+        run1.to_str().unwrap(),
+        "--stage2",
+        run.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        "4",
+        "--samples",
+        "2",
+        "--out",
+        generated.to_str().unwrap(),
+    ];
+    let out = manidext(&sample_args, "2");
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("frames/s"));
+    assert!(generated.join("generated.json").is_file());
+    // again: every shard is kept
+    let out = manidext(&sample_args, "2");
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("already in"));
+    let out = manidext(&["eval", "--generated", generated.to_str().unwrap()], "2");
+    assert!(out.status.success());
+    let table = String::from_utf8_lossy(&out.stdout).into_owned();
+    for word in ["ground truth", "generated", "Pen cm3", "V-Contact", "V-MPVPE", "arctic", "grab", "hoi4d"] {
+        assert!(table.contains(word), "{word}: {table}");
+    }
+    // generated and real data side by side in SQL
+    let sql = manidext(
+        &[
+            "sql",
+            "--data",
+            generated.to_str().unwrap(),
+            "--format",
+            "csv",
+            "SELECT g.sample, count(*) AS n FROM generated g JOIN frames f USING (sequence_id, frame) \
+             JOIN eval e ON e.sequence_id = g.sequence_id AND e.sample = g.sample GROUP BY g.sample ORDER BY g.sample",
+        ],
+        "2",
+    );
+    assert!(sql.status.success());
+    let text = String::from_utf8_lossy(&sql.stdout).into_owned();
+    let rows: Vec<&str> = text.lines().filter(|l| !l.is_empty()).collect();
+    assert_eq!(rows.len(), 3, "a header and samples 0 and 1: {text}");
+    // a trajectory file: the first frames of a test sequence's object motion
+    let trajectory = dir.join("lift.txt");
+    std::fs::write(
+        &trajectory,
+        "object = arctic/box\nhands = right\n1 0 0 0 1 0 0 0 1 0 0 0.5 0\n1 0 0 0 1 0 0 0 1 0 0.01 0.5 0.1\n",
+    )
+    .unwrap();
+    let out = manidext(
+        &[
+            "sample",
+            "--stage1",
+            run1.to_str().unwrap(),
+            "--stage2",
+            run.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--steps",
+            "3",
+            "--trajectory",
+            trajectory.to_str().unwrap(),
+            "--out",
+            dir.join("from-file").to_str().unwrap(),
+        ],
+        "2",
+    );
+    assert!(out.status.success());
     // without a prep output: a clear error
     let out = manidext(&["train", "stage1", "--data", dir.join("nothing").to_str().unwrap()], "2");
     assert!(!out.status.success());

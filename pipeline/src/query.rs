@@ -42,6 +42,10 @@ pub enum QueryError {
     Io(String),
 }
 
+/// The manifest of a generated folder (`manidext sample`); its tables `generated` and
+/// `eval` are registered beside its data's.
+pub const GENERATED_MANIFEST: &str = "generated.json";
+
 /// The prep output, registered for SQL.
 pub struct Dataset {
     pub dir: PathBuf,
@@ -63,6 +67,22 @@ fn df(e: DataFusionError) -> QueryError {
 impl Dataset {
     /// Registers the tables of the prep output at `dir`; `threads` 0 = all cores.
     pub fn open(dir: &Path, threads: usize) -> Result<Dataset, QueryError> {
+        // a generated folder (`manidext sample`): its tables beside those of its data
+        let generated_manifest = dir.join(GENERATED_MANIFEST);
+        let (data_dir, generated) = if generated_manifest.is_file() {
+            let text = std::fs::read(&generated_manifest)
+                .map_err(|e| QueryError::Io(format!("{}: {e}", generated_manifest.display())))?;
+            let value: serde_json::Value = serde_json::from_slice(&text).map_err(|e| {
+                QueryError::Io(format!("{}: not a generated manifest: {e}", generated_manifest.display()))
+            })?;
+            let data = value["data"]["dir"].as_str().map(PathBuf::from).ok_or_else(|| {
+                QueryError::Io(format!("{}: names no data folder (data.dir)", generated_manifest.display()))
+            })?;
+            (data, Some(dir.to_owned()))
+        } else {
+            (dir.to_owned(), None)
+        };
+        let dir = data_dir.as_path();
         let manifest_path = dir.join(MANIFEST);
         // a training run (run.json, metrics.parquet) has no manifest: its tables only
         let is_run = dir.join("run.json").is_file();
@@ -117,12 +137,25 @@ impl Dataset {
                         .map_err(df)?;
                 }
             }
+            if let Some(g) = &generated {
+                let shards = g.join("generated");
+                if shards.is_dir() {
+                    let url = format!("{}/", shards.display());
+                    ctx.register_parquet("generated", &url, ParquetReadOptions::default()).await.map_err(df)?;
+                }
+                let eval = g.join("eval.parquet");
+                if eval.is_file() {
+                    ctx.register_parquet("eval", eval.to_string_lossy().as_ref(), ParquetReadOptions::default())
+                        .await
+                        .map_err(df)?;
+                }
+            }
             Ok::<(), QueryError>(())
         })?;
         if let Some(manifest) = &manifest {
             ctx.register_batch("skipped", skipped_batch(manifest)).map_err(df)?;
         }
-        Ok(Dataset { dir, ctx, runtime })
+        Ok(Dataset { dir: generated.unwrap_or(dir), ctx, runtime })
     }
 
     /// Runs one statement and collects its result.

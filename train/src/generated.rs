@@ -24,6 +24,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// The manifest of a generated folder.
+/// (`pipeline::query::GENERATED_MANIFEST` names the same file for `sql`.)
 pub const MANIFEST: &str = "generated.json";
 /// The folder of its shards (table `generated`).
 pub const SHARDS: &str = "generated";

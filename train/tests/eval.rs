@@ -1,0 +1,296 @@
+//! The metrics on constructed cases whose answers are known by hand (METHOD.md §7), the
+//! wrist closing on the hand model, and eval of the ground truth against itself.
+
+mod common;
+
+use pipeline::datasets::Articulation;
+use pipeline::stages::object::ObjectModel;
+use std::path::PathBuf;
+use train::eval::{EvalOptions, FrameHands, ObjectFrame, frame_score};
+use train::objects::Object;
+use train::solid::{Closure, Solid, shared_voxels};
+
+/// A box [lo, hi] as 8 vertices and 12 outward triangles.
+fn cuboid(lo: [f64; 3], hi: [f64; 3]) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
+    let v: Vec<[f64; 3]> = (0..8)
+        .map(|i| {
+            [
+                if i & 1 == 0 { lo[0] } else { hi[0] },
+                if i & 2 == 0 { lo[1] } else { hi[1] },
+                if i & 4 == 0 { lo[2] } else { hi[2] },
+            ]
+        })
+        .collect();
+    let f = vec![
+        [0, 2, 1],
+        [1, 2, 3], // z = lo
+        [4, 5, 6],
+        [5, 7, 6], // z = hi
+        [0, 1, 4],
+        [1, 5, 4], // y = lo
+        [2, 6, 3],
+        [3, 6, 7], // y = hi
+        [0, 4, 2],
+        [2, 4, 6], // x = lo
+        [1, 3, 5],
+        [3, 7, 5], // x = hi
+    ];
+    (v, f)
+}
+
+fn solid(lo: [f64; 3], hi: [f64; 3]) -> Solid {
+    let (v, f) = cuboid(lo, hi);
+    Solid::new(v, f, 0.005)
+}
+
+fn edges_have_two_faces(faces: &[[u32; 3]]) -> bool {
+    let mut count = std::collections::HashMap::new();
+    for f in faces {
+        for k in 0..3 {
+            let (a, b) = (f[k].min(f[(k + 1) % 3]), f[k].max(f[(k + 1) % 3]));
+            *count.entry((a, b)).or_insert(0) += 1;
+        }
+    }
+    count.values().all(|&c| c == 2)
+}
+
+#[test]
+fn pen_of_two_overlapping_boxes_is_their_shared_volume_within_one_voxel_layer() {
+    let h = 0.005;
+    // off the grid on purpose: the shared box is 2.13 × 3.07 × 1.91 cm
+    let a = solid([0.0013, 0.0021, 0.0007], [0.0413, 0.0421, 0.0407]);
+    let b = solid([0.0200, 0.0114, 0.0216], [0.0600, 0.0614, 0.0616]);
+    let (dx, dy, dz) = (0.0413 - 0.0200, 0.0421 - 0.0114, 0.0407 - 0.0216);
+    let exact = dx * dy * dz;
+    let measured = shared_voxels(&[&a], &[&b], h) as f64 * h * h * h;
+    let layer = 2.0 * (dx * dy + dy * dz + dx * dz) * h; // one voxel layer over the shared box's surface
+    assert!((measured - exact).abs() <= layer, "measured {measured:e} m³, exact {exact:e}, layer {layer:e}");
+    assert!(measured > 0.0);
+    // a box inside the other, on the grid's own planes: exact
+    let inner = solid([0.010, 0.010, 0.010], [0.030, 0.025, 0.020]);
+    let got = shared_voxels(&[&a], &[&inner], h);
+    assert_eq!(got, 4 * 3 * 2, "2 × 1.5 × 1 cm is 24 voxels of 5 mm");
+    // apart: 0
+    let far = solid([0.1, 0.1, 0.1], [0.14, 0.14, 0.14]);
+    assert_eq!(shared_voxels(&[&a], &[&far], h), 0);
+    // touching faces share no volume
+    let beside = solid([0.0413, 0.0021, 0.0007], [0.0813, 0.0421, 0.0407]);
+    assert_eq!(shared_voxels(&[&a], &[&beside], h), 0);
+}
+
+#[test]
+fn inside_tests_and_surface_distances_of_a_box() {
+    let a = solid([0.0, 0.0, 0.0], [0.04, 0.04, 0.04]);
+    assert!(a.contains(&[0.02, 0.02, 0.02]));
+    assert!(a.contains(&[0.001, 0.039, 0.02]));
+    assert!(!a.contains(&[0.05, 0.02, 0.02]));
+    assert!(!a.contains(&[0.02, 0.02, -0.001]));
+    assert!((a.surface_distance(&[0.02, 0.02, 0.02]) - 0.02).abs() < 1e-12);
+    assert!((a.surface_distance(&[0.01, 0.03, 0.035]) - 0.005).abs() < 1e-12);
+    assert!((a.surface_distance(&[0.05, 0.02, 0.02]) - 0.01).abs() < 1e-12);
+    // a corner region: distance to the corner point
+    assert!((a.surface_distance(&[0.043, 0.044, 0.04]) - 0.005).abs() < 1e-12);
+}
+
+#[test]
+fn the_closed_wrist_makes_the_hand_a_closed_surface() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/hand_model");
+    let models = pipeline::hand::HandModels::load_dir(&dir, &pipeline::hand::LoadOptions::default()).unwrap();
+    for model in [&models.left, &models.right] {
+        assert!(!edges_have_two_faces(&model.faces), "the model's wrist is open");
+        let closure = Closure::new(model.v_template.len(), &model.faces).unwrap();
+        assert_eq!(closure.loops.len(), 1, "one boundary loop: the wrist");
+        assert!(edges_have_two_faces(&closure.faces), "closed: every edge has two faces");
+        // consistently oriented: every directed edge once
+        let mut directed = std::collections::HashSet::new();
+        for f in &closure.faces {
+            for k in 0..3 {
+                assert!(directed.insert((f[k], f[(k + 1) % 3])), "directed edge used twice");
+            }
+        }
+        // the closed template encloses a positive volume (divergence theorem, outward normals)
+        let v = closure.close(&model.v_template);
+        let volume: f64 = closure
+            .faces
+            .iter()
+            .map(|f| {
+                let [a, b, c] = f.map(|i| v[i as usize]);
+                (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                    + a[2] * (b[0] * c[1] - b[1] * c[0]))
+                    / 6.0
+            })
+            .sum();
+        assert!(volume > 1e-5, "a hand-sized volume: {volume:e} m³");
+        // and its voxel count agrees with that volume within a voxel layer of its area
+        let solid = Solid::new(v.clone(), closure.faces.clone(), 0.005);
+        let everything = Solid::new(cuboid([-1.0; 3], [1.0; 3]).0, cuboid([-1.0; 3], [1.0; 3]).1, 0.5);
+        let h = 0.002;
+        let voxels = shared_voxels(&[&solid], &[&everything], h) as f64 * h * h * h;
+        let area: f64 = closure
+            .faces
+            .iter()
+            .map(|f| {
+                let [a, b, c] = f.map(|i| v[i as usize]);
+                let (u, w) = ([0, 1, 2].map(|k| b[k] - a[k]), [0, 1, 2].map(|k| c[k] - a[k]));
+                let n = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
+                0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+            })
+            .sum();
+        assert!((voxels - volume).abs() <= area * h, "voxels {voxels:e}, volume {volume:e}");
+    }
+}
+
+fn box_object() -> Object {
+    // a 4 cm cube with vertices every 1 cm on its faces (the distance to it is to its vertices)
+    let (mut v, f) = cuboid([0.0; 3], [0.04; 3]);
+    for i in 0..=4 {
+        for j in 0..=4 {
+            let (x, y) = (i as f64 * 0.01, j as f64 * 0.01);
+            v.push([x, y, 0.04]);
+        }
+    }
+    let labels = vec![0u8; v.len()];
+    Object { model: ObjectModel::new("cube", v, f, labels, None), articulation: Articulation::Rigid }
+}
+
+#[test]
+fn v_contact_and_v_mpvpe_on_constructed_hands() {
+    let object = box_object();
+    let frame = ObjectFrame::new(&object, 0.0);
+    // two "hands": small closed boxes (no boundary), one resting 3 mm above the top face at
+    // a vertex of it, one 5 cm away
+    let (near_v, faces) = cuboid([0.0, 0.0, 0.043], [0.01, 0.01, 0.053]);
+    let (far_v, _) = cuboid([0.0, 0.0, 0.09], [0.01, 0.01, 0.10]);
+    let closures = [Closure::new(8, &faces).unwrap(), Closure::new(8, &faces).unwrap()];
+    assert!(closures[0].loops.is_empty());
+    let options = EvalOptions::default();
+    let sigma = 0.01;
+    // both hands expected in contact (max C > 0.8): one is, one is not
+    let hands = FrameHands { hands: [Some(&near_v), Some(&far_v)], max_contact: [0.9, 0.95], truth: [None, None] };
+    let s = frame_score(&frame, &hands, &closures, sigma, &options);
+    assert_eq!((s.contact_pairs, s.contact_hits), (2, 1));
+    assert_eq!(s.v_contact(), Some(0.5));
+    assert_eq!(s.pen(), 0.0, "no overlap");
+    assert_eq!(s.v_mpvpe(), None, "no ground truth given");
+    // max C at 0.8 or below: not counted
+    let hands = FrameHands { hands: [Some(&near_v), Some(&far_v)], max_contact: [0.8, 0.1], truth: [None, None] };
+    assert_eq!(frame_score(&frame, &hands, &closures, sigma, &options).contact_pairs, 0);
+    // V-MPVPE: the generated hand is the truth moved by 1 cm along x. Vertices of the truth
+    // within σ√(−2 ln 0.8) = 6.68 mm of an object vertex count: the four bottom corners of
+    // the near box (3 mm above the cube's grid vertices); the top ones are 13 mm away.
+    let moved: Vec<[f64; 3]> = near_v.iter().map(|p| [p[0] + 0.01, p[1], p[2]]).collect();
+    let hands = FrameHands { hands: [Some(&moved), None], max_contact: [0.0, 0.0], truth: [Some(&near_v), None] };
+    let s = frame_score(&frame, &hands, &closures, sigma, &options);
+    assert_eq!(s.mpvpe_vertices, 4);
+    assert!((s.v_mpvpe().unwrap() - 1.0).abs() < 1e-9, "{:?}", s.v_mpvpe());
+    // a hand sunk 1 cm into the cube: Pen = the shared volume, and vertices deeper than 5 mm
+    let (sunk, _) = cuboid([0.010, 0.010, 0.020], [0.020, 0.020, 0.030]);
+    let hands = FrameHands { hands: [Some(&sunk), None], max_contact: [0.9, 0.0], truth: [None, None] };
+    let s = frame_score(&frame, &hands, &closures, sigma, &options);
+    assert!((s.pen() - 1.0).abs() < 1e-9, "1 cm³ inside, on the grid: {}", s.pen());
+    assert_eq!((s.contact_pairs, s.contact_hits), (1, 1), "inside counts as contact");
+    // corners 10 mm or more from every face: all 8 deeper than 5 mm
+    assert_eq!((s.deep_vertices, s.hand_vertices), (8, 8));
+}
+
+#[test]
+fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen() {
+    use train::generated::{self, FrameKeys, GeneratedManifest, Sample};
+    use train::sample::SequenceInput;
+    let data = train::data::PrepData::open(&common::prepared()).unwrap();
+    let dir = std::env::temp_dir().join(format!("manidext-eval-gt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join(generated::SHARDS)).unwrap();
+    let mut sequences = Vec::new();
+    for index in data.split("test").unwrap() {
+        let input = SequenceInput::from_data(&data, index).unwrap();
+        let u16s = |name: &str| match &input.columns[name].1 {
+            train::data::Values::U16(v) => v.clone(),
+            _ => unreachable!(),
+        };
+        let sample = Sample {
+            sample: 0,
+            seed: 0,
+            hand: input.floats(schemas::tables::frames::HAND).to_vec(),
+            contact: input.floats(schemas::tables::frames::CONTACT).to_vec(),
+            nearest_vertex: u16s(schemas::tables::frames::NEAREST_VERTEX),
+            correspondence: u16s(schemas::tables::frames::CORRESPONDENCE),
+            correspondence_weight: input.floats(schemas::tables::frames::CORRESPONDENCE_WEIGHT).to_vec(),
+        };
+        let keys = FrameKeys {
+            id: &input.id,
+            dataset: &input.dataset,
+            split: &input.split,
+            object: &input.object,
+            frames: input.frames,
+            articulation: input.floats(schemas::tables::frames::ARTICULATION),
+            rotation: input.floats(schemas::tables::frames::OBJECT_ROTATION),
+            translation: input.floats(schemas::tables::frames::OBJECT_TRANSLATION),
+            betas: input.floats(schemas::tables::frames::BETAS),
+            present: input.present(),
+        };
+        let name = generated::shard_name(&input.id);
+        std::fs::write(dir.join(generated::SHARDS).join(&name), generated::shard_bytes(&keys, &[sample], "k").unwrap())
+            .unwrap();
+        sequences.push(generated::GeneratedSequence {
+            id: input.id.clone(),
+            dataset: input.dataset.clone(),
+            split: input.split.clone(),
+            object: input.object.clone(),
+            frames: input.frames,
+            fps: input.fps,
+            source: "data".into(),
+            hand_template: input.hand_template.clone(),
+            shard: format!("{}/{name}", generated::SHARDS),
+            sha256: String::new(),
+            samples: 1,
+        });
+    }
+    let run = |stage: &str| generated::RunRef {
+        dir: PathBuf::new(),
+        stage: stage.into(),
+        config_hash: String::new(),
+        checkpoint_step: 0,
+        model_sha256: String::new(),
+        steps: 0,
+        window: 0,
+        overlap: 0,
+    };
+    let manifest = GeneratedManifest {
+        kind: "generated".into(),
+        schema_version: schemas::SCHEMA_VERSION.into(),
+        data: generated::DataRef {
+            dir: data.dir.clone(),
+            manifest_sha256: data.identity.manifest_sha256.clone(),
+            embedding_hash: data.identity.embedding_hash.clone(),
+        },
+        stage1: run("stage1"),
+        stage2: run("stage2"),
+        samples: 1,
+        seed: 0,
+        gt_contact: true,
+        sequences,
+        speed: Default::default(),
+    };
+    std::fs::write(dir.join(generated::MANIFEST), serde_json::to_vec(&manifest).unwrap()).unwrap();
+    let device = train::device::open("flex").unwrap();
+    let (_, rows) = train::eval::evaluate(&dir, &data, &device, &EvalOptions::default(), &mut |_, _, _| {}).unwrap();
+    let summary = train::eval::summarise(&rows);
+    assert!(!summary.is_empty());
+    let mut datasets = 0;
+    for pair in summary.chunks(2) {
+        let [(d1, m1, _, truth), (d2, m2, _, generated)] = pair else { panic!("pairs: {summary:?}") };
+        assert_eq!((d1, m1.as_str(), m2.as_str()), (d2, "ground truth", "generated"));
+        assert_eq!(generated.v_mpvpe().unwrap_or(0.0), 0.0, "{d1}");
+        assert_eq!(generated.pen(), truth.pen(), "{d1}: Pen of the data's own hands");
+        assert_eq!(generated.v_contact(), truth.v_contact());
+        assert_eq!(generated.penetration_rate(), truth.penetration_rate());
+        datasets += 1;
+    }
+    assert_eq!(datasets, 3, "arctic, grab, hoi4d");
+    assert!(summary.iter().any(|(_, _, _, s)| s.mpvpe_vertices > 0), "some vertices are in contact");
+    // eval.parquet is written and read back
+    train::eval::write_scores(&dir.join("eval.parquet"), &rows).unwrap();
+    assert!(dir.join("eval.parquet").is_file());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,343 @@
+//! Two-stage sampling (METHOD.md §6): determinism per seed, independence of the samples
+//! drawn beside each other, the residual from the sampled maps (not the ground truth),
+//! stitched windows, trajectory files, and the refusals.
+
+mod common;
+
+use schemas::tables::frames;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Mutex, OnceLock};
+use train::data::{PrepData, Values};
+use train::run::{self, RunRequest, TrainConfig};
+use train::sample::{SampleOptions, Sampler, SequenceInput, stitch, window_plan};
+
+/// The device generator is shared by this binary's tests: one sampler at a time.
+static DEVICE: Mutex<()> = Mutex::new(());
+
+fn device() -> burn::tensor::Device {
+    train::device::open("flex").unwrap().autodiff()
+}
+
+fn tiny(window: usize) -> TrainConfig {
+    let mut c = TrainConfig { steps: 2, batch_size: 2, windows_per_sequence: 1, window, ..TrainConfig::default() };
+    c.validation_split = "test".into();
+    c.checkpoint_every = 2;
+    c.validate_every = 2;
+    c.validation_windows = 1;
+    c.sample_steps = 4;
+    c.model.latent = 16;
+    c.model.layers = 1;
+    c.model.heads = 2;
+    c.model.feed_forward = 32;
+    c
+}
+
+/// Tiny stage-1 and stage-2 runs of 16-frame windows on the prepared sample.
+fn runs() -> &'static (PathBuf, PathBuf) {
+    static RUNS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    RUNS.get_or_init(|| {
+        let base = std::env::temp_dir().join(format!("manidext-sample-runs-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let stop = AtomicBool::new(false);
+        let dirs = (base.join("stage1"), base.join("stage2"));
+        for (stage, dir) in [(1, &dirs.0), (2, &dirs.1)] {
+            let request = RunRequest {
+                config: tiny(16),
+                data: common::prepared(),
+                run: dir.clone(),
+                resume: false,
+                device: device(),
+                stop: &stop,
+            };
+            if stage == 1 {
+                run::train_stage1(request, &mut |_| {}).unwrap();
+            } else {
+                run::train_stage2(request, &mut |_| {}).unwrap();
+            }
+        }
+        dirs
+    })
+}
+
+fn data() -> PrepData {
+    PrepData::open(&common::prepared()).unwrap()
+}
+
+fn options(samples: usize, seed: u64, gt_contact: bool) -> SampleOptions {
+    SampleOptions { steps: None, samples, seed, overlap: None, gt_contact }
+}
+
+fn input(data: &PrepData, prefix: &str) -> SequenceInput {
+    let index = data.sequences.iter().position(|s| s.id.starts_with(prefix)).unwrap();
+    SequenceInput::from_data(data, index).unwrap()
+}
+
+fn max_difference(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).filter(|(x, y)| !(x.is_nan() && y.is_nan())).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+#[test]
+fn sampling_is_deterministic_for_a_seed_and_differs_across_seeds() {
+    let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
+    let (r1, r2) = runs();
+    let data = data();
+    let input = input(&data, "arctic");
+    assert!(input.frames > 16, "a sequence longer than the window: {} frames", input.frames);
+    let sampler = Sampler::open(r1, r2, &data, &device(), options(2, 5, false)).unwrap();
+    let (first, _) = sampler.sample(&input).unwrap();
+    let (again, _) = sampler.sample(&input).unwrap();
+    assert_eq!(first, again, "the same seed, the same samples");
+    assert_eq!((first[0].seed, first[1].seed), (5, 6));
+    assert!(max_difference(&first[0].hand, &first[1].hand) > 1e-3, "two seeds, two samples");
+    assert!(max_difference(&first[0].contact, &first[1].contact) > 1e-3);
+    for s in &first {
+        assert_eq!(s.hand.len(), input.frames * 198);
+        let present = input.present();
+        for f in 0..input.frames {
+            for h in 0..2 {
+                let values = &s.hand[(2 * f + h) * 99..(2 * f + h + 1) * 99];
+                assert!(if present[2 * f + h] {
+                    values.iter().all(|x| x.is_finite())
+                } else {
+                    values.iter().all(|x| x.is_nan())
+                });
+            }
+        }
+        assert!(s.contact.iter().all(|c| (0.0..=1.0).contains(c)));
+    }
+    // sample 1 of seed 5 is sample 0 of seed 6, drawn alone
+    let alone = Sampler::open(r1, r2, &data, &device(), options(1, 6, false)).unwrap();
+    let (single, _) = alone.sample(&input).unwrap();
+    assert!(
+        max_difference(&single[0].hand, &first[1].hand) < 1e-4,
+        "{}",
+        max_difference(&single[0].hand, &first[1].hand)
+    );
+    assert!(max_difference(&single[0].contact, &first[1].contact) < 1e-4);
+}
+
+#[test]
+fn the_residual_comes_from_the_sampled_maps_not_from_the_ground_truth() {
+    let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
+    let (r1, r2) = runs();
+    let data = data();
+    let input = input(&data, "grab");
+    // the ground truth's hands and contact information replaced by other values
+    let mut swapped = input.clone();
+    let edit = |name: &str, columns: &mut train::data::Columns| match &mut columns.get_mut(name).unwrap().1 {
+        Values::F32(v) => v.iter_mut().for_each(|x| *x = 1.0 - *x * 0.5),
+        Values::U16(v) => v.iter_mut().for_each(|x| *x = (*x + 101) % 778),
+        Values::Bool(_) => unreachable!(),
+    };
+    for name in
+        [frames::HAND, frames::CONTACT, frames::NEAREST_VERTEX, frames::CORRESPONDENCE, frames::CORRESPONDENCE_WEIGHT]
+    {
+        edit(name, &mut swapped.columns);
+    }
+    let sampler = Sampler::open(r1, r2, &data, &device(), options(1, 0, false)).unwrap();
+    let (a, _) = sampler.sample(&input).unwrap();
+    let (b, _) = sampler.sample(&swapped).unwrap();
+    assert_eq!(a, b, "nothing of the ground truth's hands or maps enters sampling");
+    // the ground-truth path reads them: the same swap changes its hands
+    let from_truth = Sampler::open(r1, r2, &data, &device(), options(1, 0, true)).unwrap();
+    let (c, _) = from_truth.sample(&input).unwrap();
+    let (d, _) = from_truth.sample(&swapped).unwrap();
+    assert!(max_difference(&c[0].hand, &d[0].hand) > 1e-4);
+    assert_eq!(
+        c[0].contact,
+        input
+            .floats(frames::CONTACT)
+            .iter()
+            .zip(input.present().iter().flat_map(|&p| [p; 512]))
+            .map(|(&c, p)| if p { c } else { 0.0 })
+            .collect::<Vec<f32>>()
+    );
+    // and with the ground truth's maps, the correspondences are the shards' own
+    let Values::U16(truth) = &input.columns[frames::CORRESPONDENCE].1 else { unreachable!() };
+    let weights = input.floats(frames::CORRESPONDENCE_WEIGHT);
+    for k in 0..truth.len() {
+        if weights[k] > 0.0 {
+            assert_eq!(c[0].correspondence[k], truth[k], "j* at {k}");
+            assert!((c[0].correspondence_weight[k] - weights[k]).abs() < 1e-5);
+        }
+    }
+}
+
+#[test]
+fn windows_overlap_and_stitch_without_a_jump() {
+    // the plan: windows of 16 sharing 4 frames, the last aligned to the end
+    assert_eq!(window_plan(10, 16, 4), vec![(0, 0)]);
+    assert_eq!(window_plan(16, 16, 4), vec![(0, 0)]);
+    assert_eq!(window_plan(30, 16, 4), vec![(0, 0), (12, 4), (14, 14)]);
+    assert_eq!(window_plan(40, 16, 4), vec![(0, 0), (12, 4), (24, 4)]);
+    for n in 17..200 {
+        let plan = window_plan(n, 16, 4);
+        let mut end = 0;
+        for &(start, known) in &plan {
+            assert!(known < 16 && (start == 0 || known >= 4), "{n}: {plan:?}");
+            assert_eq!(end, if start == 0 { 0 } else { start + known });
+            end = start + 16;
+        }
+        assert_eq!(end, n, "the last window ends at the end");
+    }
+    // two windows of a smooth ramp that disagree by an offset of 1: the stitched sequence
+    // steps by at most offset/(known+1) plus the ramp's own step, never by the offset
+    let (width, length, known) = (3, 16, 4);
+    let ramp =
+        |f: usize, offset: f32| -> Vec<f32> { (0..width).map(|c| 0.01 * f as f32 + c as f32 + offset).collect() };
+    let mut out = vec![0.0f32; 28 * width];
+    let first: Vec<f32> = (0..length).flat_map(|f| ramp(f, 0.0)).collect();
+    stitch(&mut out, width, &first, 0, 0, length);
+    let second: Vec<f32> = (0..length).flat_map(|f| ramp(12 + f, 1.0)).collect();
+    stitch(&mut out, width, &second, 12, known, length);
+    let steps: Vec<f32> = (1..28).map(|f| (out[f * width] - out[(f - 1) * width]).abs()).collect();
+    let bound = 1.0 / (known + 1) as f32 + 0.01 + 1e-6;
+    assert!(steps.iter().all(|&s| s <= bound), "{steps:?}");
+    assert_eq!(out[11 * width], first[11 * width], "before the overlap: the first window");
+    assert_eq!(out[16 * width], second[4 * width], "after it: the second");
+    // without the crossfade the seam would jump by the offset
+    let mut hard = out.clone();
+    stitch(&mut hard, width, &second, 12, 0, length);
+    assert!((hard[12 * width] - hard[11 * width]).abs() > 0.9);
+}
+
+#[test]
+fn a_long_sequence_is_sampled_in_stitched_windows() {
+    let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
+    let (r1, r2) = runs();
+    let data = data();
+    let input = input(&data, "arctic");
+    let sampler = Sampler::open(r1, r2, &data, &device(), options(1, 1, false)).unwrap();
+    let plan = window_plan(input.frames, 16, 4);
+    assert!(plan.len() >= 3, "{} frames in {} windows", input.frames, plan.len());
+    let (s, _) = sampler.sample(&input).unwrap();
+    // seams are no larger than the largest frame-to-frame change inside the windows
+    let step = |f: usize| -> f32 {
+        (0..198)
+            .map(|k| (s[0].hand[f * 198 + k] - s[0].hand[(f - 1) * 198 + k]).abs())
+            .filter(|x| !x.is_nan())
+            .fold(0.0, f32::max)
+    };
+    let seams: Vec<usize> = plan.iter().skip(1).flat_map(|&(start, known)| [start, start + known]).collect();
+    let inner = (1..input.frames).filter(|f| !seams.contains(f)).map(step).fold(0.0, f32::max);
+    for &f in &seams {
+        assert!(step(f) <= inner * 1.5 + 1e-3, "seam at {f}: {} vs {inner} inside", step(f));
+    }
+}
+
+#[test]
+fn mismatched_runs_and_unknown_sequences_are_refused_by_name() {
+    let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
+    let (r1, r2) = runs();
+    let data = data();
+    // the stages swapped
+    let text = Sampler::open(r2, r1, &data, &device(), options(1, 0, false)).err().unwrap().to_string();
+    assert!(text.contains("the run trains stage2, but stage1"), "{text}");
+    // a stage-2 run trained on other data: both values named
+    let other = std::env::temp_dir().join(format!("manidext-sample-other-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&other);
+    copy_dir(r2, &other);
+    let path = other.join("run.json");
+    let mut record: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    record["data"]["embedding_hash"] = "0123abcd".into();
+    std::fs::write(&path, serde_json::to_vec(&record).unwrap()).unwrap();
+    let text = Sampler::open(r1, &other, &data, &device(), options(1, 0, false)).err().unwrap().to_string();
+    assert!(
+        text.contains("different data") && text.contains("0123abcd") && text.contains(&data.identity.embedding_hash),
+        "{text}"
+    );
+    let _ = std::fs::remove_dir_all(&other);
+    // a sequence that is not in the data: near matches
+    let wanted = data.sequences[0].id.replacen('/', "_", 1);
+    let text = train::sample::choose(&data, &[wanted], "test").err().unwrap().to_string();
+    assert!(text.contains("near matches") && text.contains(&data.sequences[0].id), "{text}");
+    assert_eq!(train::sample::choose(&data, &[data.sequences[1].id.clone()], "x").unwrap(), vec![1]);
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+/// A trajectory file of a data sequence's own object poses.
+fn trajectory_of(input: &SequenceInput) -> String {
+    let (r, t, a) = (
+        input.floats(frames::OBJECT_ROTATION),
+        input.floats(frames::OBJECT_TRANSLATION),
+        input.floats(frames::ARTICULATION),
+    );
+    let mut text = format!("# {}\nobject = {}/{}\nfps = {}\n", input.id, input.dataset, input.object, input.fps);
+    for f in 0..input.frames {
+        let row: Vec<String> = r[f * 9..f * 9 + 9]
+            .iter()
+            .chain(&t[f * 3..f * 3 + 3])
+            .chain(&a[f..f + 1])
+            .map(|x| format!("{x:e}"))
+            .collect();
+        text.push_str(&row.join(" "));
+        text.push('\n');
+    }
+    text
+}
+
+#[test]
+fn a_trajectory_file_gives_the_condition_prep_gives_the_same_motion() {
+    let data = data();
+    for prefix in ["arctic", "hoi4d"] {
+        let input = input(&data, prefix);
+        let dir = std::env::temp_dir().join(format!("manidext-trajectory-{prefix}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("motion.txt");
+        std::fs::write(&file, trajectory_of(&input)).unwrap();
+        let read = train::trajectory::read(&file, &data).unwrap();
+        assert_eq!(
+            (read.frames, read.dataset.as_str(), read.object.as_str()),
+            (input.frames, input.dataset.as_str(), input.object.as_str())
+        );
+        assert_eq!(read.id, "trajectory/motion");
+        for (name, tolerance) in [
+            (frames::ANGULAR_VELOCITY, 1e-4),
+            (frames::LINEAR_VELOCITY, 1e-5),
+            (frames::ARTICULATION_VELOCITY, 1e-5),
+            (frames::BPS_CENTER, 1e-5),
+            (frames::BPS, 1e-4),
+        ] {
+            let d = max_difference(read.floats(name), input.floats(name));
+            assert!(d < tolerance, "{prefix} {name}: {d}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[test]
+fn bad_trajectory_files_are_refused_with_the_line_and_field() {
+    let objects = vec![("arctic".to_owned(), "box".to_owned())];
+    let path = Path::new("t.txt");
+    let parse =
+        |text: &str| train::trajectory::parse(path, text, &objects).err().map(|e| e.to_string()).unwrap_or_default();
+    let good = "1 0 0 0 1 0 0 0 1 0 0 0.5 0";
+    assert!(train::trajectory::parse(path, &format!("object = arctic/box\n{good}\n{good}\n"), &objects).is_ok());
+    let text = parse(&format!("object = arctic/box\n{good}\n1 0 0 0 1 0 0 0 1 0 NaN 0.5 0\n"));
+    assert!(text.contains("line 3") && text.contains("field 11 (ty)"), "{text}");
+    let text = parse(&format!("object = arctic/box\n# a comment\n{good}\n1 0.1 0 0 1 0 0 0 1 0 0 0.5 0\n"));
+    assert!(text.contains("line 4") && text.contains("not a rotation"), "{text}");
+    let text = parse("object = arctic/box\n-1 0 0 0 1 0 0 0 1 0 0 0.5 0\n");
+    assert!(text.contains("line 2") && text.contains("det"), "a reflection: {text}");
+    let text = parse(&format!("object = arctic/boxx\n{good}\n"));
+    assert!(text.contains("line 1") && text.contains("arctic/box"), "near match named: {text}");
+    let text = parse(&format!("object = arctic/box\n{good} 7\n"));
+    assert!(text.contains("line 2") && text.contains("14 numbers"), "{text}");
+    let text = parse(&format!("{good}\n"));
+    assert!(text.contains("no `object"), "{text}");
+    let text = parse(&format!("object = arctic/box\nspeed = 3\n{good}\n"));
+    assert!(text.contains("line 2") && text.contains("unknown setting"), "{text}");
+}
