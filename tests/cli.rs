@@ -22,12 +22,10 @@ fn help_lists_the_planned_subcommands() {
 }
 
 #[test]
-fn unbuilt_subcommands_say_so_and_fail() {
-    for sub in ["view"] {
-        let out = manidext().arg(sub).output().unwrap();
-        assert_eq!(out.status.code(), Some(2), "{sub}");
-        assert!(String::from_utf8_lossy(&out.stderr).contains("not built yet"), "{sub}");
-    }
+fn an_unbuilt_subcommand_says_so_and_fails() {
+    let out = manidext().arg("view").output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not built yet"));
 }
 
 #[test]
