@@ -738,6 +738,7 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode> {
                         "dataset": dataset, "method": method, "rows": count, "frames": s.frames,
                         "pen_cm3": s.pen(), "v_contact": s.v_contact(), "v_mpvpe_cm": s.v_mpvpe(),
                         "penetration_rate": s.penetration_rate(),
+                        "contact_auc": s.stage1.auc(), "prior_auc": s.prior.auc(),
                     })
                 })
                 .collect();

@@ -18,6 +18,10 @@
 //!   share of hand vertices more than 5 mm inside the object (inside, and farther than 5 mm
 //!   from its surface), of T·778 per hand.
 //!
+//! - **Contact AUC**: stage 1's C of every object point of the present hands against the
+//!   ground truth's label C > 0.5 (ROC AUC from 1000-bin histograms, so that it pools), and
+//!   the same for a trivial predictor: the train split's mean C of that (hand, point).
+//!
 //! Totals are pooled over frames (Pen, penetration rate), pairs (V-Contact) and vertices
 //! (V-MPVPE) of every sequence and sample of a dataset.
 
@@ -58,6 +62,57 @@ impl Default for EvalOptions {
     }
 }
 
+/// Counts of contact scores in [0, 1] by bin (1000 bins) for labelled positives and
+/// negatives: the ROC AUC, pooled over any number of sequences by adding the counts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Histogram {
+    pub positive: Vec<u64>,
+    pub negative: Vec<u64>,
+}
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Histogram { positive: vec![0; Self::BINS], negative: vec![0; Self::BINS] }
+    }
+}
+
+impl Histogram {
+    pub const BINS: usize = 1000;
+
+    pub fn push(&mut self, score: f32, label: bool) {
+        let bin = ((f64::from(score).clamp(0.0, 1.0) * Self::BINS as f64) as usize).min(Self::BINS - 1);
+        if label {
+            self.positive[bin] += 1;
+        } else {
+            self.negative[bin] += 1;
+        }
+    }
+
+    pub fn add(&mut self, o: &Histogram) {
+        for (a, b) in self.positive.iter_mut().zip(&o.positive) {
+            *a += b;
+        }
+        for (a, b) in self.negative.iter_mut().zip(&o.negative) {
+            *a += b;
+        }
+    }
+
+    /// P(a positive scores above a negative) + ½ P(the same bin); None without both kinds.
+    pub fn auc(&self) -> Option<f64> {
+        let (p, n): (u64, u64) = (self.positive.iter().sum(), self.negative.iter().sum());
+        if p == 0 || n == 0 {
+            return None;
+        }
+        let mut above = 0u64; // positives in higher bins
+        let mut sum = 0.0f64;
+        for b in (0..Self::BINS).rev() {
+            sum += self.negative[b] as f64 * (above as f64 + 0.5 * self.positive[b] as f64);
+            above += self.positive[b];
+        }
+        Some(sum / (p as f64 * n as f64))
+    }
+}
+
 /// Sums of one sequence's frames (one sample, or the ground truth).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Score {
@@ -73,6 +128,11 @@ pub struct Score {
     /// Vertices deeper than `depth`, and the vertices of present hands.
     pub deep_vertices: u64,
     pub hand_vertices: u64,
+    /// Stage 1's contact against the ground truth's label (C > 0.5) per object point of the
+    /// present hands, and the same for the trivial predictor (the train split's mean C of
+    /// that point): the contact-map quality on held-out sequences.
+    pub stage1: Histogram,
+    pub prior: Histogram,
 }
 
 impl Score {
@@ -85,6 +145,8 @@ impl Score {
         self.mpvpe_vertices += o.mpvpe_vertices;
         self.deep_vertices += o.deep_vertices;
         self.hand_vertices += o.hand_vertices;
+        self.stage1.add(&o.stage1);
+        self.prior.add(&o.prior);
     }
 
     /// Pen (cm³, mean per frame).
@@ -361,6 +423,7 @@ pub fn evaluate(
     let hands = Hands::new(&models, device)?;
     let objects = crate::objects::read_objects(&data.dir)?;
     let sigma = data.manifest.config.contact_sigma;
+    let prior = contact_prior(data)?;
     let mut rows = Vec::new();
     for (k, sequence) in manifest.sequences.iter().enumerate() {
         progress(k, manifest.sequences.len(), &sequence.id);
@@ -382,7 +445,10 @@ pub fn evaluate(
             let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
             let posed = [0, 1]
                 .map(|s| hands.pose(s, input.floats(frames::HAND), input.floats(frames::BETAS), templates[s], present));
-            let score = score_frames(&hands, object, &input.columns, templates, Some(&posed), sigma, options);
+            let mut score = score_frames(&hands, object, &input.columns, templates, Some(&posed), sigma, options);
+            let labels = contact_labels(&input);
+            score.stage1 = histogram(input.floats(frames::CONTACT), &labels);
+            score.prior = prior_histogram(prior.get(&sequence.dataset), &labels);
             rows.push(SequenceScore {
                 sequence_id: sequence.id.clone(),
                 dataset: sequence.dataset.clone(),
@@ -390,15 +456,20 @@ pub fn evaluate(
                 sample: None,
                 score,
             });
-            Some(posed)
+            Some((posed, labels))
         } else {
             None
         };
         let path = generated_dir.join(&sequence.shard);
         let shard = generated::read_shard(&path, sequence.frames)?;
         for (sample, _, columns) in &shard.samples {
-            let truth = truth.as_ref().filter(|_| manifest.gt_contact);
-            let score = score_frames(&hands, object, columns, templates, truth, sigma, options);
+            let posed = truth.as_ref().map(|t| &t.0).filter(|_| manifest.gt_contact);
+            let mut score = score_frames(&hands, object, columns, templates, posed, sigma, options);
+            if let Some((_, labels)) = &truth {
+                let Values::F32(contact) = &columns[frames::CONTACT].1 else { panic!("contact is f32") };
+                score.stage1 = histogram(contact, labels);
+                score.prior = prior_histogram(prior.get(&sequence.dataset), labels);
+            }
             rows.push(SequenceScore {
                 sequence_id: sequence.id.clone(),
                 dataset: sequence.dataset.clone(),
@@ -410,6 +481,65 @@ pub fn evaluate(
     }
     progress(manifest.sequences.len(), manifest.sequences.len(), "");
     Ok((manifest, rows))
+}
+
+/// Per object point of every frame (frames × 1024): Some(C > 0.5) where the hand is
+/// present, None where it is absent.
+fn contact_labels(input: &SequenceInput) -> Vec<Option<bool>> {
+    let (contact, present) = (input.floats(frames::CONTACT), input.present());
+    contact
+        .iter()
+        .enumerate()
+        .map(|(k, &c)| present[2 * (k / (2 * BPS_POINTS)) + (k / BPS_POINTS) % 2].then_some(c > 0.5))
+        .collect()
+}
+
+fn histogram(scores: &[f32], labels: &[Option<bool>]) -> Histogram {
+    let mut h = Histogram::default();
+    for (&s, l) in scores.iter().zip(labels) {
+        if let Some(l) = l {
+            h.push(s, *l);
+        }
+    }
+    h
+}
+
+fn prior_histogram(prior: Option<&Vec<f32>>, labels: &[Option<bool>]) -> Histogram {
+    let mut h = Histogram::default();
+    if let Some(prior) = prior {
+        for (k, l) in labels.iter().enumerate() {
+            if let Some(l) = l {
+                h.push(prior[k % (2 * BPS_POINTS)], *l);
+            }
+        }
+    }
+    h
+}
+
+/// The trivial contact predictor: per dataset, the train split's mean C of each (hand,
+/// object point), over the frames where the hand is present.
+fn contact_prior(data: &PrepData) -> Result<BTreeMap<String, Vec<f32>>> {
+    let mut sums: BTreeMap<String, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+    for entry in data.sequences.iter().filter(|s| s.split == "train") {
+        let decoded = crate::data::decode_sequence(entry, &[frames::CONTACT, frames::HAND_PRESENT])?;
+        let (Values::F32(c), Values::Bool(present)) =
+            (&decoded.columns[frames::CONTACT].1, &decoded.columns[frames::HAND_PRESENT].1)
+        else {
+            panic!("contact is f32, hand_present bool")
+        };
+        let (sum, count) =
+            sums.entry(entry.dataset.clone()).or_insert_with(|| (vec![0.0; 2 * BPS_POINTS], vec![0.0; 2 * BPS_POINTS]));
+        for (k, &x) in c.iter().enumerate() {
+            if present[2 * (k / (2 * BPS_POINTS)) + (k / BPS_POINTS) % 2] {
+                sum[k % (2 * BPS_POINTS)] += f64::from(x);
+                count[k % (2 * BPS_POINTS)] += 1.0;
+            }
+        }
+    }
+    Ok(sums
+        .into_iter()
+        .map(|(d, (sum, count))| (d, sum.iter().zip(&count).map(|(s, c)| (s / c.max(1.0)) as f32).collect()))
+        .collect())
 }
 
 /// Pooled per (dataset, method), in dataset order, the ground truth first.
@@ -428,12 +558,21 @@ pub fn summarise(rows: &[SequenceScore]) -> Vec<(String, String, usize, Score)> 
 pub fn table(summary: &[(String, String, usize, Score)], gt_contact: bool) -> String {
     let cell = |v: Option<f64>, digits: usize| v.map_or("-".to_owned(), |x| format!("{x:.digits$}"));
     let mut out = format!(
-        "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10}\n",
-        "dataset", "method", "rows", "frames", "Pen cm3 ↓", "V-Contact ↑", "V-MPVPE cm ↓", "PenRate ↓"
+        "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10} {:>9} {:>9}\n",
+        "dataset",
+        "method",
+        "rows",
+        "frames",
+        "Pen cm3 ↓",
+        "V-Contact ↑",
+        "V-MPVPE cm ↓",
+        "PenRate ↓",
+        "C AUC ↑",
+        "prior AUC"
     );
     for (dataset, method, count, s) in summary {
         out.push_str(&format!(
-            "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10}\n",
+            "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10} {:>9} {:>9}\n",
             dataset,
             method,
             count,
@@ -442,8 +581,13 @@ pub fn table(summary: &[(String, String, usize, Score)], gt_contact: bool) -> St
             cell(s.v_contact(), 3),
             cell(s.v_mpvpe(), 3),
             format!("{:.4}", s.penetration_rate()),
+            cell(s.stage1.auc(), 3),
+            cell(s.prior.auc(), 3),
         ));
     }
+    out.push_str(
+        "C AUC: stage 1's contact against the ground truth's C > 0.5; prior AUC: the train split's mean C per point\n",
+    );
     if !gt_contact {
         out.push_str("V-MPVPE needs hands generated from the ground truth's contact: `manidext sample --gt-contact`\n");
     }
@@ -470,6 +614,8 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         f("mpvpe_vertices", DataType::UInt64, false),
         f("deep_vertices", DataType::UInt64, false),
         f("hand_vertices", DataType::UInt64, false),
+        f("contact_auc", DataType::Float64, true),
+        f("prior_auc", DataType::Float64, true),
     ]));
     let s = |g: &dyn Fn(&SequenceScore) -> String| -> ArrayRef {
         std::sync::Arc::new(StringArray::from_iter_values(rows.iter().map(g)))
@@ -495,6 +641,8 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         u(&|s| s.mpvpe_vertices),
         u(&|s| s.deep_vertices),
         u(&|s| s.hand_vertices),
+        x(&|s| s.stage1.auc()),
+        x(&|s| s.prior.auc()),
     ];
     let bad = |e: String| RunError::Bad { path: path.to_owned(), message: e };
     let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| bad(e.to_string()))?;

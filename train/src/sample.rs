@@ -290,7 +290,7 @@ impl Sampler {
     /// What the manifest records of each run.
     pub fn run_refs(&self) -> [RunRef; 2] {
         [(&self.stage1, 0), (&self.stage2, 1)].map(|(r, s)| RunRef {
-            dir: r.dir.clone(),
+            dir: std::path::absolute(&r.dir).unwrap_or_else(|_| r.dir.clone()),
             stage: r.record.stage.clone(),
             config_hash: r.record.config_hash.clone(),
             checkpoint_step: r.step,

@@ -294,3 +294,31 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
     assert!(dir.join("eval.parquet").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_contact_auc_is_the_share_of_correctly_ordered_pairs() {
+    use train::eval::Histogram;
+    let of = |pairs: &[(f32, bool)]| {
+        let mut h = Histogram::default();
+        for &(s, l) in pairs {
+            h.push(s, l);
+        }
+        h.auc()
+    };
+    assert_eq!(of(&[(0.9, true), (0.8, true), (0.1, false), (0.2, false)]), Some(1.0));
+    assert_eq!(of(&[(0.1, true), (0.9, false)]), Some(0.0));
+    assert_eq!(of(&[(0.5, true), (0.5, false)]), Some(0.5), "a tie counts half");
+    // 2 positives × 3 negatives: pairs ordered right 0.9>{0.3,0.6,0.7}: 3, 0.4>{0.3}: 1 → 4/6
+    let auc = of(&[(0.9, true), (0.4, true), (0.3, false), (0.6, false), (0.7, false)]).unwrap();
+    assert!((auc - 4.0 / 6.0).abs() < 1e-12, "{auc}");
+    assert_eq!(of(&[(0.9, true)]), None, "no negatives");
+    // pooled counts are the AUC of the pooled pairs
+    let (mut a, mut b) = (Histogram::default(), Histogram::default());
+    a.push(0.9, true);
+    a.push(0.3, false);
+    b.push(0.4, true);
+    b.push(0.6, false);
+    b.push(0.7, false);
+    a.add(&b);
+    assert!((a.auc().unwrap() - 4.0 / 6.0).abs() < 1e-12);
+}
