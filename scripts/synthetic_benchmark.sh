@@ -11,13 +11,13 @@
 # for both side by side, with stage 1's contact AUC on the held-out trajectories next to
 # the trivial predictor's (the train split's mean C per object point).
 #
-# Environment: STEPS1 (stage 1 steps, default 400), STEPS2 (each stage 2, default 240),
+# Environment: STEPS1 (stage 1 steps, default 500), STEPS2 (each stage 2, default 240),
 # SEQUENCES (240), SAMPLE_STEPS (20), BUDGET_S (a hard stop per training run: Ctrl-C, so
 # the run writes its checkpoint and sampling uses it; default 420), PYTHON (an interpreter
 # with numpy, scipy and trimesh; default: a venv of its own in target/synth-venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS1=${STEPS1:-400}
+STEPS1=${STEPS1:-500}
 STEPS2=${STEPS2:-240}
 SEQUENCES=${SEQUENCES:-240}
 SAMPLE_STEPS=${SAMPLE_STEPS:-20}

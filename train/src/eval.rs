@@ -14,9 +14,10 @@
 //!   the vertices whose ground-truth contact probability `exp(−d²/(2σ_c²))` exceeds 0.8 (d:
 //!   the ground-truth vertex's distance to the nearest object vertex), for hands generated
 //!   from the ground truth's contact information (`sample --gt-contact`); absent otherwise.
-//! - **Penetration rate** (the first of TRAINING.md's HOI4D scores, on MANO vertices): the
-//!   share of hand vertices more than 5 mm inside the object (inside, and farther than 5 mm
-//!   from its surface), of T·778 per hand.
+//! - **Penetration rate** (the first of TRAINING.md's HOI4D scores, CAMS' `get_pen_depth`
+//!   on MANO vertices): hand vertices more than 5 mm inside a part (inside it and farther
+//!   than 5 mm from its surface; a vertex inside two parts counts twice), over T·778 per
+//!   hand.
 //!
 //! - **Contact AUC**: stage 1's C of every object point of the present hands against the
 //!   ground truth's label C > 0.5 (ROC AUC from 1000-bin histograms, so that it pools), and
@@ -226,13 +227,13 @@ pub fn frame_score(
         let any: Vec<&Solid> = object.solids.iter().collect();
         let voxels = shared_voxels(&[&closed], &any, options.voxel);
         score.pen_cm3 += voxels as f64 * (options.voxel * 100.0).powi(3);
-        // inside vertices, and those deeper than `depth`
+        // inside vertices; per part (as CAMS counts), those deeper than `depth` in it
         let inside: Vec<bool> = vertices.iter().map(|v| object.inside(v)).collect();
-        for (v, &is_in) in vertices.iter().zip(&inside) {
-            if is_in
-                && object.solids.iter().map(|s| s.surface_distance(v)).fold(f64::INFINITY, f64::min) > options.depth
-            {
-                score.deep_vertices += 1;
+        for (v, _) in vertices.iter().zip(&inside).filter(|(_, i)| **i) {
+            for part in &object.solids {
+                if part.contains(v) && part.surface_distance(v) > options.depth {
+                    score.deep_vertices += 1;
+                }
             }
         }
         // V-Contact
