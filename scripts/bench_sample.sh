@@ -21,7 +21,7 @@ for stage in 1 2; do
         -e 's/^steps = .*/steps = 1/' -e 's/^checkpoint_every = .*/checkpoint_every = 1/' -e 's/^validate_every = .*/validate_every = 1/' \
         -e 's/^batch_size = .*/batch_size = 2/' -e 's/^validation_windows = .*/validation_windows = 1/' \
         "data/configs/stage$stage.toml" > "$W/configs/stage$stage.toml"
-    "$BIN" train "stage$stage" --config "$W/configs/stage$stage.toml" --data out/sample --run "$W/run$stage" --device "$DEVICE" >/dev/null
+    "$BIN" train "stage$stage" --config "$W/configs/stage$stage.toml" --data out/sample --run "$W/run$stage" --device "$DEVICE" >/dev/null 2>"$W/train$stage.log" || { cat "$W/train$stage.log"; exit 1; }
 done
 for k in "${STEPS[@]}"; do
     "$BIN" sample --stage1 "$W/run1" --stage2 "$W/run2" --data out/sample --sequence arctic/s10/box_grab_01 \
