@@ -739,6 +739,10 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode> {
                         "pen_cm3": s.pen(), "v_contact": s.v_contact(), "v_mpvpe_cm": s.v_mpvpe(),
                         "penetration_rate": s.penetration_rate(),
                         "contact_auc": s.stage1.auc(), "prior_auc": s.prior.auc(),
+                        "contact_movement": s.contact_movement().map(|v| v.0),
+                        "contact_movement_std": s.contact_movement().map(|v| v.1),
+                        "articulation_consistency": s.articulation_consistency().map(|v| v.0),
+                        "articulation_consistency_std": s.articulation_consistency().map(|v| v.1),
                     })
                 })
                 .collect();

@@ -55,11 +55,23 @@ pub struct EvalOptions {
     pub depth: f64,
     /// The hand model (default: the one the data names).
     pub hand_model: Option<PathBuf>,
+    /// Seeds of the physical consistency scores' random directions (mean ± std over them).
+    pub seeds: usize,
+    /// Datasets the physical consistency scores are computed for (their world z is up).
+    pub physics_datasets: Vec<String>,
 }
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        EvalOptions { voxel: 0.005, contact_probability: 0.8, contact_distance: 0.005, depth: 0.005, hand_model: None }
+        EvalOptions {
+            voxel: 0.005,
+            contact_probability: 0.8,
+            contact_distance: 0.005,
+            depth: 0.005,
+            hand_model: None,
+            seeds: 3,
+            physics_datasets: vec!["hoi4d".into()],
+        }
     }
 }
 
@@ -134,6 +146,12 @@ pub struct Score {
     /// that point): the contact-map quality on held-out sequences.
     pub stage1: Histogram,
     pub prior: Histogram,
+    /// Per seed, Σ over sequences of the contact–movement and the articulation
+    /// consistency ([`crate::physics`]), and the sequences counted.
+    pub physics: Vec<f64>,
+    pub physics_sequences: u64,
+    pub articulation: Vec<f64>,
+    pub articulation_sequences: u64,
 }
 
 impl Score {
@@ -148,6 +166,37 @@ impl Score {
         self.hand_vertices += o.hand_vertices;
         self.stage1.add(&o.stage1);
         self.prior.add(&o.prior);
+        for (sum, other) in [(&mut self.physics, &o.physics), (&mut self.articulation, &o.articulation)] {
+            if sum.len() < other.len() {
+                sum.resize(other.len(), 0.0);
+            }
+            for (a, b) in sum.iter_mut().zip(other) {
+                *a += b;
+            }
+        }
+        self.physics_sequences += o.physics_sequences;
+        self.articulation_sequences += o.articulation_sequences;
+    }
+
+    /// Mean and standard deviation over the seeds of the per-sequence mean score.
+    fn over_seeds(sums: &[f64], count: u64) -> Option<(f64, f64)> {
+        if count == 0 || sums.is_empty() {
+            return None;
+        }
+        let means: Vec<f64> = sums.iter().map(|s| s / count as f64).collect();
+        let mean = means.iter().sum::<f64>() / means.len() as f64;
+        let var = means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / means.len() as f64;
+        Some((mean, var.sqrt()))
+    }
+
+    /// Contact–movement consistency: mean ± std over the seeds.
+    pub fn contact_movement(&self) -> Option<(f64, f64)> {
+        Self::over_seeds(&self.physics, self.physics_sequences)
+    }
+
+    /// Articulation consistency: mean ± std over the seeds.
+    pub fn articulation_consistency(&self) -> Option<(f64, f64)> {
+        Self::over_seeds(&self.articulation, self.articulation_sequences)
     }
 
     /// Pen (cm³, mean per frame).
@@ -400,6 +449,40 @@ pub fn score_frames(
     total
 }
 
+/// The physical consistency scores of one sequence's frames ([`crate::physics`]) for each
+/// of `seeds` seeds, added into `score`.
+fn add_physics(score: &mut Score, object: &Object, columns: &Columns, posed: &[PosedFrames; 2], seeds: usize) {
+    let floats = |name: &str| match &columns[name].1 {
+        Values::F32(v) => v.as_slice(),
+        _ => panic!("{name} is f32"),
+    };
+    let (rotation, translation, angle) =
+        (floats(frames::OBJECT_ROTATION), floats(frames::OBJECT_TRANSLATION), floats(frames::ARTICULATION));
+    let n = angle.len();
+    let world: Vec<pipeline::posing::Rigid> = (0..n)
+        .map(|f| pipeline::posing::Rigid {
+            rotation: nalgebra::Matrix3::from_fn(|r, c| f64::from(rotation[f * 9 + r * 3 + c])),
+            translation: nalgebra::Vector3::from_fn(|r, _| f64::from(translation[f * 3 + r])),
+        })
+        .collect();
+    let angles: Vec<f64> = angle.iter().map(|&a| f64::from(a)).collect();
+    let hands: Vec<Vec<[f64; 3]>> =
+        (0..n).map(|f| posed.iter().filter_map(|side| side[f].as_ref()).flatten().copied().collect()).collect();
+    let (mut physics, mut articulation) = (Vec::new(), Vec::new());
+    for seed in 0..seeds as u64 {
+        physics.push(crate::physics::contact_movement(object, &world, &angles, &hands, seed));
+        articulation.push(crate::physics::articulation(object, &world, &angles, &hands, seed));
+    }
+    if !physics.is_empty() && physics.iter().all(Option::is_some) {
+        score.physics = physics.into_iter().flatten().collect();
+        score.physics_sequences = 1;
+    }
+    if !articulation.is_empty() && articulation.iter().all(Option::is_some) {
+        score.articulation = articulation.into_iter().flatten().collect();
+        score.articulation_sequences = 1;
+    }
+}
+
 /// Evaluates a generated folder against its data: per sequence and sample, and the data's
 /// own hands (the ground truth row) for the sequences that come from the data.
 pub fn evaluate(
@@ -450,6 +533,9 @@ pub fn evaluate(
             let labels = contact_labels(&input);
             score.stage1 = histogram(input.floats(frames::CONTACT), &labels);
             score.prior = prior_histogram(prior.get(&sequence.dataset), &labels);
+            if options.physics_datasets.contains(&sequence.dataset) {
+                add_physics(&mut score, object, &input.columns, &posed, options.seeds);
+            }
             rows.push(SequenceScore {
                 sequence_id: sequence.id.clone(),
                 dataset: sequence.dataset.clone(),
@@ -470,6 +556,16 @@ pub fn evaluate(
                 let Values::F32(contact) = &columns[frames::CONTACT].1 else { panic!("contact is f32") };
                 score.stage1 = histogram(contact, labels);
                 score.prior = prior_histogram(prior.get(&sequence.dataset), labels);
+            }
+            if options.physics_datasets.contains(&sequence.dataset) {
+                let Values::Bool(present) = &columns[frames::HAND_PRESENT].1 else { panic!("bool") };
+                let floats = |name: &str| match &columns[name].1 {
+                    Values::F32(v) => v.as_slice(),
+                    _ => panic!("{name} is f32"),
+                };
+                let generated =
+                    [0, 1].map(|s| hands.pose(s, floats(frames::HAND), floats(frames::BETAS), templates[s], present));
+                add_physics(&mut score, object, columns, &generated, options.seeds);
             }
             rows.push(SequenceScore {
                 sequence_id: sequence.id.clone(),
@@ -558,8 +654,14 @@ pub fn summarise(rows: &[SequenceScore]) -> Vec<(String, String, usize, Score)> 
 /// The summary as a table shaped like the paper's Tab. 2.
 pub fn table(summary: &[(String, String, usize, Score)], gt_contact: bool) -> String {
     let cell = |v: Option<f64>, digits: usize| v.map_or("-".to_owned(), |x| format!("{x:.digits$}"));
-    let mut out = format!(
-        "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10} {:>9} {:>9}\n",
+    let spread = |v: Option<(f64, f64)>| v.map_or("-".to_owned(), |(m, s)| format!("{m:.3}±{s:.3}"));
+    let line = |c: [&str; 12]| {
+        format!(
+            "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10} {:>9} {:>9} {:>13} {:>13}\n",
+            c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11]
+        )
+    };
+    let mut out = line([
         "dataset",
         "method",
         "rows",
@@ -569,26 +671,30 @@ pub fn table(summary: &[(String, String, usize, Score)], gt_contact: bool) -> St
         "V-MPVPE cm ↓",
         "PenRate ↓",
         "C AUC ↑",
-        "prior AUC"
-    );
+        "prior AUC",
+        "Phys ↑",
+        "Art ↑",
+    ]);
     for (dataset, method, count, s) in summary {
-        out.push_str(&format!(
-            "{:<10} {:<13} {:>5} {:>8} {:>10} {:>11} {:>14} {:>10} {:>9} {:>9}\n",
+        out.push_str(&line([
             dataset,
             method,
-            count,
-            s.frames,
-            format!("{:.3}", s.pen()),
-            cell(s.v_contact(), 3),
-            cell(s.v_mpvpe(), 3),
-            format!("{:.4}", s.penetration_rate()),
-            cell(s.stage1.auc(), 3),
-            cell(s.prior.auc(), 3),
-        ));
+            &count.to_string(),
+            &s.frames.to_string(),
+            &format!("{:.3}", s.pen()),
+            &cell(s.v_contact(), 3),
+            &cell(s.v_mpvpe(), 3),
+            &format!("{:.4}", s.penetration_rate()),
+            &cell(s.stage1.auc(), 3),
+            &cell(s.prior.auc(), 3),
+            &spread(s.contact_movement()),
+            &spread(s.articulation_consistency()),
+        ]));
     }
     out.push_str(
         "C AUC: stage 1's contact against the ground truth's C > 0.5; prior AUC: the train split's mean C per point\n",
     );
+    out.push_str("Phys, Art: CAMS' contact-movement and articulation consistency (HOI4D), mean ± std over seeds\n");
     if !gt_contact {
         out.push_str("V-MPVPE needs hands generated from the ground truth's contact: `manidext sample --gt-contact`\n");
     }
@@ -617,6 +723,10 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         f("hand_vertices", DataType::UInt64, false),
         f("contact_auc", DataType::Float64, true),
         f("prior_auc", DataType::Float64, true),
+        f("contact_movement", DataType::Float64, true),
+        f("contact_movement_std", DataType::Float64, true),
+        f("articulation_consistency", DataType::Float64, true),
+        f("articulation_consistency_std", DataType::Float64, true),
     ]));
     let s = |g: &dyn Fn(&SequenceScore) -> String| -> ArrayRef {
         std::sync::Arc::new(StringArray::from_iter_values(rows.iter().map(g)))
@@ -644,6 +754,10 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         u(&|s| s.hand_vertices),
         x(&|s| s.stage1.auc()),
         x(&|s| s.prior.auc()),
+        x(&|s| s.contact_movement().map(|v| v.0)),
+        x(&|s| s.contact_movement().map(|v| v.1)),
+        x(&|s| s.articulation_consistency().map(|v| v.0)),
+        x(&|s| s.articulation_consistency().map(|v| v.1)),
     ];
     let bad = |e: String| RunError::Bad { path: path.to_owned(), message: e };
     let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| bad(e.to_string()))?;

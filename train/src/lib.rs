@@ -8,6 +8,12 @@
 //! [`model`] (the denoiser), [`device`] (`--device`) and [`run`] (the loop, checkpoints,
 //! metrics, generic over [`run::Stage`]). The stages: [`stage1`] (contact and embedding
 //! maps) and [`stage2`] (both hands, with [`mano`]: MANO on tensors).
+//!
+//! Inference and metrics: [`sample`] (both stages from an object trajectory, stitched
+//! windows; [`trajectory`] reads trajectory files) writes a [`generated`] folder; [`eval`]
+//! scores it (Pen on [`solid`]s, V-Contact, V-MPVPE, the penetration rate, stage 1's
+//! contact AUC, and CAMS' physical scores in [`physics`]) against the data, whose objects
+//! [`objects`] reads.
 
 pub mod data;
 pub mod device;
@@ -17,6 +23,7 @@ pub mod generated;
 pub mod mano;
 pub mod model;
 pub mod objects;
+pub mod physics;
 pub mod run;
 pub mod sample;
 pub mod solid;

@@ -285,6 +285,9 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
         assert_eq!(generated.pen(), truth.pen(), "{d1}: Pen of the data's own hands");
         assert_eq!(generated.v_contact(), truth.v_contact());
         assert_eq!(generated.penetration_rate(), truth.penetration_rate());
+        assert_eq!(generated.contact_movement(), truth.contact_movement(), "seeded: the same scores");
+        assert_eq!(generated.articulation_consistency(), truth.articulation_consistency());
+        assert_eq!(generated.contact_movement().is_some(), d1 == "hoi4d", "the physics scores are HOI4D's");
         datasets += 1;
     }
     assert_eq!(datasets, 3, "arctic, grab, hoi4d");
