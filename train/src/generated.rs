@@ -10,7 +10,8 @@
 //! with their weights as METHOD.md §4 derives them from those maps.
 
 use crate::data::{Columns, DataError, Result, Values};
-use arrow_array::builder::{BooleanBuilder, FixedSizeListBuilder, Float32Builder, UInt16Builder};
+use arrow_array::builder::{BooleanBuilder, FixedSizeListBuilder, PrimitiveBuilder};
+use arrow_array::types::{ArrowPrimitiveType, Float32Type, UInt16Type};
 use arrow_array::{
     Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt16Array,
     UInt32Array, UInt64Array,
@@ -215,32 +216,25 @@ pub struct FrameKeys<'a> {
     pub present: &'a [bool],
 }
 
-fn f32_list(width: usize, rows: usize, values: impl Iterator<Item = f32>) -> ArrayRef {
-    let mut b = FixedSizeListBuilder::with_capacity(Float32Builder::new(), width as i32, rows)
-        .with_field(Arc::new(Field::new("item", DataType::Float32, false)));
-    let mut count = 0;
-    for v in values {
+/// A fixed-size list column of `width` items per row from a flat run of values.
+fn list_of<T: ArrowPrimitiveType>(width: usize, rows: usize, values: impl Iterator<Item = T::Native>) -> ArrayRef {
+    let mut b = FixedSizeListBuilder::with_capacity(PrimitiveBuilder::<T>::new(), width as i32, rows)
+        .with_field(Arc::new(Field::new("item", T::DATA_TYPE, false)));
+    for (count, v) in values.enumerate() {
         b.values().append_value(v);
-        count += 1;
-        if count % width == 0 {
+        if (count + 1) % width == 0 {
             b.append(true);
         }
     }
     Arc::new(b.finish())
 }
 
+fn f32_list(width: usize, rows: usize, values: impl Iterator<Item = f32>) -> ArrayRef {
+    list_of::<Float32Type>(width, rows, values)
+}
+
 fn u16_list(width: usize, rows: usize, values: impl Iterator<Item = u16>) -> ArrayRef {
-    let mut b = FixedSizeListBuilder::with_capacity(UInt16Builder::new(), width as i32, rows)
-        .with_field(Arc::new(Field::new("item", DataType::UInt16, false)));
-    let mut count = 0;
-    for v in values {
-        b.values().append_value(v);
-        count += 1;
-        if count % width == 0 {
-            b.append(true);
-        }
-    }
-    Arc::new(b.finish())
+    list_of::<UInt16Type>(width, rows, values)
 }
 
 /// The shard of one sequence's samples, as Parquet bytes (zstd), `key` in its metadata.

@@ -52,24 +52,12 @@ pub struct SampleOptions {
     pub gt_contact: bool,
 }
 
-/// The columns an input sequence carries (every frame).
-pub const INPUT_COLUMNS: [&str; 15] = [
-    frames::BPS,
-    frames::ANGULAR_VELOCITY,
-    frames::LINEAR_VELOCITY,
-    frames::ARTICULATION_VELOCITY,
-    frames::BPS_CENTER,
-    frames::CONTACT,
-    frames::NEAREST_VERTEX,
-    frames::HAND,
-    frames::BETAS,
-    frames::CORRESPONDENCE,
-    frames::CORRESPONDENCE_WEIGHT,
-    frames::HAND_PRESENT,
-    frames::ARTICULATION,
-    frames::OBJECT_ROTATION,
-    frames::OBJECT_TRANSLATION,
-];
+/// The columns an input sequence carries (every frame): stage 2's, and the object's pose.
+pub fn input_columns() -> Vec<&'static str> {
+    let mut columns = stage2::COLUMNS.to_vec();
+    columns.extend([frames::ARTICULATION, frames::OBJECT_ROTATION, frames::OBJECT_TRANSLATION]);
+    columns
+}
 
 /// A sequence to generate hands for: its object trajectory as per-frame columns (ψ, the
 /// BPS centre, the object's pose), the hands' shapes and presence, and (from the data) the
@@ -84,7 +72,7 @@ pub struct SequenceInput {
     pub frames: usize,
     /// `data`, or `trajectory:<file>`.
     pub source: String,
-    /// [`INPUT_COLUMNS`] → (width, values), `frames` rows each.
+    /// [`input_columns`] → (width, values), `frames` rows each.
     pub columns: Columns,
     /// The dataset's BPS basis (512 × 3).
     pub basis: Vec<f32>,
@@ -96,7 +84,7 @@ impl SequenceInput {
     /// Sequence `index` of the data.
     pub fn from_data(data: &PrepData, index: usize) -> Result<SequenceInput> {
         let entry = &data.sequences[index];
-        let decoded = data::decode_sequence(entry, &INPUT_COLUMNS)?;
+        let decoded = data::decode_sequence(entry, &input_columns())?;
         Ok(SequenceInput {
             id: entry.id.clone(),
             dataset: entry.dataset.clone(),

@@ -20,7 +20,7 @@
 //! length or an unknown object is refused with the line and the field.
 
 use crate::data::{Columns, DataError, PrepData, Values};
-use crate::sample::{INPUT_COLUMNS, SequenceInput};
+use crate::sample::{SequenceInput, input_columns};
 use nalgebra::{Matrix3, Vector3};
 use pipeline::stages::bps::{self, Basis};
 use pipeline::stages::canon::{self, ObjectPose};
@@ -192,7 +192,7 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
     put(frames::NEAREST_VERTEX, 2 * BPS_POINTS, Values::U16(vec![u16::MAX; n * 2 * BPS_POINTS]));
     put(frames::CORRESPONDENCE, 2 * HAND_VERTICES, Values::U16(vec![u16::MAX; n * 2 * HAND_VERTICES]));
     put(frames::CORRESPONDENCE_WEIGHT, 2 * HAND_VERTICES, Values::F32(vec![0.0; n * 2 * HAND_VERTICES]));
-    debug_assert!(INPUT_COLUMNS.iter().all(|c| columns.contains_key(*c)));
+    debug_assert!(input_columns().iter().all(|c| columns.contains_key(*c)));
     Ok(SequenceInput {
         id: t.id.clone(),
         dataset: t.dataset.clone(),
