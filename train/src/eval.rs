@@ -393,15 +393,25 @@ pub struct SequenceScore {
     pub score: Score,
 }
 
-/// Scores one sequence's frames: `hand`, `betas`, `present` per frame, the per-frame
-/// stage-1 contact `contact` (frames × 1024), the articulation, and optionally the
-/// ground truth's posed hands.
-#[allow(clippy::too_many_arguments)]
+/// Both sides of a sequence's hands posed from its columns (`hand`, `betas`,
+/// `hand_present`) and templates.
+pub fn pose_columns(hands: &Hands, columns: &Columns, templates: [Option<&[f32]>; 2]) -> [PosedFrames; 2] {
+    let floats = |name: &str| match &columns[name].1 {
+        Values::F32(v) => v.as_slice(),
+        _ => panic!("{name} is f32"),
+    };
+    let Values::Bool(present) = &columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
+    [0, 1].map(|s| hands.pose(s, floats(frames::HAND), floats(frames::BETAS), templates[s], present))
+}
+
+/// Scores one sequence's frames: its hands `posed` ([`pose_columns`]), the per-frame
+/// stage-1 contact `contact` (frames × 1024) and the articulation of `columns`, and
+/// optionally the ground truth's posed hands.
 pub fn score_frames(
     hands: &Hands,
     object: &Object,
     columns: &Columns,
-    templates: [Option<&[f32]>; 2],
+    posed: &[PosedFrames; 2],
     truth: Option<&[PosedFrames; 2]>,
     sigma: f64,
     options: &EvalOptions,
@@ -411,11 +421,8 @@ pub fn score_frames(
         Values::F32(v) => v.as_slice(),
         _ => panic!("{name} is f32"),
     };
-    let Values::Bool(present) = &columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
-    let (hand, betas, contact, angle) =
-        (floats(frames::HAND), floats(frames::BETAS), floats(frames::CONTACT), floats(frames::ARTICULATION));
-    let n = present.len() / 2;
-    let posed = [0, 1].map(|s| hands.pose(s, hand, betas, templates[s], present));
+    let (contact, angle) = (floats(frames::CONTACT), floats(frames::ARTICULATION));
+    let n = angle.len();
     let rigid = matches!(object.articulation, pipeline::datasets::Articulation::Rigid);
     let fixed = rigid.then(|| ObjectFrame::new(object, 0.0));
     let scores: Vec<Score> = (0..n)
@@ -526,10 +533,8 @@ pub fn evaluate(
                 .position(|s| s.id == sequence.id)
                 .ok_or_else(|| RunError::Config(format!("{} is not in {}", sequence.id, data.dir.display())))?;
             let input = SequenceInput::from_data(data, index)?;
-            let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
-            let posed = [0, 1]
-                .map(|s| hands.pose(s, input.floats(frames::HAND), input.floats(frames::BETAS), templates[s], present));
-            let mut score = score_frames(&hands, object, &input.columns, templates, Some(&posed), sigma, options);
+            let posed = pose_columns(&hands, &input.columns, templates);
+            let mut score = score_frames(&hands, object, &input.columns, &posed, Some(&posed), sigma, options);
             let labels = contact_labels(&input);
             score.stage1 = histogram(input.floats(frames::CONTACT), &labels);
             score.prior = prior_histogram(prior.get(&sequence.dataset), &labels);
@@ -550,21 +555,15 @@ pub fn evaluate(
         let path = generated_dir.join(&sequence.shard);
         let shard = generated::read_shard(&path, sequence.frames)?;
         for (sample, _, columns) in &shard.samples {
-            let posed = truth.as_ref().map(|t| &t.0).filter(|_| manifest.gt_contact);
-            let mut score = score_frames(&hands, object, columns, templates, posed, sigma, options);
+            let generated = pose_columns(&hands, columns, templates);
+            let truth_posed = truth.as_ref().map(|t| &t.0).filter(|_| manifest.gt_contact);
+            let mut score = score_frames(&hands, object, columns, &generated, truth_posed, sigma, options);
             if let Some((_, labels)) = &truth {
                 let Values::F32(contact) = &columns[frames::CONTACT].1 else { panic!("contact is f32") };
                 score.stage1 = histogram(contact, labels);
                 score.prior = prior_histogram(prior.get(&sequence.dataset), labels);
             }
             if options.physics_datasets.contains(&sequence.dataset) {
-                let Values::Bool(present) = &columns[frames::HAND_PRESENT].1 else { panic!("bool") };
-                let floats = |name: &str| match &columns[name].1 {
-                    Values::F32(v) => v.as_slice(),
-                    _ => panic!("{name} is f32"),
-                };
-                let generated =
-                    [0, 1].map(|s| hands.pose(s, floats(frames::HAND), floats(frames::BETAS), templates[s], present));
                 add_physics(&mut score, object, columns, &generated, options.seeds);
             }
             rows.push(SequenceScore {

@@ -241,6 +241,16 @@ fn table_top(parts: &Parts<'_>, world: &Rigid, angle: f64) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// `count` random picks (with replacement, as CAMS' `randint`) of the part's vertices less
+/// than 5 mm above the table top; none when no vertex is that low.
+fn table_samples(part: &PartFrame, top: f64, count: usize, rng: &mut SplitMix64) -> Vec<usize> {
+    let low: Vec<usize> = (0..part.vertices.len()).filter(|&k| part.vertices[k].z < top + 0.005).collect();
+    if low.is_empty() {
+        return Vec::new();
+    }
+    (0..count).map(|_| low[crate::data::uniform(rng, low.len() - 1)]).collect()
+}
+
 /// Hand vertices of every frame from the object frame into the world.
 fn to_world(world: &[Rigid], hands: &[Vec<[f64; 3]>]) -> Vec<Vec<[f64; 3]>> {
     world.iter().zip(hands).map(|(w, h)| w.apply_all(h)).collect()
@@ -316,16 +326,11 @@ pub fn contact_movement(
                     push(-n + d, c);
                 }
             }
-            let low: Vec<usize> =
-                (0..frames[t][p].vertices.len()).filter(|&k| frames[t][p].vertices[k].z < top + 0.005).collect();
-            if !low.is_empty() {
-                for _ in 0..20 {
-                    let k = low[crate::data::uniform(&mut rng, low.len() - 1)];
-                    let c = frames[t][p].vertices[k];
-                    let up = Vector3::new(0.0, 0.0, 1.0);
-                    for d in [Vector3::y() * 0.35, -Vector3::y() * 0.35, Vector3::x() * 0.35, -Vector3::x() * 0.35] {
-                        push(up + d, c);
-                    }
+            for k in table_samples(&frames[t][p], top, 20, &mut rng) {
+                let c = frames[t][p].vertices[k];
+                let up = Vector3::new(0.0, 0.0, 1.0);
+                for d in [Vector3::y() * 0.35, -Vector3::y() * 0.35, Vector3::x() * 0.35, -Vector3::x() * 0.35] {
+                    push(up + d, c);
                 }
             }
         }
@@ -411,12 +416,8 @@ pub fn articulation(
                 see(torque(f.vertices[k], -f.normals[k]));
             }
             see(torque(f.com, Vector3::new(0.0, 0.0, -1.0)));
-            let low: Vec<usize> = (0..f.vertices.len()).filter(|&k| f.vertices[k].z < top + 0.005).collect();
-            if !low.is_empty() {
-                for _ in 0..50 {
-                    let k = low[crate::data::uniform(&mut rng, low.len() - 1)];
-                    see(torque(f.vertices[k], Vector3::new(0.0, 0.0, 1.0)));
-                }
+            for k in table_samples(f, top, 50, &mut rng) {
+                see(torque(f.vertices[k], Vector3::new(0.0, 0.0, 1.0)));
             }
             let mean_distance = f
                 .vertices
