@@ -22,10 +22,10 @@ fn help_lists_the_planned_subcommands() {
 }
 
 #[test]
-fn an_unbuilt_subcommand_says_so_and_fails() {
+fn view_without_a_sequence_says_what_it_needs() {
     let out = manidext().arg("view").output().unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not built yet"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--sequence"));
 }
 
 #[test]

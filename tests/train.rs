@@ -178,6 +178,66 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
         "2",
     );
     assert!(out.status.success());
+    // view: a generated sequence beside the data's (MCAP and a still), then the
+    // trajectory's (no ground truth; the object points computed as prep computes them)
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(generated.join("generated.json")).unwrap()).unwrap();
+    let id = manifest["sequences"][0]["id"].as_str().unwrap().to_owned();
+    let mcap = dir.join("views/one.mcap");
+    let png = dir.join("views/one.png");
+    let out = manidext(
+        &[
+            "view",
+            "--generated",
+            generated.to_str().unwrap(),
+            "--sequence",
+            &id,
+            "--sample",
+            "1",
+            "--out",
+            mcap.to_str().unwrap(),
+            "--png",
+            png.to_str().unwrap(),
+        ],
+        "2",
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(text.contains("bytes/frame") && text.contains("frames/s written") && text.contains("drawn to"), "{text}");
+    assert!(std::fs::read(&mcap).unwrap().starts_with(b"\x89MCAP0\r\n"));
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG\r\n"));
+    let from_file: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("from-file/generated.json")).unwrap()).unwrap();
+    let id = from_file["sequences"][0]["id"].as_str().unwrap().to_owned();
+    let out = manidext(
+        &[
+            "view",
+            "--generated",
+            dir.join("from-file").to_str().unwrap(),
+            "--sequence",
+            &id,
+            "--out",
+            dir.join("views/trajectory.mcap").to_str().unwrap(),
+        ],
+        "2",
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("2 frames"));
+    // an unknown sequence: near matches, a failure status
+    let out = manidext(
+        &[
+            "view",
+            "--data",
+            data.to_str().unwrap(),
+            "--sequence",
+            "arctic/s10/box_grab_1",
+            "--out",
+            mcap.to_str().unwrap(),
+        ],
+        "2",
+    );
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("did you mean arctic/s10/box_grab_01"));
     // without a prep output: a clear error
     let out = manidext(&["train", "stage1", "--data", dir.join("nothing").to_str().unwrap()], "2");
     assert!(!out.status.success());

@@ -14,6 +14,9 @@
 //! scores it (Pen on [`solid`]s, V-Contact, V-MPVPE, the penetration rate, stage 1's
 //! contact AUC, and CAMS' physical scores in [`physics`]) against the data, whose objects
 //! [`objects`] reads.
+//!
+//! Looking at it: [`view`] writes one sequence (and a generated sample) as an MCAP file for
+//! Foxglove; [`render`] draws one frame of it as a PNG.
 
 pub mod data;
 pub mod device;
@@ -24,9 +27,11 @@ pub mod mano;
 pub mod model;
 pub mod objects;
 pub mod physics;
+pub mod render;
 pub mod run;
 pub mod sample;
 pub mod solid;
 pub mod stage1;
 pub mod stage2;
 pub mod trajectory;
+pub mod view;

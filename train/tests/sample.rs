@@ -5,11 +5,9 @@
 mod common;
 
 use schemas::tables::frames;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
-use std::sync::{Mutex, OnceLock};
+use std::path::Path;
+use std::sync::Mutex;
 use train::data::{PrepData, Values};
-use train::run::{self, RunRequest, TrainConfig};
 use train::sample::{SampleOptions, Sampler, SequenceInput, stitch, window_plan};
 
 /// The device generator is shared by this binary's tests: one sampler at a time.
@@ -17,47 +15,6 @@ static DEVICE: Mutex<()> = Mutex::new(());
 
 fn device() -> burn::tensor::Device {
     train::device::open("flex").unwrap().autodiff()
-}
-
-fn tiny(window: usize) -> TrainConfig {
-    let mut c = TrainConfig { steps: 2, batch_size: 2, windows_per_sequence: 1, window, ..TrainConfig::default() };
-    c.validation_split = "test".into();
-    c.checkpoint_every = 2;
-    c.validate_every = 2;
-    c.validation_windows = 1;
-    c.sample_steps = 4;
-    c.model.latent = 16;
-    c.model.layers = 1;
-    c.model.heads = 2;
-    c.model.feed_forward = 32;
-    c
-}
-
-/// Tiny stage-1 and stage-2 runs of 16-frame windows on the prepared sample.
-fn runs() -> &'static (PathBuf, PathBuf) {
-    static RUNS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
-    RUNS.get_or_init(|| {
-        let base = std::env::temp_dir().join(format!("manidext-sample-runs-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&base);
-        let stop = AtomicBool::new(false);
-        let dirs = (base.join("stage1"), base.join("stage2"));
-        for (stage, dir) in [(1, &dirs.0), (2, &dirs.1)] {
-            let request = RunRequest {
-                config: tiny(16),
-                data: common::prepared(),
-                run: dir.clone(),
-                resume: false,
-                device: device(),
-                stop: &stop,
-            };
-            if stage == 1 {
-                run::train_stage1(request, &mut |_| {}).unwrap();
-            } else {
-                run::train_stage2(request, &mut |_| {}).unwrap();
-            }
-        }
-        dirs
-    })
 }
 
 fn data() -> PrepData {
@@ -80,7 +37,7 @@ fn max_difference(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn sampling_is_deterministic_for_a_seed_and_differs_across_seeds() {
     let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
-    let (r1, r2) = runs();
+    let (r1, r2) = common::runs();
     let data = data();
     let input = input(&data, "arctic");
     assert!(input.frames > 16, "a sequence longer than the window: {} frames", input.frames);
@@ -120,7 +77,7 @@ fn sampling_is_deterministic_for_a_seed_and_differs_across_seeds() {
 #[test]
 fn the_residual_comes_from_the_sampled_maps_not_from_the_ground_truth() {
     let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
-    let (r1, r2) = runs();
+    let (r1, r2) = common::runs();
     let data = data();
     let input = input(&data, "grab");
     // the ground truth's hands and contact information replaced by other values
@@ -205,7 +162,7 @@ fn windows_overlap_and_stitch_without_a_jump() {
 #[test]
 fn a_long_sequence_is_sampled_in_stitched_windows() {
     let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
-    let (r1, r2) = runs();
+    let (r1, r2) = common::runs();
     let data = data();
     let input = input(&data, "arctic");
     let sampler = Sampler::open(r1, r2, &data, &device(), options(1, 1, false)).unwrap();
@@ -229,7 +186,7 @@ fn a_long_sequence_is_sampled_in_stitched_windows() {
 #[test]
 fn mismatched_runs_and_unknown_sequences_are_refused_by_name() {
     let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
-    let (r1, r2) = runs();
+    let (r1, r2) = common::runs();
     let data = data();
     // the stages swapped
     let text = Sampler::open(r2, r1, &data, &device(), options(1, 0, false)).err().unwrap().to_string();

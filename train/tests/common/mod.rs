@@ -41,3 +41,51 @@ pub fn windows_of(
     let columns = columns.iter().map(|c| c.to_string()).collect();
     Loader::new(data.clone(), columns, vec![refs], &options).next().unwrap().unwrap().windows
 }
+
+pub fn tiny(window: usize) -> train::run::TrainConfig {
+    let mut c = train::run::TrainConfig {
+        steps: 2,
+        batch_size: 2,
+        windows_per_sequence: 1,
+        window,
+        ..train::run::TrainConfig::default()
+    };
+    c.validation_split = "test".into();
+    c.checkpoint_every = 2;
+    c.validate_every = 2;
+    c.validation_windows = 1;
+    c.sample_steps = 4;
+    c.model.latent = 16;
+    c.model.layers = 1;
+    c.model.heads = 2;
+    c.model.feed_forward = 32;
+    c
+}
+
+/// Tiny stage-1 and stage-2 runs of 16-frame windows on the prepared sample.
+pub fn runs() -> &'static (PathBuf, PathBuf) {
+    static RUNS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    RUNS.get_or_init(|| {
+        let base =
+            std::env::temp_dir().join(format!("manidext-runs-{}-{}", env!("CARGO_CRATE_NAME"), std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let dirs = (base.join("stage1"), base.join("stage2"));
+        for (stage, dir) in [(1, &dirs.0), (2, &dirs.1)] {
+            let request = train::run::RunRequest {
+                config: tiny(16),
+                data: prepared(),
+                run: dir.clone(),
+                resume: false,
+                device: train::device::open("flex").unwrap().autodiff(),
+                stop: &stop,
+            };
+            if stage == 1 {
+                train::run::train_stage1(request, &mut |_| {}).unwrap();
+            } else {
+                train::run::train_stage2(request, &mut |_| {}).unwrap();
+            }
+        }
+        dirs
+    })
+}
