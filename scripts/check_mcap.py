@@ -6,7 +6,8 @@
 every message from the protobuf descriptors embedded in the file's schemas, so nothing
 of manidext's code or of foxglove's Rust crate is involved. Checks, per file: every
 message decodes; one message per frame per channel; log time = publish time = the
-message's own timestamp, increasing; hands have 778 vertices and 1538 triangles; point
+message's own timestamp, increasing; hands have 778 vertices and the same triangles every
+frame; point
 clouds hold whole points; the metadata names the sequence. Prints a line per file and
 exits non-zero on the first failure. scripts/check_mcap.sh sets up the packages.
 """
@@ -36,6 +37,7 @@ def check(path):
         frames = end - start
         times = defaultdict(list)
         kinds = {}
+        faces = {}
         count = 0
         for schema, channel, message, proto in reader.iter_decoded_messages():
             count += 1
@@ -55,7 +57,10 @@ def check(path):
                     assert len(tri.indices) % 3 == 0 and max(tri.indices) < n
                     assert len(tri.colors) == n
                     if e.id.endswith("_hand"):
-                        assert n == 778 and len(tri.indices) == 3 * 1538, f"{e.id}: {n} vertices"
+                        assert n == 778, f"{e.id}: {n} vertices"
+                        # the same triangles every frame (the hand model's faces)
+                        key = (channel.topic, e.id)
+                        assert faces.setdefault(key, list(tri.indices)) == list(tri.indices), f"{key}: faces change"
             elif schema.name == "foxglove.PointCloud":
                 assert len(proto.data) % proto.point_stride == 0
                 names = [f.name for f in proto.fields]

@@ -244,12 +244,12 @@ fn facts_of<'a>(facts: &'a serde_json::Value, dataset: &str, id: &str) -> Option
 fn in_the_world_the_object_and_hands_are_where_numpy_posed_them_from_the_raw_files() {
     // data/make_sample.py recorded, for a few source frames, object and hand vertices posed
     // in the world by numpy from the files it wrote (ARCTIC's object rows, GRAB's
-    // row-vector convention, MANO); here the file's mesh (object frame) goes through its
-    // own /tf and must land on them
+    // row-vector convention, HOI4D's two parts, MANO); here the file's meshes (object
+    // frame) go through its own /tf and must land on them
     let data = data();
     let facts = facts();
     let (mut object_checks, mut hand_checks) = (0, 0);
-    for entry in data.sequences.iter().filter(|s| s.dataset != "hoi4d") {
+    for entry in &data.sequences {
         let Some(fact) = facts_of(&facts, &entry.dataset, &entry.id) else { panic!("no facts for {}", entry.id) };
         let source = source_frames(entry);
         let scene = load_scene(&data, &options(&entry.id)).unwrap();
@@ -268,8 +268,13 @@ fn in_the_world_the_object_and_hands_are_where_numpy_posed_them_from_the_raw_fil
                 object_checks += 1;
             }
             for (side, name) in [("left", "left_hand"), ("right", "right_hand")] {
-                let hand = mesh(&all["/hands"][f].2, name).unwrap();
-                for (i, v) in want[side]["vertices"].as_object().unwrap() {
+                let hand = mesh(&all["/hands"][f].2, name);
+                let Some(recorded) = want.get(side) else {
+                    assert!(hand.is_none(), "{}: a {side} hand the dataset does not have", entry.id);
+                    continue;
+                };
+                let hand = hand.unwrap();
+                for (i, v) in recorded["vertices"].as_object().unwrap() {
                     let v: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
                     let got = world(&hand[i.parse::<usize>().unwrap()]);
                     let d = (got - Vector3::new(v[0], v[1], v[2])).norm();
@@ -279,6 +284,7 @@ fn in_the_world_the_object_and_hands_are_where_numpy_posed_them_from_the_raw_fil
             }
         }
     }
+    eprintln!("{object_checks} object and {hand_checks} hand vertices where numpy put them");
     assert!(object_checks >= 2 * 3 && hand_checks >= 2 * 3, "{object_checks} object, {hand_checks} hand vertices");
 }
 
@@ -393,6 +399,24 @@ fn generated_hands_are_shown_beside_the_data_on_their_own_topics_and_foreign_fol
         let want = model.forward(&params, &ForwardOptions { flat_hand_mean: true, ..Default::default() }).unwrap();
         let got = mesh(payload, "right_hand").unwrap();
         assert!(got.iter().zip(&want.vertices).all(|(a, b)| dist(a, b) < 1e-9), "generated frame {c}");
+    }
+    // every point's distance field is its distance to the nearest vertex of the hand in the
+    // same file (measured for the generated hands, stored by prep for the data's)
+    for prefix in ["", "/generated"] {
+        for f in [0, scene.frames - 1] {
+            let cloud: PointCloud = decode(&all[&format!("{prefix}/object/points")][f].2);
+            let hand = mesh(&all[&format!("{prefix}/hands")][f].2, "right_hand").unwrap();
+            let stride = cloud.point_stride as usize;
+            let float = |p: usize, field: usize| {
+                let at = p * stride + 4 * field;
+                f64::from(f32::from_le_bytes(cloud.data[at..at + 4].try_into().unwrap()))
+            };
+            for q in 0..512 {
+                let o = [float(q, 0), float(q, 1), float(q, 2)];
+                let nearest = hand.iter().map(|v| dist(&o, v)).fold(f64::INFINITY, f64::min);
+                assert!((float(q, 7) - nearest).abs() < 1e-5, "{prefix} frame {f} point {q}");
+            }
+        }
     }
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
     let meta = mcap::read::metadata(&bytes, &summary.metadata_indexes[0]).unwrap().metadata;
