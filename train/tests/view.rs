@@ -258,29 +258,25 @@ fn in_the_world_the_object_and_hands_are_where_numpy_posed_them_from_the_raw_fil
             let k: u32 = k.parse().unwrap();
             let Some(f) = source.iter().position(|&s| s == k) else { continue };
             let (q, t) = world_pose(&all["/tf"][f].2);
-            let world = |p: &[f64; 3]| q * Vector3::from(*p) + t;
-            let object = mesh(&all["/object"][f].2, "object").unwrap();
-            for (i, v) in want["object"].as_object().unwrap() {
-                let v: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-                let got = world(&object[i.parse::<usize>().unwrap()]);
-                let d = (got - Vector3::new(v[0], v[1], v[2])).norm();
-                assert!(d < 2e-5, "{} source frame {k} object vertex {i}: {d:.2e} m off", entry.id);
-                object_checks += 1;
-            }
+            // the recorded vertices (id → position) of one mesh, in the world through /tf
+            let check = |mesh: &[[f64; 3]], recorded: &serde_json::Value, what: &str| -> usize {
+                let recorded = recorded.as_object().unwrap();
+                for (i, v) in recorded {
+                    let v: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+                    let got = q * Vector3::from(mesh[i.parse::<usize>().unwrap()]) + t;
+                    let d = (got - Vector3::new(v[0], v[1], v[2])).norm();
+                    assert!(d < 2e-5, "{} source frame {k} {what} vertex {i}: {d:.2e} m off", entry.id);
+                }
+                recorded.len()
+            };
+            object_checks += check(&mesh(&all["/object"][f].2, "object").unwrap(), &want["object"], "object");
             for (side, name) in [("left", "left_hand"), ("right", "right_hand")] {
                 let hand = mesh(&all["/hands"][f].2, name);
                 let Some(recorded) = want.get(side) else {
                     assert!(hand.is_none(), "{}: a {side} hand the dataset does not have", entry.id);
                     continue;
                 };
-                let hand = hand.unwrap();
-                for (i, v) in recorded["vertices"].as_object().unwrap() {
-                    let v: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-                    let got = world(&hand[i.parse::<usize>().unwrap()]);
-                    let d = (got - Vector3::new(v[0], v[1], v[2])).norm();
-                    assert!(d < 2e-5, "{} source frame {k} {side} vertex {i}: {d:.2e} m off", entry.id);
-                    hand_checks += 1;
-                }
+                hand_checks += check(&hand.unwrap(), &recorded["vertices"], side);
             }
         }
     }
