@@ -399,11 +399,14 @@ pub fn read_shard(path: &Path, frames: usize) -> Result<ReadShard> {
     Ok(ReadShard { frames, samples })
 }
 
+/// A sequence id with every character but ASCII letters, digits, `-` and `.` as `_`.
+pub fn safe_name(id: &str) -> String {
+    id.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' }).collect()
+}
+
 /// A file name for a sequence id: its safe characters and a hash of the id.
 pub fn shard_name(id: &str) -> String {
-    let safe: String =
-        id.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' }).collect();
-    format!("{safe}-{:08x}.parquet", fnv(id.as_bytes()) as u32)
+    format!("{}-{:08x}.parquet", safe_name(id), fnv(id.as_bytes()) as u32)
 }
 
 /// FNV-1a, 64 bits.

@@ -20,6 +20,7 @@
 //! length or an unknown object is refused with the line and the field.
 
 use crate::data::{Columns, DataError, PrepData, Values};
+use crate::objects::Object;
 use crate::sample::{SequenceInput, input_columns};
 use nalgebra::{Matrix3, Vector3};
 use pipeline::stages::bps::{self, Basis};
@@ -139,6 +140,27 @@ pub fn parse(path: &Path, text: &str, objects: &[(String, String)]) -> Result<Tr
 
 /// Reads a trajectory file into a sampler input: ψ as prep computes it, the model's mean
 /// shape (zero betas, its own template) for the hands.
+/// The BPS of every pose as prep computes it: `basis` (512 × 3, as the data stores it)
+/// about the minimum enclosing sphere of the object posed at each articulation, each
+/// frame's search hinted by the previous frame's. Lazy: one frame is held at a time.
+pub fn bps_frames<'a>(
+    object: &'a Object,
+    basis: &[f32],
+    poses: &'a [ObjectPose],
+) -> impl Iterator<Item = bps::BpsFrame> + 'a {
+    let basis = Basis {
+        radius: 0.0,
+        seed: 0,
+        points: basis.chunks_exact(3).map(|p| [p[0], p[1], p[2]].map(f64::from)).collect(),
+    };
+    let mut previous: Option<bps::BpsFrame> = None;
+    poses.iter().map(move |pose| {
+        let frame = bps::frame_with_hint(&basis, &object.model, &object.parts(pose.articulation), previous.as_ref());
+        previous = Some(frame.clone());
+        frame
+    })
+}
+
 pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
     let text = std::fs::read(path).map_err(|source| DataError::Io { path: path.to_owned(), source })?;
     let text = String::from_utf8(text)
@@ -151,11 +173,6 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
         path: path.to_owned(),
         message: format!("the data has no BPS basis for {}", t.dataset),
     })?;
-    let basis = Basis {
-        radius: 0.0,
-        seed: 0,
-        points: basis_values.chunks_exact(3).map(|p| [p[0], p[1], p[2]].map(f64::from)).collect(),
-    };
     let n = t.poses.len();
     let motion = canon::object_motion(&t.poses);
     let mut columns: Columns = BTreeMap::new();
@@ -164,12 +181,9 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
     };
     let mut bps_values = Vec::with_capacity(n * 3 * BPS_POINTS);
     let mut centres = Vec::with_capacity(n * 3);
-    let mut previous: Option<bps::BpsFrame> = None;
-    for pose in &t.poses {
-        let frame = bps::frame_with_hint(&basis, &object.model, &object.parts(pose.articulation), previous.as_ref());
+    for frame in bps_frames(object, basis_values, &t.poses) {
         bps_values.extend(frame.deltas.iter().flatten().map(|&x| x as f32));
         centres.extend(frame.center.iter().map(|&x| x as f32));
-        previous = Some(frame);
     }
     let f32s = |v: Vec<f64>| Values::F32(v.into_iter().map(|x| x as f32).collect());
     put(frames::BPS, 3 * BPS_POINTS, Values::F32(bps_values));

@@ -33,7 +33,6 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use pipeline::geometry::kdtree::KdTree;
 use pipeline::geometry::rotation;
 use pipeline::hand::{ForwardOptions, HandModels, HandParams, ManoModel, Orient, Pose as HandPose};
-use pipeline::stages::bps::{self, Basis};
 use pipeline::stages::canon::ObjectPose;
 use schemas::tables::frames;
 use schemas::{BPS_POINTS, HAND_BETAS, HAND_JOINTS_WITH_TIPS, HAND_VECTOR, HAND_VERTICES};
@@ -324,23 +323,6 @@ fn stored_points(columns: &Columns, basis: &[f32], rows: Range<usize>, path: &Pa
     Ok(out)
 }
 
-/// The object points computed as prep computes them (a sequence of a trajectory file).
-fn computed_points(object: &Object, basis: &[f32], poses: &[ObjectPose]) -> Vec<[f64; 3]> {
-    let basis = Basis {
-        radius: 0.0,
-        seed: 0,
-        points: basis.chunks_exact(3).map(|p| [p[0], p[1], p[2]].map(f64::from)).collect(),
-    };
-    let mut previous: Option<bps::BpsFrame> = None;
-    let mut out = Vec::with_capacity(poses.len() * BPS_POINTS);
-    for pose in poses {
-        let frame = bps::frame_with_hint(&basis, &object.model, &object.parts(pose.articulation), previous.as_ref());
-        out.extend_from_slice(&frame.object_points);
-        previous = Some(frame);
-    }
-    out
-}
-
 fn unknown_sequence(id: &str, have: &[&str], place: &Path) -> RunError {
     let near = crate::sample::near_matches(id, have.iter().copied());
     let hint = if near.is_empty() { String::new() } else { format!("; did you mean {}?", near.join(", ")) };
@@ -452,7 +434,7 @@ pub fn load_scene(data: &PrepData, options: &ViewOptions) -> Result<Scene> {
         (Some((path, c)), _) => (poses_of(c, rows.clone(), path)?, stored_points(c, basis, rows.clone(), path)?),
         (None, Some((path, _, _, c))) => {
             let poses = poses_of(c, rows.clone(), path)?;
-            let points = computed_points(&object, basis, &poses);
+            let points = crate::trajectory::bps_frames(&object, basis, &poses).flat_map(|f| f.object_points).collect();
             (poses, points)
         }
         (None, None) => unreachable!("refused above"),
@@ -704,17 +686,13 @@ fn hands_update(scene: &Scene, layer: &HandLayer, base: Rgba, f: usize, ns: u64)
     update
 }
 
-/// The quaternion of a stored (f32, so nearly orthonormal) rotation.
-pub fn quaternion(r: &Matrix3<f64>) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_matrix(r)
-}
-
 fn transform(scene: &Scene, frame: Frame, f: usize, ns: u64) -> FrameTransforms {
     let pose = &scene.poses[f];
     let (parent, child, q, t) = match frame {
-        Frame::World => ("world", "object", quaternion(&pose.rotation), pose.translation),
+        // the stored rotation is f32, so nearly orthonormal: from_matrix takes the nearest
+        Frame::World => ("world", "object", UnitQuaternion::from_matrix(&pose.rotation), pose.translation),
         Frame::Object => {
-            let q = quaternion(&pose.rotation).inverse();
+            let q = UnitQuaternion::from_matrix(&pose.rotation).inverse();
             ("object", "world", q, -(q * pose.translation))
         }
     };
@@ -810,10 +788,8 @@ pub fn write_mcap(scene: &Scene, frame: Frame, path: &Path) -> Result<McapStats>
     Ok(McapStats { bytes, messages, frames: scene.frames })
 }
 
-/// The default output of a view: `out/view/<id>.mcap` with the id's unsafe characters
-/// replaced.
+/// The default output of a view: `out/view/<id>.<extension>`, the id's unsafe characters
+/// replaced ([`generated::safe_name`]).
 pub fn default_output(id: &str, extension: &str) -> PathBuf {
-    let safe: String =
-        id.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' }).collect();
-    PathBuf::from("out/view").join(format!("{safe}.{extension}"))
+    PathBuf::from("out/view").join(format!("{}.{extension}", generated::safe_name(id)))
 }
