@@ -19,11 +19,11 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 use train::data::{self, Loader, LoaderOptions, PrepData, Window, WindowRef};
-use train::diffusion::Schedule;
-use train::mano::HAND;
+use train::learn::diffusion::Schedule;
+use train::learn::mano::HAND;
+use train::learn::stage1::{self, Stage1};
+use train::learn::stage2::{self, Stage2};
 use train::run::{Stage, TrainConfig, train_step};
-use train::stage1::{self, Stage1};
-use train::stage2::{self, Stage2};
 
 fn setting(name: &str, default: usize) -> usize {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)

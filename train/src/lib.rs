@@ -1,37 +1,24 @@
 //! `train`: the two ManiDext diffusion stages (contact and correspondence maps on the
 //! object, then bimanual hand poses with residual guidance), trained from prep shards on
-//! burn 0.22.1 (TRAINING.md).
+//! burn 0.22.1 (TRAINING.md), sampled, scored with the paper's metrics and shown.
 //!
-//! Shared by both stages and by sampling: [`data`] (the shard loader: epoch plan, windows,
-//! worker threads with a reorder buffer, a byte-budgeted cache), [`diffusion`] (MDM's
-//! schedule, forward process, posterior, respacing and ancestral sampling loop),
-//! [`model`] (the denoiser), [`device`] (`--device`) and [`run`] (the loop, checkpoints,
-//! metrics, generic over [`run::Stage`]). The stages: [`stage1`] (contact and embedding
-//! maps) and [`stage2`] (both hands, with [`mano`]: MANO on tensors).
+//! The folders, each depending only on those above it:
 //!
-//! Inference and metrics: [`sample`] (both stages from an object trajectory, stitched
-//! windows; [`trajectory`] reads trajectory files) writes a [`generated`] folder; [`eval`]
-//! scores it (Pen on [`solid`]s, V-Contact, V-MPVPE, the penetration rate, stage 1's
-//! contact AUC, and CAMS' physical scores in [`physics`]) against the data, whose objects
-//! [`objects`] reads.
+//! ```text
+//! data/     reading a prep output: the checked dataset, one sequence's columns, the loader, objects
+//! learn/    the learning core: diffusion, the denoiser, stage 1, stage 2, MANO on tensors, --device
+//! run/      the training loop: config, the stage interface, checkpoints, metrics, the loop
+//! sample/   inference: both stages from an object trajectory, trajectory files, the generated folder
+//! eval/     the paper's metrics: Pen on solids, V-Contact, V-MPVPE, AUC, CAMS' physical scores
+//! view/     looking at it: a sequence as MCAP for Foxglove, one frame as a PNG
+//! ```
 //!
-//! Looking at it: [`view`] writes one sequence (and a generated sample) as an MCAP file for
-//! Foxglove; [`render`] draws one frame of it as a PNG.
+//! [`eval`] and [`view`] use [`sample`], [`run`], [`learn`] and [`data`]; [`sample`] uses
+//! [`run`] (to open a trained run), [`learn`] and [`data`]; nothing imports upwards.
 
 pub mod data;
-pub mod device;
-pub mod diffusion;
 pub mod eval;
-pub mod generated;
-pub mod mano;
-pub mod model;
-pub mod objects;
-pub mod physics;
-pub mod render;
+pub mod learn;
 pub mod run;
 pub mod sample;
-pub mod solid;
-pub mod stage1;
-pub mod stage2;
-pub mod trajectory;
 pub mod view;

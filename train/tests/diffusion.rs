@@ -3,7 +3,7 @@
 
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use serde_json::Value as Json;
-use train::diffusion::{DIFFUSION_STEPS, Schedule};
+use train::learn::diffusion::{DIFFUSION_STEPS, Schedule};
 
 fn reference() -> Json {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/diffusion_reference.json");

@@ -6,9 +6,9 @@ mod common;
 use pipeline::datasets::Articulation;
 use pipeline::stages::object::ObjectModel;
 use std::path::PathBuf;
+use train::data::objects::Object;
+use train::eval::solid::{Closure, Solid, shared_voxels};
 use train::eval::{EvalOptions, FrameHands, ObjectFrame, frame_score};
-use train::objects::Object;
-use train::solid::{Closure, Solid, shared_voxels};
 
 /// A box [lo, hi] as 8 vertices and 12 outward triangles.
 fn cuboid(lo: [f64; 3], hi: [f64; 3]) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
@@ -195,8 +195,8 @@ fn v_contact_and_v_mpvpe_on_constructed_hands() {
 
 #[test]
 fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen() {
-    use train::generated::{self, FrameKeys, GeneratedManifest, Sample};
     use train::sample::SequenceInput;
+    use train::sample::generated::{self, FrameKeys, GeneratedManifest, Sample};
     let data = train::data::PrepData::open(&common::prepared()).unwrap();
     let dir = std::env::temp_dir().join(format!("manidext-eval-gt-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -273,7 +273,7 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
         speed: Default::default(),
     };
     std::fs::write(dir.join(generated::MANIFEST), serde_json::to_vec(&manifest).unwrap()).unwrap();
-    let device = train::device::open("flex").unwrap();
+    let device = train::learn::device::open("flex").unwrap();
     let (_, rows) = train::eval::evaluate(&dir, &data, &device, &EvalOptions::default(), &mut |_, _, _| {}).unwrap();
     let summary = train::eval::summarise(&rows);
     assert!(!summary.is_empty());

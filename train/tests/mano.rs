@@ -11,7 +11,7 @@ use pipeline::hand::{
     ForwardOptions, HandModels, HandParams, LoadOptions, ManoModel, Orient, Pose, SMPLX_FINGERTIPS, rodrigues,
 };
 use std::path::PathBuf;
-use train::mano::{HAND, JOINTS, Mano, SIXD_EPS};
+use train::learn::mano::{HAND, JOINTS, Mano, SIXD_EPS};
 
 fn models() -> HandModels {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/hand_model");

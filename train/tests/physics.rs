@@ -4,8 +4,8 @@ use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use pipeline::datasets::Articulation;
 use pipeline::posing::Rigid;
 use pipeline::stages::object::ObjectModel;
-use train::objects::Object;
-use train::physics::{articulation, contact_movement, nnls};
+use train::data::objects::Object;
+use train::eval::physics::{articulation, contact_movement, nnls};
 
 #[test]
 fn nnls_solves_hand_made_problems_and_meets_its_optimality_conditions() {

@@ -160,7 +160,7 @@ fn stage2_runs_are_reproducible_and_resumable() {
     let reference = losses(&whole);
     assert_eq!(reference.len(), 6);
     let names: Vec<&str> = reference[0].2.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(names, train::stage2::TERMS);
+    assert_eq!(names, train::learn::stage2::TERMS);
     let penetration = |r: &Row| r.2[5].1;
     assert!(reference[..3].iter().all(|r| penetration(r) == 0.0), "no penetration term before pen_start");
     assert!(reference.iter().all(|r| r.1.is_finite() && r.2.iter().all(|t| t.1.is_finite())));

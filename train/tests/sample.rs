@@ -14,7 +14,7 @@ use train::sample::{SampleOptions, Sampler, SequenceInput, stitch, window_plan};
 static DEVICE: Mutex<()> = Mutex::new(());
 
 fn device() -> burn::tensor::Device {
-    train::device::open("flex").unwrap().autodiff()
+    train::learn::device::open("flex").unwrap().autodiff()
 }
 
 fn data() -> PrepData {
@@ -255,7 +255,7 @@ fn a_trajectory_file_gives_the_condition_prep_gives_the_same_motion() {
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("motion.txt");
         std::fs::write(&file, trajectory_of(&input)).unwrap();
-        let read = train::trajectory::read(&file, &data).unwrap();
+        let read = train::sample::trajectory::read(&file, &data).unwrap();
         assert_eq!(
             (read.frames, read.dataset.as_str(), read.object.as_str()),
             (input.frames, input.dataset.as_str(), input.object.as_str())
@@ -279,10 +279,13 @@ fn a_trajectory_file_gives_the_condition_prep_gives_the_same_motion() {
 fn bad_trajectory_files_are_refused_with_the_line_and_field() {
     let objects = vec![("arctic".to_owned(), "box".to_owned())];
     let path = Path::new("t.txt");
-    let parse =
-        |text: &str| train::trajectory::parse(path, text, &objects).err().map(|e| e.to_string()).unwrap_or_default();
+    let parse = |text: &str| {
+        train::sample::trajectory::parse(path, text, &objects).err().map(|e| e.to_string()).unwrap_or_default()
+    };
     let good = "1 0 0 0 1 0 0 0 1 0 0 0.5 0";
-    assert!(train::trajectory::parse(path, &format!("object = arctic/box\n{good}\n{good}\n"), &objects).is_ok());
+    assert!(
+        train::sample::trajectory::parse(path, &format!("object = arctic/box\n{good}\n{good}\n"), &objects).is_ok()
+    );
     let text = parse(&format!("object = arctic/box\n{good}\n1 0 0 0 1 0 0 0 1 0 NaN 0.5 0\n"));
     assert!(text.contains("line 3") && text.contains("field 11 (ty)"), "{text}");
     let text = parse(&format!("object = arctic/box\n# a comment\n{good}\n1 0.1 0 0 1 0 0 0 1 0 0 0.5 0\n"));

@@ -10,9 +10,9 @@ use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use common::prepared;
 use std::sync::Arc;
 use train::data::{self, PrepData, Window};
-use train::diffusion::{DIFFUSION_STEPS, Schedule};
-use train::model::DenoiserConfig;
-use train::stage1::{self, COLUMNS, CONDITION, Stage1, Stage1Weights};
+use train::learn::diffusion::{DIFFUSION_STEPS, Schedule};
+use train::learn::model::DenoiserConfig;
+use train::learn::stage1::{self, COLUMNS, CONDITION, Stage1, Stage1Weights};
 
 fn windows(data: &Arc<PrepData>, picks: &[(&str, usize)]) -> Vec<Window> {
     common::windows_of(data, picks, 120, &COLUMNS)

@@ -17,11 +17,11 @@ use pipeline::geometry::rotation;
 use pipeline::hand::{ForwardOptions, HandParams, ManoModel, Orient, Pose, SMPLX_FINGERTIPS};
 use std::sync::Arc;
 use train::data::{PrepData, Values, Window};
-use train::diffusion::{DIFFUSION_STEPS, Schedule};
-use train::mano::{HAND, Mano};
-use train::model::DenoiserConfig;
+use train::learn::diffusion::{DIFFUSION_STEPS, Schedule};
+use train::learn::mano::{HAND, Mano};
+use train::learn::model::DenoiserConfig;
+use train::learn::stage2::{self, COLUMNS, Stage2, Stage2Config, TARGET};
 use train::run::{Stage, TrainConfig, hand_model_of};
-use train::stage2::{self, COLUMNS, Stage2, Stage2Config, TARGET};
 
 fn windows(data: &Arc<PrepData>, picks: &[(&str, usize)]) -> Vec<Window> {
     windows_of(data, picks, 120, &[])

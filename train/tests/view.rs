@@ -185,7 +185,7 @@ fn hand_meshes_are_mano_posed_from_the_shard_and_the_object_is_the_posed_templat
         &pipeline::hand::LoadOptions { side: None, fix_left_shapedirs: data.manifest.config.left_shapedirs_fix },
     )
     .unwrap();
-    let objects = train::objects::read_objects(&data.dir).unwrap();
+    let objects = train::data::objects::read_objects(&data.dir).unwrap();
     let object = &objects[&(entry.dataset.clone(), entry.object.clone())];
     for f in [3, scene.frames - 2] {
         for (s, name) in ["left_hand", "right_hand"].iter().enumerate() {
@@ -341,7 +341,7 @@ fn generated_hands_are_shown_beside_the_data_on_their_own_topics_and_foreign_fol
     let (r1, r2) = common::runs();
     let data = data();
     let id = id_of(&data, "grab/s10");
-    let device = train::device::open("flex").unwrap().autodiff();
+    let device = train::learn::device::open("flex").unwrap().autodiff();
     let sample_options =
         train::sample::SampleOptions { steps: None, samples: 2, seed: 7, overlap: None, gt_contact: false };
     let sampler = train::sample::Sampler::open(r1, r2, &data, &device, sample_options).unwrap();
@@ -371,7 +371,8 @@ fn generated_hands_are_shown_beside_the_data_on_their_own_topics_and_foreign_fol
     );
     // the generated hands are sample 1's, posed from its shard
     let shard =
-        train::generated::read_shard(&dir.join(&manifest.sequences[0].shard), manifest.sequences[0].frames).unwrap();
+        train::sample::generated::read_shard(&dir.join(&manifest.sequences[0].shard), manifest.sequences[0].frames)
+            .unwrap();
     let (_, seed, columns) = shard.samples.iter().find(|s| s.0 == 1).unwrap();
     assert_eq!(*seed, 8);
     let Values::F32(hand) = &columns[frames::HAND].1 else { panic!() };
@@ -505,8 +506,8 @@ fn the_still_shows_hands_in_contact_colours_around_the_object() {
     let f = scene.contact_frame();
     let weight = &scene.truth.as_ref().unwrap().weight[f * 1556..(f + 1) * 1556];
     assert!(weight.iter().any(|&w| w > 0.5), "the contact frame has touching vertices");
-    let options = train::render::StillOptions { width: 320, height: 240, ..Default::default() };
-    let (png, drawn) = train::render::still(&scene, &options).unwrap();
+    let options = train::view::render::StillOptions { width: 320, height: 240, ..Default::default() };
+    let (png, drawn) = train::view::render::still(&scene, &options).unwrap();
     assert_eq!(drawn, f);
     let image = tiny_skia::Pixmap::decode_png(&png).unwrap();
     assert_eq!((image.width(), image.height()), (320, 240));
@@ -519,6 +520,7 @@ fn the_still_shows_hands_in_contact_colours_around_the_object() {
         px.iter().filter(|p| p[0] > p[1] && p[1] > p[2] && p[2] > 60 && u16::from(p[0]) < 2 * u16::from(p[1])).count();
     assert!(red > 20 && skin > 200, "{red} red, {skin} skin pixels");
     // frames out of range are refused
-    let e = train::render::still(&scene, &train::render::StillOptions { frame: Some(10_000), ..options }).unwrap_err();
+    let e = train::view::render::still(&scene, &train::view::render::StillOptions { frame: Some(10_000), ..options })
+        .unwrap_err();
     assert!(e.to_string().contains("10000"));
 }

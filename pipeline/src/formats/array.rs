@@ -1,34 +1,11 @@
-//! numpy dtypes and n-dimensional arrays, as read from `.npy` payloads, pickled
-//! ndarrays and torch storages. Data is always held in C (row-major) order; Fortran
-//! order in a file is converted on read.
+//! numpy's semantics for the arrays of the value tree ([`super::value`] holds their types):
+//! dtype strings, raw bytes to elements, shapes and C/Fortran order, typed access. Data is
+//! always held in C (row-major) order; Fortran order in a file is converted on read.
 
 use super::error::{Error, Result};
 use super::value::Value;
+pub use super::value::{ArrayData, Dtype, Kind, NdArray};
 use std::fmt;
-
-/// The element kind of a numpy dtype (`dtype.kind`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Kind {
-    Bool,
-    Int,
-    UInt,
-    Float,
-    /// `|S..`: fixed-width byte strings.
-    Bytes,
-    /// `<U..`: fixed-width UTF-32 strings.
-    Unicode,
-    /// `|O`: Python objects (pickled).
-    Object,
-}
-
-/// A numpy dtype restricted to what the datasets use: plain numbers, strings, objects.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Dtype {
-    pub kind: Kind,
-    /// Bytes per element (for `U`, four per character).
-    pub itemsize: usize,
-    pub big_endian: bool,
-}
 
 impl Dtype {
     pub const F32: Dtype = Dtype { kind: Kind::Float, itemsize: 4, big_endian: false };
@@ -87,25 +64,6 @@ impl fmt::Display for Dtype {
         }
         Ok(())
     }
-}
-
-/// Element storage, in C order. Integers keep their width; half floats widen to f32.
-#[derive(Clone, Debug, PartialEq)]
-pub enum ArrayData {
-    Bool(Vec<bool>),
-    I8(Vec<i8>),
-    I16(Vec<i16>),
-    I32(Vec<i32>),
-    I64(Vec<i64>),
-    U8(Vec<u8>),
-    U16(Vec<u16>),
-    U32(Vec<u32>),
-    U64(Vec<u64>),
-    F32(Vec<f32>),
-    F64(Vec<f64>),
-    Bytes(Vec<Vec<u8>>),
-    Str(Vec<String>),
-    Object(Vec<Value>),
 }
 
 impl ArrayData {
@@ -209,18 +167,6 @@ impl ArrayData {
             ArrayData::Object(v) => ArrayData::Object(permute(v, shape)),
         }
     }
-}
-
-/// An n-dimensional array in C order.
-#[derive(Clone, Debug, PartialEq)]
-pub struct NdArray {
-    pub dtype: Dtype,
-    pub shape: Vec<usize>,
-    pub data: ArrayData,
-    /// True when the file stored the array column-major (the data here is C order).
-    pub fortran_order: bool,
-    /// The ndarray subclass named in a pickle (`trimesh.caching.TrackedArray`), if any.
-    pub subclass: Option<String>,
 }
 
 /// Most elements accepted for a zero-width dtype (nothing in the file bounds them).

@@ -1,9 +1,65 @@
 //! The value tree a pickle (or npy/npz/torch file) becomes. Nothing in it is code:
 //! classes the pickle named stay names, and allowed numpy/torch constructs are already
-//! interpreted into arrays.
+//! interpreted into arrays, whose types ([`NdArray`], [`ArrayData`], [`Dtype`]) are here
+//! because arrays and values nest in each other (an object array holds values); numpy's
+//! semantics for them are in `array.rs`.
 
-use super::array::{Dtype, NdArray};
 use std::fmt;
+
+/// The element kind of a numpy dtype (`dtype.kind`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Bool,
+    Int,
+    UInt,
+    Float,
+    /// `|S..`: fixed-width byte strings.
+    Bytes,
+    /// `<U..`: fixed-width UTF-32 strings.
+    Unicode,
+    /// `|O`: Python objects (pickled).
+    Object,
+}
+
+/// A numpy dtype restricted to what the datasets use: plain numbers, strings, objects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dtype {
+    pub kind: Kind,
+    /// Bytes per element (for `U`, four per character).
+    pub itemsize: usize,
+    pub big_endian: bool,
+}
+
+/// Element storage, in C order. Integers keep their width; half floats widen to f32.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ArrayData {
+    Bool(Vec<bool>),
+    I8(Vec<i8>),
+    I16(Vec<i16>),
+    I32(Vec<i32>),
+    I64(Vec<i64>),
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+    U32(Vec<u32>),
+    U64(Vec<u64>),
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+    Bytes(Vec<Vec<u8>>),
+    Str(Vec<String>),
+    Object(Vec<Value>),
+}
+
+/// An n-dimensional array in C order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NdArray {
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub data: ArrayData,
+    /// True when the file stored the array column-major (the data here is C order).
+    pub fortran_order: bool,
+    /// The ndarray subclass named in a pickle (`trimesh.caching.TrackedArray`), if any.
+    pub subclass: Option<String>,
+}
 
 /// One value read from a file.
 #[derive(Clone, Debug, PartialEq)]
@@ -166,7 +222,7 @@ impl Value {
 
     /// Rough size in bytes, used to bound how much a pickle may expand.
     pub(crate) fn approx_size(&self) -> usize {
-        use super::array::ArrayData as D;
+        use ArrayData as D;
         match self {
             Value::Bytes(b) => b.len() + 16,
             Value::Str(s) => s.len() + 16,

@@ -6,6 +6,7 @@ use super::config::DatasetConfig;
 use super::config::PrepConfig;
 use super::process::{Context, Kept, Outcome, StageParams, process};
 use super::sink::{Location, ShardRecord, Sink, io, sha256_file, write_atomic};
+use super::tables::{SequenceRecord, template_id};
 use crate::datasets::{RawSequence, SequenceInfo, arctic, grab, hoi4d};
 use crate::embed::{self, Embedding};
 use crate::formats::{Error, Result};
@@ -29,48 +30,6 @@ pub struct RunOptions {
     pub keep_going: bool,
     /// `(i, n)`: only sequences whose id hashes to i modulo n.
     pub shard: Option<(u64, u64)>,
-}
-
-/// A sequence's row in `sequences.parquet` (kept in the journal between runs).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct SequenceRecord {
-    pub id: String,
-    pub dataset: String,
-    pub subject: String,
-    pub object: String,
-    pub action: String,
-    pub split: String,
-    pub fps: f64,
-    pub source_fps: f64,
-    pub raw_frames: u32,
-    pub clip_start: u32,
-    pub clip_end: u32,
-    pub frames: u32,
-    /// Betas the hands are posed with at the clip's first frame (with `hand_template_files`).
-    pub betas: Vec<f64>,
-    /// Betas the dataset ships beside a personalised template (GRAB `*_betas.npy`).
-    #[serde(default)]
-    pub source_betas: Option<Vec<f64>>,
-    /// Per hand: the personalised template file the hand was posed with (`None`: the
-    /// hand model's own `v_template`).
-    #[serde(default)]
-    pub hand_template_files: [Option<String>; 2],
-    pub start_rotation: Vec<f64>,
-    pub start_translation: Vec<f64>,
-    pub start_articulation: f64,
-    pub source_files: Vec<String>,
-    #[serde(default)]
-    pub shape_source: String,
-    #[serde(default)]
-    pub hands_present: [bool; 2],
-    /// (frames agreeing, frames compared) of the dataset's contact labels.
-    #[serde(default)]
-    pub contact_agreement: Option<[u32; 2]>,
-    #[serde(default)]
-    pub articulation_residual: Option<f64>,
-    #[serde(default)]
-    pub pivot_residual: Option<f64>,
-    pub location: Location,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -771,13 +730,6 @@ fn write_tables(config: &PrepConfig, plan: &Plan, journal: &Journal, out: &Path)
     )?;
     let hand_templates = templates.into_iter().map(|(id, t)| (id, t.sha256)).collect();
     Ok(Tables { notes, hand_templates })
-}
-
-/// The id under which `hand_templates.parquet` holds a sequence's template of `side`
-/// (`dataset/subject/side`), if it has one.
-pub fn template_id(s: &SequenceRecord, side: &str) -> Option<String> {
-    let h = usize::from(side == "right");
-    s.hand_template_files[h].as_ref().map(|_| format!("{}/{}/{side}", s.dataset, s.subject))
 }
 
 /// `manifest.json`, last, atomically.

@@ -2,7 +2,7 @@
 //! `bps_basis.parquet`, each
 //! written atomically in one row group.
 
-use super::job::SequenceRecord;
+use super::sink::Location;
 use super::sink::write_atomic;
 use crate::formats::{Error, Result};
 use crate::stages::bps::Basis;
@@ -14,6 +14,7 @@ use arrow_array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array,
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
@@ -48,6 +49,54 @@ fn fixed_f32(values: impl Iterator<Item = Vec<f64>>, width: usize, rows: usize) 
         b.append(true);
     }
     Arc::new(b.finish())
+}
+/// A sequence's row in `sequences.parquet` (kept in the journal between runs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SequenceRecord {
+    pub id: String,
+    pub dataset: String,
+    pub subject: String,
+    pub object: String,
+    pub action: String,
+    pub split: String,
+    pub fps: f64,
+    pub source_fps: f64,
+    pub raw_frames: u32,
+    pub clip_start: u32,
+    pub clip_end: u32,
+    pub frames: u32,
+    /// Betas the hands are posed with at the clip's first frame (with `hand_template_files`).
+    pub betas: Vec<f64>,
+    /// Betas the dataset ships beside a personalised template (GRAB `*_betas.npy`).
+    #[serde(default)]
+    pub source_betas: Option<Vec<f64>>,
+    /// Per hand: the personalised template file the hand was posed with (`None`: the
+    /// hand model's own `v_template`).
+    #[serde(default)]
+    pub hand_template_files: [Option<String>; 2],
+    pub start_rotation: Vec<f64>,
+    pub start_translation: Vec<f64>,
+    pub start_articulation: f64,
+    pub source_files: Vec<String>,
+    #[serde(default)]
+    pub shape_source: String,
+    #[serde(default)]
+    pub hands_present: [bool; 2],
+    /// (frames agreeing, frames compared) of the dataset's contact labels.
+    #[serde(default)]
+    pub contact_agreement: Option<[u32; 2]>,
+    #[serde(default)]
+    pub articulation_residual: Option<f64>,
+    #[serde(default)]
+    pub pivot_residual: Option<f64>,
+    pub location: Location,
+}
+
+/// The id under which `hand_templates.parquet` holds a sequence's template of `side`
+/// (`dataset/subject/side`), if it has one.
+pub fn template_id(s: &SequenceRecord, side: &str) -> Option<String> {
+    let h = usize::from(side == "right");
+    s.hand_template_files[h].as_ref().map(|_| format!("{}/{}/{side}", s.dataset, s.subject))
 }
 
 pub fn write_sequences(path: &Path, rows: &[SequenceRecord]) -> Result<()> {
@@ -99,7 +148,7 @@ pub fn write_sequences(path: &Path, rows: &[SequenceRecord]) -> Result<()> {
                 .with_field(Arc::new(arrow_schema::Field::new("item", arrow_schema::DataType::Utf8, true)));
             for r in rows {
                 for side in ["left", "right"] {
-                    b.values().append_option(super::job::template_id(r, side));
+                    b.values().append_option(template_id(r, side));
                 }
                 b.append(true);
             }

@@ -77,7 +77,7 @@ pub fn runs() -> &'static (PathBuf, PathBuf) {
                 data: prepared(),
                 run: dir.clone(),
                 resume: false,
-                device: train::device::open("flex").unwrap().autodiff(),
+                device: train::learn::device::open("flex").unwrap().autodiff(),
                 stop: &stop,
             };
             if stage == 1 {

@@ -30,8 +30,8 @@
 //! base part's vertices along the axis.
 
 use crate::data::counter_rng;
-use crate::objects::Object;
-use crate::solid::Solid;
+use crate::data::objects::Object;
+use crate::eval::solid::Solid;
 use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, Vector3};
 use pipeline::datasets::Articulation;
 use pipeline::geometry::rng::SplitMix64;
@@ -120,7 +120,7 @@ impl<'a> Parts<'a> {
                 model.faces.iter().filter(|f| model.part_of_vertex[f[0] as usize] as usize == p).copied().collect()
             })
             .collect();
-        let normals = crate::stage2::vertex_normals(&model.vertices, &model.faces);
+        let normals = crate::learn::stage2::vertex_normals(&model.vertices, &model.faces);
         let local_normals =
             ids.iter().map(|v| v.iter().map(|&i| Vector3::from(normals[i as usize])).collect()).collect();
         // unit mass per vertex, about the part's COM, in its own frame (CAMS' get_inertia)

@@ -39,7 +39,7 @@ pub const DATASET: &str = "dataset";
 pub const SPLIT: &str = "split";
 pub const OBJECT: &str = "object";
 
-const HAND: usize = crate::mano::HAND;
+const HAND: usize = crate::learn::mano::HAND;
 
 /// One trained run a generated folder was made with.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

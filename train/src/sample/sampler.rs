@@ -1,134 +1,20 @@
-//! Two-stage inference (paper §5.1; METHOD.md §6, Sampling): from an object trajectory
-//! (ψ per frame), stage 1 samples the contact and embedding maps (C, E_map), METHOD.md §4
-//! derives the correspondences j*, w from them, and stage 2 samples both hands with the
-//! residual `w_i (h_i(z_t) − o_{j*(i)})` recomputed from the current noisy hands at every
-//! denoising step. Nothing of the ground truth's hands or contact enters unless asked
-//! (`gt_contact`: stage 2 takes the data's own C and E_map, the setting of V-MPVPE).
-//!
-//! **Long sequences** are generated in windows of the stage's L frames; consecutive
-//! windows share `overlap` frames (default L/4; the last window is aligned to the end and
-//! may share more). A window is sampled with the frames it shares with the previous one
-//! *inpainted*: at every denoising step k those frames of x_k are replaced by the previous
-//! window's result noised to step k (`q_sample`), so the new frames are generated seeing
-//! them. The window's own values then take over along a linear crossfade over the shared
-//! frames (weight (f+1)/(known+1) on the new window at shared frame f), so the stitched
-//! sequence moves from the previous window's values to the new one's without a jump at
-//! either end of the overlap. Both stages stitch this way (stage 1 its maps, stage 2 the
-//! 6D and translation values; a crossfaded 6D is decoded by Gram–Schmidt as any other).
-//!
-//! **Randomness**: sample k of a sequence has seed `seed + k`; its noise at (stage, window,
-//! step) comes from the device generator seeded with a counter hash of (that seed, the
-//! sequence id, stage, window, step, purpose), drawn one sample at a time, so a sample does
-//! not depend on how many are drawn beside it.
+//! The two-stage sampler: stage 1's maps, the correspondences derived from them, stage 2's
+//! hands with the residual recomputed at every step; long sequences in windows that share
+//! frames, inpainted and crossfaded ([`window_plan`], [`stitch`]).
 
-use crate::data::{self, Columns, PrepData, Values, Window, WindowRef};
-use crate::diffusion::Schedule;
-use crate::generated::{RunRef, Sample};
-use crate::model::Denoiser;
+use super::{ABSENT, POINTS, SampleOptions, SequenceInput, V};
+use crate::data::{self, Columns, PrepData, Values, Window};
+use crate::learn::diffusion::Schedule;
+use crate::learn::model::Denoiser;
+use crate::learn::stage1::Stage1;
+use crate::learn::stage2::{self, Stage2, WindowContext};
 use crate::run::{self, Result, RunError, TrainedRun};
-use crate::stage1::Stage1;
-use crate::stage2::{self, Stage2, WindowContext};
+use crate::sample::generated::{RunRef, Sample};
 use burn::tensor::{Bool, Device, Distribution, Tensor, TensorData};
+use schemas::BPS_POINTS;
 use schemas::tables::frames;
-use schemas::{BPS_POINTS, HAND_VERTICES};
 use std::collections::BTreeMap;
 use std::path::Path;
-
-const POINTS: usize = 2 * BPS_POINTS;
-const V: usize = HAND_VERTICES;
-const ABSENT: u16 = u16::MAX;
-
-/// Sampling settings.
-#[derive(Clone, Debug)]
-pub struct SampleOptions {
-    /// Respaced steps K of both stages; None: each run's `sample_steps`.
-    pub steps: Option<usize>,
-    pub samples: usize,
-    /// Sample k is drawn with seed `seed + k`.
-    pub seed: u64,
-    /// Frames shared by consecutive windows; None: a quarter of each stage's window.
-    pub overlap: Option<usize>,
-    /// Stage 2 from the ground truth's C and E_map instead of stage 1's samples.
-    pub gt_contact: bool,
-}
-
-/// The columns an input sequence carries (every frame): stage 2's, and the object's pose.
-pub fn input_columns() -> Vec<&'static str> {
-    let mut columns = stage2::COLUMNS.to_vec();
-    columns.extend([frames::ARTICULATION, frames::OBJECT_ROTATION, frames::OBJECT_TRANSLATION]);
-    columns
-}
-
-/// A sequence to generate hands for: its object trajectory as per-frame columns (ψ, the
-/// BPS centre, the object's pose), the hands' shapes and presence, and (from the data) the
-/// ground truth's columns, which only `gt_contact` reads.
-#[derive(Clone, Debug)]
-pub struct SequenceInput {
-    pub id: String,
-    pub dataset: String,
-    pub split: String,
-    pub object: String,
-    pub fps: f64,
-    pub frames: usize,
-    /// `data`, or `trajectory:<file>`.
-    pub source: String,
-    /// [`input_columns`] → (width, values), `frames` rows each.
-    pub columns: Columns,
-    /// The dataset's BPS basis (512 × 3).
-    pub basis: Vec<f32>,
-    pub hand_template: [Option<String>; 2],
-    pub templates: [Option<Vec<f32>>; 2],
-}
-
-impl SequenceInput {
-    /// Sequence `index` of the data.
-    pub fn from_data(data: &PrepData, index: usize) -> Result<SequenceInput> {
-        let entry = &data.sequences[index];
-        let decoded = data::decode_sequence(entry, &input_columns())?;
-        Ok(SequenceInput {
-            id: entry.id.clone(),
-            dataset: entry.dataset.clone(),
-            split: entry.split.clone(),
-            object: entry.object.clone(),
-            fps: entry.fps,
-            frames: decoded.frames,
-            source: "data".into(),
-            columns: decoded.columns,
-            basis: data.bases[&entry.dataset].clone(),
-            hand_template: entry.hand_template.clone(),
-            templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].clone())),
-        })
-    }
-
-    pub fn floats(&self, name: &str) -> &[f32] {
-        match &self.columns[name].1 {
-            Values::F32(v) => v,
-            _ => panic!("{name} is f32"),
-        }
-    }
-
-    pub fn present(&self) -> &[bool] {
-        match &self.columns[frames::HAND_PRESENT].1 {
-            Values::Bool(v) => v,
-            _ => panic!("hand_present is bool"),
-        }
-    }
-
-    /// `length` frames from `start` as a loader window (zero-padded past the end), with
-    /// `replace`'s columns instead of the input's.
-    fn window(&self, start: usize, length: usize, replace: &Columns) -> Window {
-        let valid = self.frames.saturating_sub(start).min(length);
-        let columns = self
-            .columns
-            .iter()
-            .map(|(name, (width, values))| {
-                let (width, values) = replace.get(name).map_or((*width, values), |(w, v)| (*w, v));
-                (name.clone(), (width, values.window(width, start, valid, length)))
-            })
-            .collect();
-        Window { at: WindowRef { sequence: 0, start }, valid: (0..length).map(|l| l < valid).collect(), columns }
-    }
-}
 
 /// The windows of a sequence of `frames` frames: (first frame, frames shared with the
 /// previous window). Consecutive windows share `overlap` frames; the last one ends at the
@@ -212,7 +98,7 @@ pub struct Sampler {
     overlaps: [usize; 2],
     embedding: Vec<f32>,
     dim: usize,
-    device: Device,
+    pub(super) device: Device,
     pub options: SampleOptions,
 }
 
@@ -439,7 +325,7 @@ impl Sampler {
         if input.frames == 0 {
             return Err(RunError::Config(format!("{}: no frames to sample", input.id)));
         }
-        let sequence = crate::generated::fnv(input.id.as_bytes());
+        let sequence = crate::sample::generated::fnv(input.id.as_bytes());
         let clock = std::time::Instant::now();
         let maps =
             if self.options.gt_contact { self.ground_truth_maps(input) } else { self.sample_maps(input, sequence) };
@@ -486,8 +372,8 @@ impl Sampler {
                 for f in 0..n {
                     for h in 0..2 {
                         if !present[2 * f + h] {
-                            let at = (2 * f + h) * crate::mano::HAND;
-                            hand[at..at + crate::mano::HAND].fill(f32::NAN);
+                            let at = (2 * f + h) * crate::learn::mano::HAND;
+                            hand[at..at + crate::learn::mano::HAND].fill(f32::NAN);
                         }
                     }
                 }
@@ -519,181 +405,4 @@ impl Sampler {
             .collect();
         Ok((samples, [stage1_seconds, maps_seconds, stage2_seconds]))
     }
-}
-
-/// Edit distance (Levenshtein) of two strings, by characters.
-pub fn edit_distance(a: &str, b: &str) -> usize {
-    let (a, b): (Vec<char>, Vec<char>) = (a.chars().collect(), b.chars().collect());
-    let mut row: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.iter().enumerate() {
-        let mut diagonal = row[0];
-        row[0] = i + 1;
-        for (j, cb) in b.iter().enumerate() {
-            let above = row[j + 1];
-            row[j + 1] = (diagonal + usize::from(ca != cb)).min(row[j] + 1).min(above + 1);
-            diagonal = above;
-        }
-    }
-    row[b.len()]
-}
-
-/// Up to five of `have` nearest `wanted` (those containing it first, then by edit distance).
-pub fn near_matches<'a>(wanted: &str, have: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
-    let mut scored: Vec<(usize, &str)> =
-        have.map(|h| (if h.contains(wanted) { 0 } else { 1 + edit_distance(wanted, h) }, h)).collect();
-    scored.sort();
-    scored.into_iter().take(5).map(|(_, h)| h).collect()
-}
-
-/// The data sequences asked for: `ids` (each must exist; an unknown one is an error
-/// listing near matches), else every sequence of `split`.
-pub fn choose(data: &PrepData, ids: &[String], split: &str) -> Result<Vec<usize>> {
-    if ids.is_empty() {
-        return Ok(data.split(split)?);
-    }
-    ids.iter()
-        .map(|id| {
-            data.sequences.iter().position(|s| &s.id == id).ok_or_else(|| {
-                let near = near_matches(id, data.sequences.iter().map(|s| s.id.as_str()));
-                RunError::Config(format!(
-                    "no sequence {id:?} in {}; near matches: {}",
-                    data.dir.display(),
-                    near.join(", ")
-                ))
-            })
-        })
-        .collect()
-}
-
-/// What `generate` writes, per sequence, as it goes.
-pub enum SampleProgress<'a> {
-    Sequence { index: usize, total: usize, id: &'a str, frames: usize, kept: bool, seconds: [f64; 3] },
-}
-
-/// Samples every input into `out` (see [`crate::generated`]): one shard per sequence,
-/// written atomically as soon as it is done, then `generated.json`. A shard already
-/// there with the same key (the same runs, data, options and input) is kept, so an
-/// interrupted call resumes with what is missing.
-pub fn generate(
-    sampler: &Sampler,
-    data: &PrepData,
-    inputs: &[SequenceInput],
-    out: &Path,
-    progress: &mut dyn FnMut(SampleProgress<'_>),
-) -> Result<crate::generated::GeneratedManifest> {
-    use crate::generated::{self as g, GeneratedManifest, GeneratedSequence};
-    use sha2::{Digest, Sha256};
-    let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
-    let io = |p: &Path| {
-        let p = p.to_owned();
-        move |e: std::io::Error| RunError::Bad { path: p.clone(), message: e.to_string() }
-    };
-    let shards = out.join(g::SHARDS);
-    std::fs::create_dir_all(&shards).map_err(io(&shards))?;
-    let [stage1, stage2] = sampler.run_refs();
-    let options = &sampler.options;
-    let mut sequences = Vec::new();
-    let mut speed = g::Speed { device: format!("{:?}", sampler.device), ..Default::default() };
-    for (index, input) in inputs.iter().enumerate() {
-        let name = g::shard_name(&input.id);
-        let path = shards.join(&name);
-        // everything the rows depend on
-        let mut key = Sha256::new();
-        for part in
-            [&stage1.model_sha256, &stage2.model_sha256, &data.identity.manifest_sha256, &input.id, &input.source]
-        {
-            key.update(part.as_bytes());
-            key.update([0]);
-        }
-        key.update(
-            format!(
-                "{:?} {:?} {} {} {} {} {}",
-                stage1,
-                stage2,
-                options.samples,
-                options.seed,
-                options.gt_contact,
-                input.frames,
-                g::META_KEY
-            )
-            .as_bytes(),
-        );
-        for (name, (_, values)) in &input.columns {
-            key.update(name.as_bytes());
-            match values {
-                Values::F32(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
-                Values::U16(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
-                Values::Bool(v) => v.iter().for_each(|x| key.update([u8::from(*x)])),
-            }
-        }
-        let key = hex(&key.finalize());
-        let kept = g::shard_key(&path).as_deref() == Some(key.as_str());
-        let mut seconds = [0.0; 3];
-        if !kept {
-            let (samples, s) = sampler.sample(input)?;
-            seconds = s;
-            speed.frames += (input.frames * samples.len()) as u64;
-            speed.stage1_seconds += s[0];
-            speed.maps_seconds += s[1];
-            speed.stage2_seconds += s[2];
-            let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
-            let keys = g::FrameKeys {
-                id: &input.id,
-                dataset: &input.dataset,
-                split: &input.split,
-                object: &input.object,
-                frames: input.frames,
-                articulation: input.floats(frames::ARTICULATION),
-                rotation: input.floats(frames::OBJECT_ROTATION),
-                translation: input.floats(frames::OBJECT_TRANSLATION),
-                betas: input.floats(frames::BETAS),
-                present,
-            };
-            let bytes = g::shard_bytes(&keys, &samples, &key)?;
-            pipeline::prep::sink::write_atomic(&path, &bytes)
-                .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
-        }
-        let bytes = std::fs::read(&path).map_err(io(&path))?;
-        sequences.push(GeneratedSequence {
-            id: input.id.clone(),
-            dataset: input.dataset.clone(),
-            split: input.split.clone(),
-            object: input.object.clone(),
-            frames: input.frames,
-            fps: input.fps,
-            source: input.source.clone(),
-            hand_template: input.hand_template.clone(),
-            shard: format!("{}/{name}", g::SHARDS),
-            sha256: hex(&Sha256::digest(&bytes)),
-            samples: options.samples,
-        });
-        progress(SampleProgress::Sequence {
-            index,
-            total: inputs.len(),
-            id: &input.id,
-            frames: input.frames,
-            kept,
-            seconds,
-        });
-    }
-    let manifest = GeneratedManifest {
-        kind: "generated".into(),
-        schema_version: schemas::SCHEMA_VERSION.into(),
-        data: g::DataRef {
-            dir: std::path::absolute(&data.dir).unwrap_or_else(|_| data.dir.clone()),
-            manifest_sha256: data.identity.manifest_sha256.clone(),
-            embedding_hash: data.identity.embedding_hash.clone(),
-        },
-        stage1,
-        stage2,
-        samples: options.samples,
-        seed: options.seed,
-        gt_contact: options.gt_contact,
-        sequences,
-        speed,
-    };
-    let path = out.join(g::MANIFEST);
-    pipeline::prep::sink::write_atomic(&path, &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))
-        .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
-    Ok(manifest)
 }

@@ -198,10 +198,10 @@ impl Stage1 {
 /// The training loss at steps `t`: x_t = q_sample(x0, t, noise) (zero on padded frames),
 /// x̂0 from the denoiser, then [`Stage1::loss`].
 pub fn training_loss(
-    model: &crate::model::Denoiser,
+    model: &crate::learn::model::Denoiser,
     stage: &Stage1,
     batch: &Stage1Batch,
-    schedule: &crate::diffusion::Schedule,
+    schedule: &crate::learn::diffusion::Schedule,
     t: &[usize],
     noise: Tensor<3>,
     weights: &Stage1Weights,

@@ -19,8 +19,8 @@
 //! with determinant 1 (within 1e-4), a value that is not a finite number, a row of another
 //! length or an unknown object is refused with the line and the field.
 
+use crate::data::objects::Object;
 use crate::data::{Columns, DataError, PrepData, Values};
-use crate::objects::Object;
 use crate::sample::{SequenceInput, input_columns};
 use nalgebra::{Matrix3, Vector3};
 use pipeline::stages::bps::{self, Basis};
@@ -165,7 +165,7 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
     let text = std::fs::read(path).map_err(|source| DataError::Io { path: path.to_owned(), source })?;
     let text = String::from_utf8(text)
         .map_err(|e| DataError::Bad { path: path.to_owned(), message: format!("not UTF-8 text: {e}") })?;
-    let objects = crate::objects::read_objects(&data.dir)?;
+    let objects = crate::data::objects::read_objects(&data.dir)?;
     let names: Vec<(String, String)> = objects.keys().cloned().collect();
     let t = parse(path, &text, &names)?;
     let object = &objects[&(t.dataset.clone(), t.object.clone())];
@@ -201,7 +201,7 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
     put(frames::HAND_PRESENT, 2, Values::Bool((0..n).flat_map(|_| t.hands).collect()));
     put(frames::BETAS, 2 * HAND_BETAS, Values::F32(vec![0.0; n * 2 * HAND_BETAS]));
     // no ground truth: what the sampler never reads without gt_contact
-    put(frames::HAND, 2 * crate::mano::HAND, Values::F32(vec![0.0; n * 2 * crate::mano::HAND]));
+    put(frames::HAND, 2 * crate::learn::mano::HAND, Values::F32(vec![0.0; n * 2 * crate::learn::mano::HAND]));
     put(frames::CONTACT, 2 * BPS_POINTS, Values::F32(vec![0.0; n * 2 * BPS_POINTS]));
     put(frames::NEAREST_VERTEX, 2 * BPS_POINTS, Values::U16(vec![u16::MAX; n * 2 * BPS_POINTS]));
     put(frames::CORRESPONDENCE, 2 * HAND_VERTICES, Values::U16(vec![u16::MAX; n * 2 * HAND_VERTICES]));

@@ -24,7 +24,7 @@
 //!   (h_nn gathered again with gradient); the mean over inside points (0 when none).
 
 use crate::data::{Values, Window};
-use crate::mano::{HAND, JOINTS, Mano, Shaped};
+use crate::learn::mano::{HAND, JOINTS, Mano, Shaped};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use pipeline::geometry::rng::SplitMix64;
 use schemas::tables::frames;
@@ -135,7 +135,7 @@ impl Stage2Config {
 
     /// Values per frame of the condition for an embedding of width `dim`.
     pub fn condition_width(&self, dim: usize) -> usize {
-        crate::stage1::CONDITION
+        crate::learn::stage1::CONDITION
             + if self.contact { POINTS } else { 0 }
             + if self.embedding { POINTS * dim } else { 0 }
             + if self.residual { 2 * V * 3 } else { 0 }
@@ -391,7 +391,7 @@ impl Stage2 {
         let (b, l) = (windows.len(), windows[0].valid.len());
         let n = b * l;
         let mut z = Vec::with_capacity(n * TARGET);
-        let mut psi = Vec::with_capacity(n * crate::stage1::CONDITION);
+        let mut psi = Vec::with_capacity(n * crate::learn::stage1::CONDITION);
         let mut contact = Vec::with_capacity(n * POINTS);
         let mut ids = Vec::with_capacity(n * POINTS);
         let mut objects = Vec::with_capacity(n * BPS_POINTS * 3);
@@ -412,7 +412,7 @@ impl Stage2 {
             let Values::Bool(present) = &w.columns[frames::HAND_PRESENT].1 else { panic!("hand_present is bool") };
             for f in 0..l {
                 let frame = objects.len() / (BPS_POINTS * 3); // this frame's index in the batch
-                crate::stage1::push_condition(w, f, &mut psi);
+                crate::learn::stage1::push_condition(w, f, &mut psi);
                 valid.push(w.valid[f]);
                 for q in 0..BPS_POINTS {
                     for k in 0..3 {
@@ -501,7 +501,7 @@ impl Stage2 {
         let [q0, q1] = pair_mask;
         Stage2Batch {
             z: t3(z, TARGET),
-            psi: t3(psi, crate::stage1::CONDITION),
+            psi: t3(psi, crate::learn::stage1::CONDITION),
             contact,
             embedding_map,
             objects: t2(objects, [n * BPS_POINTS, 3]),

@@ -1,0 +1,75 @@
+//! `manidext eval`: the paper's metrics of a generated folder beside the data's own.
+
+use anyhow::Result;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub(crate) struct EvalArgs {
+    /// A generated folder (`manidext sample --out`).
+    #[arg(long, default_value = "out/generated")]
+    generated: PathBuf,
+    /// The prep output (default: the one the generated folder names).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// The MANO folder (default: the one the data names).
+    #[arg(long)]
+    hand_model: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = EvalFormat::Table)]
+    format: EvalFormat,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum EvalFormat {
+    Table,
+    Json,
+}
+
+pub(crate) fn run(args: EvalArgs) -> Result<ExitCode> {
+    use train::eval::{EvalOptions, evaluate, summarise, table, write_scores};
+    let manifest = train::sample::generated::GeneratedManifest::read(&args.generated)?;
+    let data_dir = args.data.clone().unwrap_or_else(|| manifest.data.dir.clone());
+    let data = train::data::PrepData::open(&data_dir)?;
+    let device = train::learn::device::open("flex").map_err(anyhow::Error::msg)?;
+    let options = EvalOptions { hand_model: args.hand_model.clone(), ..EvalOptions::default() };
+    let started = Instant::now();
+    let (manifest, rows) = evaluate(&args.generated, &data, &device, &options, &mut |k, n, id| {
+        if k < n {
+            eprintln!("eval: [{}/{n}] {id}", k + 1);
+        }
+    })?;
+    let path = args.generated.join("eval.parquet");
+    write_scores(&path, &rows)?;
+    let summary = summarise(&rows);
+    match args.format {
+        EvalFormat::Table => {
+            out!("{}", table(&summary, manifest.gt_contact));
+            outln!("eval: {} rows in {} ({:.1} s)", rows.len(), path.display(), started.elapsed().as_secs_f64());
+        }
+        EvalFormat::Json => {
+            let json: Vec<serde_json::Value> = summary
+                .iter()
+                .map(|(dataset, method, count, s)| {
+                    serde_json::json!({
+                        "dataset": dataset, "method": method, "rows": count, "frames": s.frames,
+                        "pen_cm3": s.pen(), "v_contact": s.v_contact(), "v_mpvpe_cm": s.v_mpvpe(),
+                        "penetration_rate": s.penetration_rate(),
+                        "contact_auc": s.stage1.auc(), "prior_auc": s.prior.auc(),
+                        "contact_movement": s.contact_movement().map(|v| v.0),
+                        "contact_movement_std": s.contact_movement().map(|v| v.1),
+                        "articulation_consistency": s.articulation_consistency().map(|v| v.0),
+                        "articulation_consistency_std": s.articulation_consistency().map(|v| v.1),
+                    })
+                })
+                .collect();
+            outln!(
+                "{}",
+                serde_json::to_string_pretty(
+                    &serde_json::json!({ "summary": json, "gt_contact": manifest.gt_contact })
+                )?
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

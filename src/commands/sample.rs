@@ -1,0 +1,116 @@
+//! `manidext sample`: two-stage inference into a generated folder.
+
+use anyhow::Result;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(clap::Args)]
+pub(crate) struct SampleArgs {
+    /// The stage-1 run folder (maps).
+    #[arg(long, default_value = "out/runs/stage1")]
+    stage1: PathBuf,
+    /// The stage-2 run folder (hands).
+    #[arg(long, default_value = "out/runs/stage2")]
+    stage2: PathBuf,
+    /// The prep output both runs were trained on.
+    #[arg(long, default_value = "out/sample")]
+    data: PathBuf,
+    /// Sequences to sample (default: every sequence of --split).
+    #[arg(long, num_args = 1..)]
+    sequence: Vec<String>,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// A new object trajectory instead (see the README: "Trajectory files").
+    #[arg(long, conflicts_with_all = ["sequence"])]
+    trajectory: Option<PathBuf>,
+    /// Respaced diffusion steps of both stages (default: each run's sample_steps).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Samples per sequence; sample k uses seed --seed + k.
+    #[arg(long, default_value_t = 1)]
+    samples: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frames shared by consecutive windows of a long sequence (default: a quarter window).
+    #[arg(long)]
+    overlap: Option<usize>,
+    /// Stage 2 from the ground truth's contact and embedding maps (for V-MPVPE).
+    #[arg(long)]
+    gt_contact: bool,
+    /// The generated folder.
+    #[arg(long, default_value = "out/generated")]
+    out: PathBuf,
+    /// flex (CPU, default), vulkan or cuda (builds with those features only).
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
+    use train::sample::{SampleOptions, SampleProgress, Sampler, SequenceInput};
+    let data = train::data::PrepData::open(&args.data)?;
+    let device = train::learn::device::open(&args.device).map_err(anyhow::Error::msg)?.autodiff();
+    let options = SampleOptions {
+        steps: args.steps,
+        samples: args.samples,
+        seed: args.seed,
+        overlap: args.overlap,
+        gt_contact: args.gt_contact,
+    };
+    let sampler = Sampler::open(&args.stage1, &args.stage2, &data, &device, options)?;
+    let inputs: Vec<SequenceInput> = match &args.trajectory {
+        Some(file) => {
+            anyhow::ensure!(!args.gt_contact, "--gt-contact needs the data's sequences, not a trajectory file");
+            vec![train::sample::trajectory::read(file, &data)?]
+        }
+        None => train::sample::choose(&data, &args.sequence, &args.split)?
+            .into_iter()
+            .map(|i| SequenceInput::from_data(&data, i))
+            .collect::<Result<_, _>>()?,
+    };
+    let [r1, r2] = sampler.run_refs();
+    eprintln!(
+        "sample: {} sequence(s) × {} sample(s); stage 1 {} (step {}, {} steps), stage 2 {} (step {}, {} steps){}",
+        inputs.len(),
+        args.samples,
+        r1.dir.display(),
+        r1.checkpoint_step,
+        r1.steps,
+        r2.dir.display(),
+        r2.checkpoint_step,
+        r2.steps,
+        if args.gt_contact { "; stage 2 from the ground truth's maps" } else { "" }
+    );
+    let manifest = train::sample::generate(&sampler, &data, &inputs, &args.out, &mut |event| match event {
+        SampleProgress::Sequence { index, total, id, frames, kept, seconds } => {
+            if kept {
+                eprintln!("sample: [{}/{total}] {id}: kept (already generated)", index + 1);
+            } else {
+                let all = seconds.iter().sum::<f64>();
+                eprintln!(
+                    "sample: [{}/{total}] {id}: {frames} frames × {}, {all:.1} s (stage 1 {:.1} s, maps {:.1} s, stage 2 {:.1} s)",
+                    index + 1,
+                    args.samples,
+                    seconds[0],
+                    seconds[1],
+                    seconds[2]
+                );
+            }
+        }
+    })?;
+    let [f1, f2, all] = manifest.speed.fps();
+    if manifest.speed.frames > 0 {
+        outln!(
+            "sample: {} frames in {} sequence(s) into {}; {:.1} frames/s (stage 1 {:.1}, stage 2 {:.1}) on {}",
+            manifest.speed.frames,
+            manifest.sequences.len(),
+            args.out.display(),
+            all,
+            f1,
+            f2,
+            args.device
+        );
+    } else {
+        outln!("sample: every sequence was already in {}", args.out.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,19 @@
+//! The learning core: what a stage is and how it learns, with no loop around it. `learn/`
+//! may import [`crate::data`], `pipeline` and `schemas`; the training loop ([`crate::run`]),
+//! inference, metrics and viewing build on it, never the other way round.
+//!
+//! - [`diffusion`]: MDM's cosine schedule, forward process, posterior, respacing and
+//!   ancestral sampling loop, shared by both stages and by sampling.
+//! - [`model`]: the denoiser both stages share (MDM's transformer encoder).
+//! - [`stage1`]: the contact and embedding maps on the object (paper §5.2).
+//! - [`stage2`]: both hands with residual guidance (paper §5.3), and the Tab. 2 baselines
+//!   as switches of its condition.
+//! - [`mano`]: MANO on tensors, for stage 2's losses and residual.
+//! - [`device`]: `--device flex|vulkan|cuda`.
+
+pub mod device;
+pub mod diffusion;
+pub mod mano;
+pub mod model;
+pub mod stage1;
+pub mod stage2;

@@ -1,0 +1,206 @@
+//! The run folder: `run.json` (what the run is), checkpoints written through a `.tmp`
+//! folder and renamed, pruned to the last K and the best, checked file by file on load, and
+//! a trained run opened for sampling.
+
+use super::config::TrainConfig;
+use super::metrics::{MetricRow, write_metrics};
+use super::stage::Stage;
+use super::{CHECKPOINTS, METRICS, RUN_JSON, Result, RunError, bad, io, sha256, write_atomic};
+use crate::data::{DataIdentity, PrepData};
+use crate::learn::model::Denoiser;
+use burn::module::Module;
+use burn::store::{BurnpackStore, ModuleSnapshot, SafetensorsStore};
+use burn::tensor::{Bytes, Device};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// `run.json`: what the run is.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub stage: String,
+    pub config: TrainConfig,
+    pub config_hash: String,
+    pub data: DataIdentity,
+    pub seed: u64,
+}
+
+/// `state.json` of a checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointState {
+    pub step: u64,
+    pub epoch: u64,
+    pub batch: u64,
+    pub seed: u64,
+    pub config_hash: String,
+    pub manifest_sha256: String,
+    pub validation_loss: Option<f64>,
+    /// File name → sha256: a checkpoint whose files do not match is refused.
+    pub files: Vec<(String, String)>,
+}
+
+pub(super) fn checkpoint_name(step: u64) -> String {
+    format!("step-{step:07}")
+}
+
+/// Writes `checkpoints/step-NNNNNNN/` through a `.tmp` folder, and `metrics.parquet`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn save_checkpoint(
+    run: &Path,
+    record: &RunRecord,
+    step: u64,
+    epoch: u64,
+    batch: u64,
+    validation_loss: Option<f64>,
+    model: &Denoiser,
+    optimizer: &burn::optim::ModuleOptimizer,
+    metrics: &[MetricRow],
+) -> Result<PathBuf> {
+    let final_dir = run.join(CHECKPOINTS).join(checkpoint_name(step));
+    let tmp = run.join(CHECKPOINTS).join(format!("{}.tmp", checkpoint_name(step)));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let mut pack = BurnpackStore::from_bytes(None);
+    model.save_into(&mut pack).map_err(|e| bad(&tmp, format!("model.bpk: {e:?}")))?;
+    let model_bytes: Vec<u8> = pack.get_bytes().map_err(|e| bad(&tmp, format!("model.bpk: {e:?}")))?.to_vec();
+    let optim_bytes: Vec<u8> = optimizer.into_bytes().map_err(|e| bad(&tmp, format!("optim.bpk: {e:?}")))?.to_vec();
+    let mut safetensors = SafetensorsStore::from_bytes(None);
+    model.save_into(&mut safetensors).map_err(|e| bad(&tmp, format!("model.safetensors: {e:?}")))?;
+    let safetensor_bytes = safetensors.get_bytes().map_err(|e| bad(&tmp, format!("model.safetensors: {e:?}")))?;
+    let mut files = Vec::new();
+    for (name, bytes) in
+        [("model.bpk", &model_bytes), ("optim.bpk", &optim_bytes), ("model.safetensors", &safetensor_bytes)]
+    {
+        write_atomic(&tmp.join(name), bytes)?;
+        files.push((name.to_owned(), sha256(bytes)));
+    }
+    let state = CheckpointState {
+        step,
+        epoch,
+        batch,
+        seed: record.seed,
+        config_hash: record.config_hash.clone(),
+        manifest_sha256: record.data.manifest_sha256.clone(),
+        validation_loss,
+        files,
+    };
+    write_atomic(&tmp.join("state.json"), &serde_json::to_vec_pretty(&state).expect("state serialises"))?;
+    let _ = std::fs::remove_dir_all(&final_dir);
+    std::fs::rename(&tmp, &final_dir).map_err(io(&final_dir))?;
+    write_metrics(&run.join(METRICS), metrics)?;
+    Ok(final_dir)
+}
+
+/// Every complete checkpoint (a `state.json` that parses), by step.
+pub(super) fn all_checkpoints(run: &Path) -> Result<Vec<(PathBuf, CheckpointState)>> {
+    let dir = run.join(CHECKPOINTS);
+    let mut found = Vec::new();
+    if !dir.is_dir() {
+        return Ok(found);
+    }
+    for entry in std::fs::read_dir(&dir).map_err(io(&dir))? {
+        let path = entry.map_err(io(&dir))?.path();
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_owned();
+        if !name.starts_with("step-") || name.ends_with(".tmp") {
+            continue;
+        }
+        if let Ok(text) = std::fs::read(path.join("state.json"))
+            && let Ok(state) = serde_json::from_slice::<CheckpointState>(&text)
+        {
+            found.push((path, state));
+        }
+    }
+    found.sort_by_key(|(_, s)| s.step);
+    Ok(found)
+}
+
+pub(super) fn newest_checkpoint(run: &Path) -> Result<Option<PathBuf>> {
+    Ok(all_checkpoints(run)?.pop().map(|(p, _)| p))
+}
+
+/// Keeps the newest `keep` checkpoints and the best by validation loss.
+pub(super) fn prune(run: &Path, keep: usize, best: Option<f64>) -> Result<()> {
+    let all = all_checkpoints(run)?;
+    let best_step = all
+        .iter()
+        .filter(|(_, s)| s.validation_loss.is_some() && s.validation_loss == best)
+        .map(|(_, s)| s.step)
+        .next();
+    let cut = all.len().saturating_sub(keep);
+    for (path, state) in &all[..cut] {
+        if Some(state.step) != best_step {
+            std::fs::remove_dir_all(path).map_err(io(path))?;
+        }
+    }
+    Ok(())
+}
+
+/// Loads a checkpoint after checking every file against `state.json`'s checksums.
+pub(super) fn load_checkpoint(
+    dir: &Path,
+    record: &RunRecord,
+    mut model: Denoiser,
+) -> Result<(CheckpointState, Denoiser, Vec<u8>)> {
+    let state_path = dir.join("state.json");
+    let text = std::fs::read(&state_path).map_err(io(&state_path))?;
+    let state: CheckpointState = serde_json::from_slice(&text).map_err(|e| bad(&state_path, e.to_string()))?;
+    if state.config_hash != record.config_hash || state.manifest_sha256 != record.data.manifest_sha256 {
+        return Err(bad(&state_path, "the checkpoint belongs to another config or data"));
+    }
+    let mut contents = std::collections::BTreeMap::new();
+    for (name, hash) in &state.files {
+        let path = dir.join(name);
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        if sha256(&bytes) != *hash {
+            return Err(bad(&path, "corrupted or truncated (its sha256 differs from state.json's); not loaded"));
+        }
+        contents.insert(name.clone(), bytes);
+    }
+    let (Some(model_bytes), Some(optim_bytes)) = (contents.remove("model.bpk"), contents.remove("optim.bpk")) else {
+        return Err(bad(dir, "model.bpk or optim.bpk is missing"));
+    };
+    let mut pack = BurnpackStore::from_bytes(Some(Bytes::from_bytes_vec(model_bytes)));
+    model.load_from(&mut pack).map_err(|e| bad(&dir.join("model.bpk"), format!("{e:?}")))?;
+    Ok((state, model, optim_bytes))
+}
+
+/// `run.json` of a run folder.
+pub fn read_record(run: &Path) -> Result<RunRecord> {
+    let path = run.join(RUN_JSON);
+    let text = std::fs::read(&path).map_err(|_| bad(run, "not a training run (run.json is missing)"))?;
+    serde_json::from_slice(&text).map_err(|e| bad(&path, e.to_string()))
+}
+
+/// A trained run opened for sampling: the newest complete checkpoint's model, without
+/// autodiff (no dropout).
+pub struct TrainedRun {
+    pub dir: PathBuf,
+    pub record: RunRecord,
+    pub checkpoint: PathBuf,
+    pub step: u64,
+    /// sha256 of the checkpoint's `model.bpk`.
+    pub model_sha256: String,
+    pub model: Denoiser,
+}
+
+/// Opens the run at `dir` as stage `S` on `data`: refused when it trains the other stage,
+/// was trained on other data (naming what differs) or has no complete checkpoint. The
+/// stage's constants and the model live on `device`'s inner (non-autodiff) backend.
+pub fn open_trained<S: Stage>(dir: &Path, data: &PrepData, device: &Device) -> Result<(TrainedRun, S)> {
+    let record = read_record(dir)?;
+    if record.stage != S::NAME {
+        return Err(bad(dir, format!("the run trains {}, but {} is asked for here", record.stage, S::NAME)));
+    }
+    data.check_identity(&record.data)?;
+    let checkpoint =
+        newest_checkpoint(dir)?.ok_or_else(|| bad(dir, "the run has no complete checkpoint yet (train it first)"))?;
+    let inner = device.clone().inner();
+    let stage = S::open(data, &record.config, &inner)?;
+    let (input, condition) = stage.widths();
+    let model = record.config.denoiser(input, condition).init(device).map_err(RunError::Config)?;
+    let (state, model, _) = load_checkpoint(&checkpoint, &record, model)?;
+    let model_sha256 = state.files.iter().find(|(n, _)| n == "model.bpk").map(|(_, h)| h.clone()).unwrap_or_default();
+    Ok((
+        TrainedRun { dir: dir.to_owned(), record, checkpoint, step: state.step, model_sha256, model: model.valid() },
+        stage,
+    ))
+}

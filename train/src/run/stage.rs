@@ -1,0 +1,166 @@
+//! What the loop needs of a stage ([`Stage`]: its model widths and its loss on a batch of
+//! windows), for stage 1 and stage 2.
+
+use super::config::TrainConfig;
+use super::{Result, RunError, bad};
+use crate::data::PrepData;
+use crate::data::Window;
+use crate::learn::diffusion::Schedule;
+use crate::learn::model::Denoiser;
+use crate::learn::stage1::{self, Stage1, Stage1Weights};
+use crate::learn::stage2::{self, Stage2};
+use burn::tensor::{Device, Distribution, Tensor};
+use pipeline::geometry::rng::SplitMix64;
+
+/// What one optimiser step measured.
+#[derive(Clone, Debug)]
+pub struct StepOutcome {
+    pub total: f64,
+    /// The stage's terms, in [`Stage::TERMS`] order.
+    pub terms: Vec<f64>,
+    pub gradient_norm: f64,
+}
+
+/// What the loop needs of a stage: its columns, its loss terms, its denoiser's widths and
+/// its loss on a batch of windows.
+pub trait Stage: Sized {
+    const NAME: &'static str;
+    const TERMS: &'static [&'static str];
+    const COLUMNS: &'static [&'static str];
+    /// The stage's constants on `device`, from the data and the config.
+    fn open(data: &PrepData, config: &TrainConfig, device: &Device) -> Result<Self>;
+    /// Values per frame of the diffused target and of the condition.
+    fn widths(&self) -> (usize, usize);
+    /// The total and the terms on `windows` at steps `t`, the noise drawn from the (seeded)
+    /// device. `augment`: the step's counter generator for augmentation, None in validation.
+    #[allow(clippy::too_many_arguments)]
+    fn loss(
+        &self,
+        model: &Denoiser,
+        windows: &[Window],
+        data: &PrepData,
+        schedule: &Schedule,
+        t: &[usize],
+        augment: Option<&mut SplitMix64>,
+        step: u64,
+        config: &TrainConfig,
+        device: &Device,
+    ) -> (Tensor<1>, Vec<Tensor<1>>);
+}
+
+impl Stage for Stage1 {
+    const NAME: &'static str = "stage1";
+    const TERMS: &'static [&'static str] = &["contact", "embedding"];
+    const COLUMNS: &'static [&'static str] = &stage1::COLUMNS;
+
+    fn open(data: &PrepData, _config: &TrainConfig, device: &Device) -> Result<Self> {
+        Ok(Stage1::new(&data.embedding, data.embedding_dim, device))
+    }
+
+    fn widths(&self) -> (usize, usize) {
+        (self.target_width(), stage1::CONDITION)
+    }
+
+    fn loss(
+        &self,
+        model: &Denoiser,
+        windows: &[Window],
+        _data: &PrepData,
+        schedule: &Schedule,
+        t: &[usize],
+        _augment: Option<&mut SplitMix64>,
+        _step: u64,
+        config: &TrainConfig,
+        device: &Device,
+    ) -> (Tensor<1>, Vec<Tensor<1>>) {
+        let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
+        let tensors = self.batch(windows, device);
+        let noise = Tensor::<3>::random(tensors.x0.dims(), Distribution::Normal(0.0, 1.0), device);
+        let loss = stage1::training_loss(model, self, &tensors, schedule, t, noise, &weights);
+        (loss.total, vec![loss.contact, loss.embedding])
+    }
+}
+
+/// Loads the hand model a prep output was made with: `config.hand_model`, else the path in
+/// its manifest; refused unless its content hash (with the manifest's left-hand fix) is the
+/// manifest's.
+pub fn hand_model_of(data: &PrepData, config: &TrainConfig) -> Result<pipeline::hand::HandModels> {
+    let dir = config.hand_model.clone().unwrap_or_else(|| data.manifest.config.hand_model.clone());
+    let options =
+        pipeline::hand::LoadOptions { side: None, fix_left_shapedirs: data.manifest.config.left_shapedirs_fix };
+    let models = pipeline::hand::HandModels::load_dir(&dir, &options).map_err(|e| {
+        bad(
+            &dir,
+            format!("{e} (stage 2 needs the hand model the data was prepared with: set hand_model in the config)"),
+        )
+    })?;
+    let hash = models.content_hash();
+    if hash != data.manifest.hand_model_hash {
+        return Err(bad(
+            &dir,
+            format!(
+                "hand model hash {hash}, but {} was prepared with {}: give the same MANO files (and left-hand fix)",
+                data.dir.display(),
+                data.manifest.hand_model_hash
+            ),
+        ));
+    }
+    Ok(models)
+}
+
+impl Stage for Stage2 {
+    const NAME: &'static str = "stage2";
+    const TERMS: &'static [&'static str] = &stage2::TERMS;
+    const COLUMNS: &'static [&'static str] = &stage2::COLUMNS;
+
+    fn open(data: &PrepData, config: &TrainConfig, device: &Device) -> Result<Self> {
+        let models = hand_model_of(data, config)?;
+        let mano = |m: &pipeline::hand::ManoModel| {
+            crate::learn::mano::Mano::new(m, pipeline::hand::SMPLX_FINGERTIPS, device).map_err(RunError::Config)
+        };
+        let mano = [mano(&models.left)?, mano(&models.right)?];
+        Stage2::new(
+            config.stage2.clone(),
+            &data.embedding,
+            data.embedding_dim,
+            mano,
+            data.manifest.config.contact_sigma,
+            device,
+        )
+        .map_err(RunError::Config)
+    }
+
+    fn widths(&self) -> (usize, usize) {
+        (stage2::TARGET, self.condition_width())
+    }
+
+    fn loss(
+        &self,
+        model: &Denoiser,
+        windows: &[Window],
+        data: &PrepData,
+        schedule: &Schedule,
+        t: &[usize],
+        augment: Option<&mut SplitMix64>,
+        step: u64,
+        config: &TrainConfig,
+        device: &Device,
+    ) -> (Tensor<1>, Vec<Tensor<1>>) {
+        let contexts = stage2::contexts(data, windows);
+        let batch = self.batch(windows, &contexts, device);
+        let [b, l, _] = batch.z.dims();
+        let keep = match augment {
+            Some(rng) => stage2::masking(rng, b, l, self.config.mask_sample, self.config.mask_frame),
+            None => vec![1.0; b * l],
+        };
+        let keep = Tensor::<2>::from_data(burn::tensor::TensorData::new(keep, [b, l]), device);
+        let noise = Tensor::<3>::random(batch.z.dims(), Distribution::Normal(0.0, 1.0), device);
+        let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, stage2::TARGET);
+        let z_t = schedule.q_sample(batch.z.clone(), t, noise) * frame_mask;
+        let condition = self.condition(&z_t, &batch, &keep);
+        let z_hat = model.forward(z_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
+        let penetration = step >= self.config.pen_start_step(config.steps);
+        let loss = self.loss(z_hat, &batch, penetration);
+        (loss.total, loss.terms)
+    }
+}
