@@ -1,7 +1,7 @@
-"""One stage-1 training step in PyTorch, the same model and work as `train::run::stage1_step`
+"""One stage-1 training step in PyTorch, the same model and work as `train::run::train_step`
 (train/benches/step.rs), for the flex-vs-PyTorch ratio that scripts/bench_train.sh prints.
 
-The model is the MDM-style denoiser of TRAINING.md (as train/src/model.rs builds it):
+The model is the MDM-style denoiser of TRAINING.md (as train/src/learn/model.rs builds it):
 input Linear, condition MLP (Linear, SiLU, Linear) added to the frame tokens, the timestep
 token pe[t] -> Linear -> SiLU -> Linear prepended, sinusoidal positions, dropout, a post-norm
 nn.TransformerEncoder (GELU) with a key padding mask, output Linear on the frames. The step:

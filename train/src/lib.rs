@@ -13,8 +13,9 @@
 //! view/     looking at it: a sequence as MCAP for Foxglove, one frame as a PNG
 //! ```
 //!
-//! [`eval`] and [`view`] use [`sample`], [`run`], [`learn`] and [`data`]; [`sample`] uses
-//! [`run`] (to open a trained run), [`learn`] and [`data`]; nothing imports upwards.
+//! [`eval`] uses [`sample`], [`run`], [`learn`] and [`data`]; [`view`] uses [`sample`],
+//! [`run`] and [`data`]; [`sample`] uses [`run`] (to open a trained run), [`learn`] and
+//! [`data`]; nothing imports upwards.
 
 pub mod data;
 pub mod eval;

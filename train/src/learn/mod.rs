@@ -1,5 +1,6 @@
-//! The learning core: what a stage is and how it learns, with no loop around it. `learn/`
-//! may import [`crate::data`], `pipeline` and `schemas`; the training loop ([`crate::run`]),
+//! The learning core: the two stages' batches, conditions and losses and the parts they
+//! share, with no loop around them (the loop sees a stage through `run::Stage`). `learn/`
+//! may import [`crate::data`], `pipeline` and `schemas`; the training loop (`run/`),
 //! inference, metrics and viewing build on it, never the other way round.
 //!
 //! - [`diffusion`]: MDM's cosine schedule, forward process, posterior, respacing and

@@ -138,8 +138,6 @@ pub fn parse(path: &Path, text: &str, objects: &[(String, String)]) -> Result<Tr
     Ok(Trajectory { dataset, object, fps, hands, id, poses })
 }
 
-/// Reads a trajectory file into a sampler input: ψ as prep computes it, the model's mean
-/// shape (zero betas, its own template) for the hands.
 /// The BPS of every pose as prep computes it: `basis` (512 × 3, as the data stores it)
 /// about the minimum enclosing sphere of the object posed at each articulation, each
 /// frame's search hinted by the previous frame's. Lazy: one frame is held at a time.
@@ -161,6 +159,8 @@ pub fn bps_frames<'a>(
     })
 }
 
+/// Reads a trajectory file into a sampler input: ψ as prep computes it, the model's mean
+/// shape (zero betas, its own template) for the hands.
 pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
     let text = std::fs::read(path).map_err(|source| DataError::Io { path: path.to_owned(), source })?;
     let text = String::from_utf8(text)
