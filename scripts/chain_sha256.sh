@@ -3,9 +3,12 @@
 # eval, view) into one folder and prints the sha256 of everything it wrote that must not
 # change when code moves: the prep shards and tables, the loss columns of both runs'
 # metrics.parquet (wall time and steps/s are left out: they are clocks), the generated
-# shards, `eval --format json`, and the MCAP and PNG of `view`. Two commits that print the
-# same lines behave the same on this CPU model (training bits are the same only on one CPU
-# model: flex picks its SIMD kernels at run time).
+# shards, `eval --format json`, the MCAP and PNG of `view`, and both runs' weights
+# (`model.safetensors`). Two commits that print the same lines behave the same on this CPU
+# model (training bits are the same only on one CPU model: flex picks its SIMD kernels at
+# run time). Up to commit 4464bd7 the weights' bytes and the generated shards (which record
+# the model's sha256, then of `model.bpk` with burn's per-process random parameter ids)
+# changed from one training process to the next; compare those lines only from later commits.
 #
 #   scripts/chain_sha256.sh                 # builds and runs this checkout
 #   BIN=/path/to/manidext scripts/chain_sha256.sh   # another build (e.g. an older commit)
@@ -44,5 +47,6 @@ cd "$W"
 {
     find sample -type f -name '*.parquet' | sort
     find generated generated-gt -type f -name '*.parquet' | sort
+    find run1 run2 -type f -name model.safetensors | sort
     echo run1-losses.csv run2-losses.csv eval.json eval-gt.json view.mcap view.png view-generated.mcap | tr ' ' '\n'
 } | xargs sha256sum

@@ -82,6 +82,12 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
     }
     assert_eq!(tables[0].lines().filter(|l| !l.is_empty()).count(), 5, "a header and four steps: {}", tables[0]);
     assert_eq!(tables[0], tables[1]);
+    // the same weights are the same bytes in every process (burn's metadata map and random
+    // parameter ids are kept out of model.safetensors), so its sha256 names the weights
+    let weights = |threads: &str| {
+        std::fs::read(dir.join(format!("run-{threads}/checkpoints/step-0000004/model.safetensors"))).unwrap()
+    };
+    assert!(weights("1") == weights("2"), "model.safetensors differs between two runs of the same training");
     // stage 2 with its sample config (ManiDext, tiny), two steps
     let run = dir.join("run-stage2");
     let out = manidext(

@@ -66,6 +66,8 @@ pub(super) fn save_checkpoint(
     let mut safetensors = SafetensorsStore::from_bytes(None);
     model.save_into(&mut safetensors).map_err(|e| bad(&tmp, format!("model.safetensors: {e:?}")))?;
     let safetensor_bytes = safetensors.get_bytes().map_err(|e| bad(&tmp, format!("model.safetensors: {e:?}")))?;
+    let safetensor_bytes =
+        canonical_safetensors(&safetensor_bytes).map_err(|e| bad(&tmp, format!("model.safetensors: {e}")))?;
     let mut files = Vec::new();
     for (name, bytes) in
         [("model.bpk", &model_bytes), ("optim.bpk", &optim_bytes), ("model.safetensors", &safetensor_bytes)]
@@ -88,6 +90,36 @@ pub(super) fn save_checkpoint(
     std::fs::rename(&tmp, &final_dir).map_err(io(&final_dir))?;
     write_metrics(&run.join(METRICS), metrics)?;
     Ok(final_dir)
+}
+
+/// A safetensors file with its JSON header written in one order: burn fills
+/// `__metadata__` from a `HashMap`, so the same weights came out as different bytes in
+/// different processes. The header's keys are sorted (tensor entries keep their offsets, so
+/// the data section is untouched) and padded with spaces to a multiple of 8 bytes, as the
+/// safetensors crate writes it. Same weights, same bytes: `model.safetensors`'s sha256 is
+/// the checkpoint's [`TrainedRun::model_sha256`].
+pub fn canonical_safetensors(bytes: &[u8]) -> std::result::Result<Vec<u8>, String> {
+    use std::collections::BTreeMap;
+    let n = bytes.get(..8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes"))).ok_or("no header length")?;
+    let end = usize::try_from(n)
+        .ok()
+        .and_then(|n| n.checked_add(8))
+        .filter(|&e| e <= bytes.len())
+        .ok_or("header length past the end")?;
+    let mut header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..end]).map_err(|e| format!("header: {e}"))?;
+    if let Some(metadata) = header.get_mut("__metadata__") {
+        let sorted: BTreeMap<String, serde_json::Value> =
+            serde_json::from_value(metadata.take()).map_err(|e| format!("__metadata__: {e}"))?;
+        *metadata = serde_json::to_value(sorted).expect("a map of JSON values serialises");
+    }
+    let mut text = serde_json::to_vec(&header).expect("a map of JSON values serialises");
+    text.resize(text.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - end);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[end..]);
+    Ok(out)
 }
 
 /// Every complete checkpoint (a `state.json` that parses), by step.
@@ -177,7 +209,9 @@ pub struct TrainedRun {
     pub record: RunRecord,
     pub checkpoint: PathBuf,
     pub step: u64,
-    /// sha256 of the checkpoint's `model.bpk`.
+    /// sha256 of the checkpoint's `model.safetensors`: the weights, the same for the same
+    /// weights in every process ([`canonical_safetensors`]; `model.bpk` also holds burn's
+    /// parameter ids, which are drawn at random per process).
     pub model_sha256: String,
     pub model: Denoiser,
 }
@@ -198,9 +232,57 @@ pub fn open_trained<S: Stage>(dir: &Path, data: &PrepData, device: &Device) -> R
     let (input, condition) = stage.widths();
     let model = record.config.denoiser(input, condition).init(device).map_err(RunError::Config)?;
     let (state, model, _) = load_checkpoint(&checkpoint, &record, model)?;
-    let model_sha256 = state.files.iter().find(|(n, _)| n == "model.bpk").map(|(_, h)| h.clone()).unwrap_or_default();
+    let model_sha256 =
+        state.files.iter().find(|(n, _)| n == "model.safetensors").map(|(_, h)| h.clone()).unwrap_or_default();
     Ok((
         TrainedRun { dir: dir.to_owned(), record, checkpoint, step: state.step, model_sha256, model: model.valid() },
         stage,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::canonical_safetensors;
+
+    fn file(header: &str, data: &[u8]) -> Vec<u8> {
+        let mut out = (header.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(header.as_bytes());
+        out.extend_from_slice(data);
+        out
+    }
+
+    #[test]
+    fn the_same_header_in_any_key_order_gives_the_same_bytes() {
+        let data = [1u8, 2, 3, 4, 5, 6, 7, 8];
+        let tensor = r#""w":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}"#;
+        let a = file(
+            &format!(r#"{{"__metadata__":{{"format":"safetensors","version":"0.22.1","producer":"burn"}},{tensor}}}"#),
+            &data,
+        );
+        let b = file(
+            &format!(r#"{{{tensor},"__metadata__":{{"producer":"burn","format":"safetensors","version":"0.22.1"}}}}"#),
+            &data,
+        );
+        assert_ne!(a, b);
+        let (ca, cb) = (canonical_safetensors(&a).unwrap(), canonical_safetensors(&b).unwrap());
+        assert_eq!(ca, cb);
+        // the header is padded to 8 bytes and still says where the data is
+        let n = u64::from_le_bytes(ca[..8].try_into().unwrap()) as usize;
+        assert_eq!(n % 8, 0);
+        assert_eq!(&ca[8 + n..], &data);
+        let header: serde_json::Value = serde_json::from_slice(&ca[8..8 + n]).unwrap();
+        assert_eq!(header["w"]["data_offsets"], serde_json::json!([0, 8]));
+        assert_eq!(header["__metadata__"]["producer"], "burn");
+        // a canonical file is its own canonical form
+        assert_eq!(canonical_safetensors(&ca).unwrap(), ca);
+    }
+
+    #[test]
+    fn a_damaged_header_is_an_error() {
+        assert!(canonical_safetensors(b"\x01").is_err());
+        assert!(canonical_safetensors(&file("{not json", b"")).is_err());
+        let mut long = file("{}", b"");
+        long[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(canonical_safetensors(&long).is_err());
+    }
 }
