@@ -336,6 +336,9 @@ fn stored_columns_rebuild_from_the_output_alone_and_match_independent_values() {
         .iter()
         .map(|k| (k.key.clone(), k.value.clone().unwrap_or_default()))
         .collect();
+    // A change detector, not an independent fact: the reference hash is the one a Rust prep
+    // recorded when data/make_output_reference.py last ran, so this fails when the embedding
+    // changes at all (rerun the script then). The independent check is the BCE below.
     assert_eq!(
         kv["manidext.embedding_hash"],
         embedding_ref["embedding_hash"].as_str().unwrap(),

@@ -1,6 +1,7 @@
 //! `manidext train stage1` end to end: a prep of the sample, then a few steps at one and at
 //! two threads; the loss columns of `metrics.parquet` are bitwise the same, and `manidext
-//! sql --data RUN` reads them; then two steps of `manidext train stage2`, `manidext sample`
+//! sql --data RUN` reads them; then two steps of `manidext train stage2` at two threads and
+//! at one (the same losses and weights), `manidext sample`
 //! and `manidext eval` of both runs, and SQL over the generated and the real frames.
 
 use std::path::{Path, PathBuf};
@@ -88,27 +89,46 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
         std::fs::read(dir.join(format!("run-{threads}/checkpoints/step-0000004/model.safetensors"))).unwrap()
     };
     assert!(weights("1") == weights("2"), "model.safetensors differs between two runs of the same training");
-    // stage 2 with its sample config (ManiDext, tiny), two steps
-    let run = dir.join("run-stage2");
-    let out = manidext(
-        &["train", "stage2", "--data", data.to_str().unwrap(), "--run", run.to_str().unwrap(), "--steps", "2"],
-        "2",
+    // stage 2 with its sample config (ManiDext, tiny), two steps, at two threads and at one:
+    // its penetration search runs per hand on rayon, and its losses and weights are the same
+    let stage2 = |threads: &str| -> (PathBuf, String) {
+        let run = dir.join(format!("run-stage2-{threads}"));
+        let out = manidext(
+            &["train", "stage2", "--data", data.to_str().unwrap(), "--run", run.to_str().unwrap(), "--steps", "2"],
+            threads,
+        );
+        assert!(out.status.success());
+        assert!(String::from_utf8_lossy(&out.stdout).contains("stage 2 finished at step 2"));
+        let sql = manidext(
+            &[
+                "sql",
+                "--data",
+                run.to_str().unwrap(),
+                "--format",
+                "csv",
+                "SELECT step, loss_data, loss_joints, loss_velocity, loss_attraction, loss_consistency, loss_penetration, gradient_norm FROM metrics ORDER BY step",
+            ],
+            "2",
+        );
+        assert!(sql.status.success());
+        (run, String::from_utf8(sql.stdout).unwrap())
+    };
+    let (run, losses2) = stage2("2");
+    let (run_one, losses1) = stage2("1");
+    assert_eq!(losses2, losses1, "stage 2's losses at two threads and at one");
+    let weights2 = std::fs::read(run.join("checkpoints/step-0000002/model.safetensors")).unwrap();
+    assert!(weights2 == std::fs::read(run_one.join("checkpoints/step-0000002/model.safetensors")).unwrap());
+    let penetration: Vec<f64> = losses2
+        .lines()
+        .skip(1)
+        .filter(|l| !l.is_empty())
+        .map(|l| l.split(',').nth(6).unwrap().parse().unwrap())
+        .collect();
+    assert!(
+        penetration[penetration.len() - 1] > 0.0,
+        "the compared steps include the penetration search: {penetration:?}"
     );
-    assert!(out.status.success());
-    assert!(String::from_utf8_lossy(&out.stdout).contains("stage 2 finished at step 2"));
-    let sql = manidext(
-        &[
-            "sql",
-            "--data",
-            run.to_str().unwrap(),
-            "--format",
-            "csv",
-            "SELECT step, loss_data, loss_joints, loss_velocity, loss_attraction, loss_consistency, loss_penetration FROM metrics ORDER BY step",
-        ],
-        "2",
-    );
-    assert!(sql.status.success());
-    assert_eq!(String::from_utf8_lossy(&sql.stdout).lines().filter(|l| !l.is_empty()).count(), 3);
+    assert_eq!(losses2.lines().filter(|l| !l.is_empty()).count(), 3);
     // sample both stages (4 respaced steps, two samples) and evaluate
     let generated = dir.join("generated");
     let run1 = dir.join("run-1");

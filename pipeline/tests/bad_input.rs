@@ -197,14 +197,16 @@ fn patch_sizes(zip: &[u8], size: impl Fn(u32) -> u32) -> Vec<u8> {
 fn zip_members_with_wrong_sizes() {
     for file in ["npz/stored.npz", "npz/deflated.npz", "torch/torch_layout.pt"] {
         let good = bytes(file);
-        for (label, change) in [
-            ("bomb", Box::new(|_: u32| 0x7fff_ffffu32) as Box<dyn Fn(u32) -> u32>),
-            ("short", Box::new(|s| s - 1)),
-            ("long", Box::new(|s| s + 1)),
+        // each lie is refused for what it is: a size the member cannot have, named with it
+        for (label, change, says) in [
+            ("bomb", Box::new(|_: u32| 0x7fff_ffffu32) as Box<dyn Fn(u32) -> u32>, "declares 2147483647 bytes"),
+            ("short", Box::new(|s| s - 1), "larger than its declared uncompressed size"),
+            ("long", Box::new(|s| s + 1), "declares"),
         ] {
             let bad = patch_sizes(&good, change);
             let err = formats::read(&bad, &PickleOptions::default());
-            assert!(err.is_err(), "{file} {label} accepted");
+            let err = err.err().unwrap_or_else(|| panic!("{file} {label} accepted")).to_string();
+            assert!(err.contains("member ") && err.contains(says), "{file} {label}: {err}");
         }
     }
     // A zip with no data.pkl is an npz; with a data.pkl but missing storage it fails cleanly.

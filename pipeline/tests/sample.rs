@@ -312,18 +312,37 @@ fn hoi4d_sample_matches_the_recorded_positions() {
     }
 }
 
+/// Prep's clipping rule (`stages::clip`, METHOD.md §2) on the sample script's own distances
+/// (scipy's cKDTree, hand vertices to object vertices, per frame and hand) gives the contact
+/// range the script found, for every sequence of the three datasets; each sequence has
+/// silent frames at both ends, so a clip that kept everything would fail. (The end-to-end
+/// clip of a prep run is checked against the same facts in `tests/prep.rs`.)
 #[test]
-fn every_sequence_has_silent_frames_and_contact() {
+fn prep_clips_every_sample_sequence_to_the_contact_the_script_found() {
+    use pipeline::stages::clip::clip_range;
     let facts = facts();
+    let mut checked = 0;
     for dataset in ["arctic", "grab", "hoi4d"] {
         for seq in facts[dataset].as_array().unwrap() {
-            let frames = seq["frames"].as_u64().unwrap();
-            let (first, last) = (seq["first_contact"].as_u64().unwrap(), seq["last_contact"].as_u64().unwrap());
-            assert!(first > 0 && last + 1 < frames && first < last, "{dataset}: contact {first}..{last} of {frames}");
-            for d in seq["min_distance"].as_object().unwrap().values() {
-                let d = f64s(d);
-                assert!(d.iter().all(|&x| x > 0.0));
-            }
+            let frames = seq["frames"].as_u64().unwrap() as usize;
+            let (first, last) =
+                (seq["first_contact"].as_u64().unwrap() as usize, seq["last_contact"].as_u64().unwrap() as usize);
+            assert!(
+                first > 0 && last + 1 < frames,
+                "{dataset}: contact {first}..={last} of {frames} leaves no silent end"
+            );
+            let side = |name: &str| -> Vec<f64> {
+                seq["min_distance"].get(name).map_or_else(|| vec![f64::INFINITY; frames], f64s)
+            };
+            let (left, right) = (side("left"), side("right"));
+            assert_eq!((left.len(), right.len()), (frames, frames), "{dataset}");
+            let distances: Vec<[f64; 2]> = left.iter().zip(&right).map(|(&l, &r)| [l, r]).collect();
+            assert_eq!(clip_range(&distances, 0.005, 0), Some(first..last + 1), "{dataset} {}", seq["object"]);
+            assert_eq!(clip_range(&distances, 0.005, 2), Some(first - 2..(last + 3).min(frames)), "{dataset} margin");
+            let in_contact = distances.iter().filter(|d| d[0] < 0.005 || d[1] < 0.005).count();
+            assert_eq!(in_contact as u64, seq["contact_frames"].as_u64().unwrap(), "{dataset}");
+            checked += 1;
         }
     }
+    assert_eq!(checked, 9);
 }

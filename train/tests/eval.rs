@@ -281,7 +281,9 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
     for pair in summary.chunks(2) {
         let [(d1, m1, _, truth), (d2, m2, _, generated)] = pair else { panic!("pairs: {summary:?}") };
         assert_eq!((d1, m1.as_str(), m2.as_str()), (d2, "ground truth", "generated"));
-        assert_eq!(generated.v_mpvpe().unwrap_or(0.0), 0.0, "{d1}");
+        // the same hands: no vertex error where there are contact vertices, none measured elsewhere
+        let want = if generated.mpvpe_vertices > 0 { Some(0.0) } else { None };
+        assert_eq!(generated.v_mpvpe(), want, "{d1}");
         assert_eq!(generated.pen(), truth.pen(), "{d1}: Pen of the data's own hands");
         assert_eq!(generated.v_contact(), truth.v_contact());
         assert_eq!(generated.penetration_rate(), truth.penetration_rate());
@@ -294,7 +296,34 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
     assert!(summary.iter().any(|(_, _, _, s)| s.mpvpe_vertices > 0), "some vertices are in contact");
     // eval.parquet is written and read back
     train::eval::write_scores(&dir.join("eval.parquet"), &rows).unwrap();
-    assert!(dir.join("eval.parquet").is_file());
+    {
+        use arrow_array::{Float64Array, StringArray, UInt64Array};
+        let file = std::fs::File::open(dir.join("eval.parquet")).unwrap();
+        let reader =
+            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+        let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
+        let (mut ids, mut methods, mut frames, mut pen, mut mpvpe) = (vec![], vec![], vec![], vec![], vec![]);
+        for batch in &batches {
+            let col =
+                |name: &str| batch.column_by_name(name).unwrap_or_else(|| panic!("eval.parquet has no {name}")).clone();
+            let (i, m) = (col("sequence_id"), col("method"));
+            let (i, m) =
+                (i.as_any().downcast_ref::<StringArray>().unwrap(), m.as_any().downcast_ref::<StringArray>().unwrap());
+            ids.extend(i.iter().map(|v| v.unwrap().to_owned()));
+            methods.extend(m.iter().map(|v| v.unwrap().to_owned()));
+            frames.extend(col("frames").as_any().downcast_ref::<UInt64Array>().unwrap().values().iter().copied());
+            pen.extend(col("pen_cm3").as_any().downcast_ref::<Float64Array>().unwrap().values().iter().copied());
+            let v = col("v_mpvpe_cm");
+            mpvpe.extend(v.as_any().downcast_ref::<Float64Array>().unwrap().iter());
+        }
+        assert_eq!(ids.len(), rows.len());
+        for (i, r) in rows.iter().enumerate() {
+            assert_eq!((ids[i].as_str(), methods[i].as_str()), (r.sequence_id.as_str(), r.method.as_str()));
+            assert_eq!(frames[i], r.score.frames);
+            assert_eq!(pen[i], r.score.pen(), "{}", r.sequence_id);
+            assert_eq!(mpvpe[i], r.score.v_mpvpe(), "{}: V-MPVPE, null where none was measured", r.sequence_id);
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
