@@ -310,16 +310,9 @@ fn bad_sequences_stop_the_run_or_are_skipped_with_keep_going() {
     let stop = run(&["prep", "--config", cfg.to_str().unwrap()]);
     assert!(!stop.status.success());
     let err = String::from_utf8_lossy(&stop.stderr);
-    // the run stops at a bad sequence's file, never at the good one's (box_use_01)
-    let bad_files = [
-        "box_use_02.object.npy",
-        "box_use_03.object.npy",
-        "box_use_04.object.npy",
-        "box_use_04.mano.npy",
-        "box_use_05.mano.npy",
-        "teapot_use_01",
-    ];
-    assert!(bad_files.iter().any(|f| err.contains(f)), "{err}");
+    // the run stops at the first bad sequence in id order (the writer reports in that order
+    // whatever --jobs), the truncated box_use_02, never at the good box_use_01
+    assert!(err.contains("box_use_02.object.npy"), "{err}");
     assert!(!err.contains("box_use_01."), "{err}");
     assert!(!out_dir.join("manifest.json").exists());
     let partials = walk(&out_dir).into_iter().filter(|p| p.extension().is_some_and(|e| e == "partial")).count();

@@ -118,6 +118,7 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
     assert_eq!(losses2, losses1, "stage 2's losses at two threads and at one");
     let weights2 = std::fs::read(run.join("checkpoints/step-0000002/model.safetensors")).unwrap();
     assert!(weights2 == std::fs::read(run_one.join("checkpoints/step-0000002/model.safetensors")).unwrap());
+    assert_eq!(losses2.lines().filter(|l| !l.is_empty()).count(), 3);
     let penetration: Vec<f64> = losses2
         .lines()
         .skip(1)
@@ -128,7 +129,6 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
         penetration[penetration.len() - 1] > 0.0,
         "the compared steps include the penetration search: {penetration:?}"
     );
-    assert_eq!(losses2.lines().filter(|l| !l.is_empty()).count(), 3);
     // sample both stages (4 respaced steps, two samples) and evaluate
     let generated = dir.join("generated");
     let run1 = dir.join("run-1");

@@ -199,7 +199,7 @@ fn zip_members_with_wrong_sizes() {
         let good = bytes(file);
         // each lie is refused for what it is: a size the member cannot have, named with it
         for (label, change, says) in [
-            ("bomb", Box::new(|_: u32| 0x7fff_ffffu32) as Box<dyn Fn(u32) -> u32>, "declares 2147483647 bytes"),
+            ("bomb", Box::new(|_: u32| 0x7fff_ffffu32) as Box<dyn Fn(u32) -> u32>, "declares 2147483647 bytes from"),
             ("short", Box::new(|s| s - 1), "larger than its declared uncompressed size"),
             ("long", Box::new(|s| s + 1), "declares"),
         ] {
