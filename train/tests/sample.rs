@@ -1,6 +1,6 @@
 //! Two-stage sampling (METHOD.md §6): determinism per seed, independence of the samples
 //! drawn beside each other, the residual from the sampled maps (not the ground truth),
-//! stitched windows, trajectory files, and the refusals.
+//! the windows' inpainting and crossfade and one denoising chain on oracles, trajectory files, and the refusals.
 
 mod common;
 
@@ -8,7 +8,7 @@ use schemas::tables::frames;
 use std::path::Path;
 use std::sync::Mutex;
 use train::data::{PrepData, Values};
-use train::sample::{SampleOptions, Sampler, SequenceInput, stitch, window_plan};
+use train::sample::{SampleOptions, Sampler, SequenceInput, over_windows, stitch, window_plan};
 
 /// The device generator is shared by this binary's tests: one sampler at a time.
 static DEVICE: Mutex<()> = Mutex::new(());
@@ -159,28 +159,156 @@ fn windows_overlap_and_stitch_without_a_jump() {
     assert!((hard[12 * width] - hard[11 * width]).abs() > 0.9);
 }
 
+fn values(t: burn::tensor::Tensor<3>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
 #[test]
-fn a_long_sequence_is_sampled_in_stitched_windows() {
-    let _one = DEVICE.lock().unwrap_or_else(|e| e.into_inner());
-    let (r1, r2) = common::runs();
-    let data = data();
-    let input = input(&data, "arctic");
-    let sampler = Sampler::open(r1, r2, &data, &device(), options(1, 1, false)).unwrap();
-    let plan = window_plan(input.frames, 16, 4);
-    assert!(plan.len() >= 3, "{} frames in {} windows", input.frames, plan.len());
-    let (s, _) = sampler.sample(&input).unwrap();
-    // seams are no larger than the largest frame-to-frame change inside the windows
-    let step = |f: usize| -> f32 {
-        (0..198)
-            .map(|k| (s[0].hand[f * 198 + k] - s[0].hand[(f - 1) * 198 + k]).abs())
-            .filter(|x| !x.is_nan())
-            .fold(0.0, f32::max)
-    };
-    let seams: Vec<usize> = plan.iter().skip(1).flat_map(|&(start, known)| [start, start + known]).collect();
-    let inner = (1..input.frames).filter(|f| !seams.contains(f)).map(step).fold(0.0, f32::max);
-    for &f in &seams {
-        assert!(step(f) <= inner * 1.5 + 1e-3, "seam at {f}: {} vs {inner} inside", step(f));
+fn windows_are_inpainted_from_the_stitched_frames_and_crossfaded_exactly() {
+    let device = train::learn::device::open("flex").unwrap();
+    // an oracle for window k of sample j: every frame and channel c holds 10^k·(j+1) + c
+    let value = |k: usize, j: usize, c: usize| 10f32.powi(k as i32) * (j + 1) as f32 + c as f32;
+    let (width, samples, length) = (2, 2, 6);
+    for (frames, overlap) in [(10, 2), (9, 2), (5, 2)] {
+        let plan = window_plan(frames, length, overlap);
+        let mut seen = Vec::new();
+        let out = over_windows(frames, length, overlap, samples, width, &device, &mut |k, start, known| {
+            seen.push((k, start, known.map(|(x0, mask)| (values(x0), values(mask)))));
+            (0..samples * length * width).map(|i| value(k, i / (length * width), i % width)).collect()
+        });
+        assert_eq!(
+            seen.iter().map(|s| (s.0, s.1)).collect::<Vec<_>>(),
+            plan.iter().enumerate().map(|(k, p)| (k, p.0)).collect::<Vec<_>>()
+        );
+        for (k, &(start, known)) in plan.iter().enumerate() {
+            let given = &seen[k].2;
+            assert_eq!(given.is_some(), known > 0, "{frames} frames, window {k}");
+            if let Some((x0, mask)) = given {
+                // the frames it shares hold the previous window's values (the only one
+                // before it here), the rest is free
+                for j in 0..samples {
+                    for f in 0..length {
+                        for c in 0..width {
+                            let at = (j * length + f) * width + c;
+                            let (want_x0, want_mask) = if f < known { (value(k - 1, j, c), 1.0) } else { (0.0, 0.0) };
+                            assert_eq!((x0[at], mask[at]), (want_x0, want_mask), "window {k}: sample {j} frame {f}");
+                        }
+                    }
+                }
+            }
+            let _ = start;
+        }
+        // the stitched frames: window 0 alone, then over the shared frames a linear
+        // crossfade with weight (f+1)/(known+1) on the new window, then the new window alone
+        for j in 0..samples {
+            for f in 0..frames {
+                for c in 0..width {
+                    let mut want = f64::from(value(0, j, c));
+                    for (k, &(start, known)) in plan.iter().enumerate().skip(1) {
+                        if f >= start {
+                            let a = if f < start + known { (f - start + 1) as f64 / (known + 1) as f64 } else { 1.0 };
+                            want = (1.0 - a) * want + a * f64::from(value(k, j, c));
+                        }
+                    }
+                    let got = f64::from(out[j][f * width + c]);
+                    assert!(
+                        (got - want).abs() <= 1e-5 * want.abs(),
+                        "{frames} frames: sample {j} frame {f} channel {c}: {got} vs {want}"
+                    );
+                }
+            }
+        }
     }
+    // the plans the cases above walk through
+    assert_eq!(window_plan(10, 6, 2), vec![(0, 0), (4, 2)]);
+    assert_eq!(window_plan(9, 6, 2), vec![(0, 0), (3, 3)]);
+    assert_eq!(window_plan(5, 6, 2), vec![(0, 0)]);
+}
+
+/// The cosine schedule's ᾱ at base step i of `t` (DDPM's `betas_for_alpha_bar` product),
+/// computed here from the formula.
+fn alpha_bar_at(i: usize, t: usize) -> f64 {
+    let f = |s: f64| ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+    (0..=i).map(|k| 1.0 - (1.0 - f((k + 1) as f64 / t as f64) / f(k as f64 / t as f64)).min(0.999)).product()
+}
+
+#[test]
+fn one_denoising_chain_is_the_posterior_of_the_prediction_with_inpainting_and_padding() {
+    use burn::tensor::{Bool, Tensor, TensorData};
+    let device = train::learn::device::open("flex").unwrap();
+    let schedule = train::learn::diffusion::Schedule::cosine(1000).respaced(2).unwrap();
+    assert_eq!(schedule.timesteps, vec![0, 999]);
+    let (s, l, w) = (2, 3, 2);
+    let n = s * l * w;
+    let tensor = |v: Vec<f64>| {
+        Tensor::<3>::from_data(TensorData::new(v.iter().map(|&x| x as f32).collect::<Vec<f32>>(), [s, l, w]), &device)
+    };
+    // noise(k, purpose): a fixed pattern per (k, purpose)
+    let eps = |k: usize, purpose: u64| -> Vec<f64> {
+        (0..n).map(|i| ((i as f64 + 1.0) * (k as f64 + 2.0) * (purpose as f64 + 3.0)).sin()).collect()
+    };
+    // sample 1's last frame is padding; frame 0 of both is known
+    let valid =
+        Tensor::<2, Bool>::from_data(TensorData::new(vec![true, true, true, true, true, false], [s, l]), &device);
+    let frame_valid = |i: usize| !(i / (l * w) == 1 && (i / w) % l == 2);
+    let is_known = |i: usize| (i / w) % l == 0;
+    let known_x0: Vec<f64> = (0..n).map(|i| if is_known(i) { 0.5 + i as f64 * 0.1 } else { 0.0 }).collect();
+    let mask: Vec<f64> = (0..n).map(|i| f64::from(u8::from(is_known(i)))).collect();
+    // the oracle's x̂0 does not depend on its input; post adds 1
+    let oracle: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).cos()).collect();
+    let calls = std::cell::RefCell::new(Vec::new());
+    let conditions = std::cell::RefCell::new(Vec::new());
+    let out = train::sample::denoise(
+        &|x, t, c| {
+            calls.borrow_mut().push((values(x), t.to_vec()));
+            conditions.borrow_mut().push(values(c));
+            tensor(oracle.clone())
+        },
+        &schedule,
+        [s, l, w],
+        &valid,
+        Some((tensor(known_x0.clone()), tensor(mask.clone()))),
+        &mut |x| x.clone() * 2.0,
+        &|x0| x0 + 1.0,
+        &|k, purpose| tensor(eps(k, purpose)),
+    );
+    // by hand: ᾱ of the kept steps 0 and 999, β' from consecutive ᾱ
+    let (a0, a1) = (alpha_bar_at(0, 1000), alpha_bar_at(999, 1000));
+    let beta1 = 1.0 - a1 / a0;
+    let coef1 = beta1 * a0.sqrt() / (1.0 - a1);
+    let coef2 = (1.0 - a0) * (1.0 - beta1).sqrt() / (1.0 - a1);
+    let sigma1 = (beta1 * (1.0 - a0) / (1.0 - a1)).sqrt();
+    let inpaint = |x: &[f64], k: usize, a: f64| -> Vec<f64> {
+        let e = eps(k, 1);
+        (0..n).map(|i| if is_known(i) { a.sqrt() * known_x0[i] + (1.0 - a).sqrt() * e[i] } else { x[i] }).collect()
+    };
+    let pad = |x: Vec<f64>| -> Vec<f64> {
+        x.iter().enumerate().map(|(i, v)| if frame_valid(i) { *v } else { 0.0 }).collect()
+    };
+    let x2 = pad(eps(2, 0));
+    let x2 = inpaint(&x2, 1, a1);
+    let e1 = eps(1, 2);
+    let x1 = pad((0..n).map(|i| coef1 * (oracle[i] + 1.0) + coef2 * x2[i] + sigma1 * e1[i]).collect());
+    let x1 = inpaint(&x1, 0, a0);
+    // at step 0 the posterior mean is x̂0 itself (β'_0 = 1 − ᾱ_0, ᾱ_prev = 1) and no noise
+    let x0 = pad(oracle.iter().map(|o| o + 1.0).collect());
+    let calls = calls.into_inner();
+    assert_eq!(
+        calls.iter().map(|c| c.1.clone()).collect::<Vec<_>>(),
+        vec![vec![999, 999], vec![0, 0]],
+        "the network sees the base steps"
+    );
+    let close = |got: &[f32], want: &[f64], what: &str| {
+        for (i, (g, e)) in got.iter().zip(want).enumerate() {
+            assert!((f64::from(*g) - e).abs() <= 2e-6 * (1.0 + e.abs()), "{what}[{i}]: {g} vs {e}");
+        }
+    };
+    close(&calls[0].0, &x2, "x_2, inpainted");
+    close(&calls[1].0, &x1, "x_1, inpainted");
+    let conditions = conditions.into_inner();
+    close(&conditions[0], &x2.iter().map(|x| 2.0 * x).collect::<Vec<_>>(), "the condition of x_2");
+    close(&conditions[1], &x1.iter().map(|x| 2.0 * x).collect::<Vec<_>>(), "the condition of x_1");
+    close(&values(out), &x0, "x_0");
 }
 
 #[test]

@@ -9,7 +9,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use common::prepared;
 use std::sync::Arc;
-use train::data::{self, PrepData, Window};
+use train::data::{self, PrepData, Values, Window};
 use train::learn::diffusion::{DIFFUSION_STEPS, Schedule};
 use train::learn::model::DenoiserConfig;
 use train::learn::stage1::{self, COLUMNS, CONDITION, Stage1, Stage1Weights};
@@ -112,6 +112,58 @@ fn padding_and_absent_hands_change_nothing_and_the_embedding_term_ignores_weak_c
         }
     }
     assert_eq!(a[l * width..], c[l * width..], "the other sample is untouched");
+}
+
+#[test]
+fn the_loss_is_the_masked_bce_and_embedding_error_over_their_own_counts_as_computed_here() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex();
+    device.seed(11);
+    let (dim, embedding) = (data.embedding_dim, &data.embedding);
+    let stage = Stage1::new(embedding, dim, &device);
+    // a GRAB clip (70 of 120 frames padded) and an HOI4D one (no left hand)
+    let w = windows(&data, &[("grab/s1/cylinder", 0), ("hoi4d/", 0)]);
+    let batch = stage.batch(&w, &device);
+    let (b, l, width) = (2, 120, stage.target_width());
+    let x0_hat = Tensor::<3>::random([b, l, width], Distribution::Normal(0.0, 2.0), &device);
+    let predicted: Vec<f64> =
+        x0_hat.clone().into_data().try_to_vec::<f32>().unwrap().into_iter().map(f64::from).collect();
+    let weights = Stage1Weights::new().with_contact(0.3).with_embedding(2.5);
+    let loss = stage.loss(x0_hat, &batch, &weights);
+    // by hand, from the windows' own columns: −(C ln σ(ℓ) + (1 − C) ln(1 − σ(ℓ))) over the
+    // points of valid frames and present hands; ‖Ê − E[nearest_vertex]‖² over those with C > 0.5
+    let (mut bce, mut points, mut squared, mut touches) = (0.0f64, 0usize, 0.0f64, 0usize);
+    let ln_sigmoid = |x: f64| -(1.0 + (-x).exp()).ln();
+    for (s, win) in w.iter().enumerate() {
+        let Values::F32(contact) = &win.columns["contact"].1 else { panic!() };
+        let Values::U16(nearest) = &win.columns["nearest_vertex"].1 else { panic!() };
+        let Values::Bool(present) = &win.columns["hand_present"].1 else { panic!() };
+        for f in (0..l).filter(|&f| win.valid[f]) {
+            for q in (0..1024).filter(|q| present[2 * f + q / 512]) {
+                let row = (s * l + f) * width;
+                let (logit, c) = (predicted[row + q], f64::from(contact[f * 1024 + q]));
+                bce -= c * ln_sigmoid(logit) + (1.0 - c) * ln_sigmoid(-logit);
+                points += 1;
+                if c > 0.5 {
+                    let id = nearest[f * 1024 + q] as usize;
+                    for k in 0..dim {
+                        let e = f64::from(embedding[id * dim + k]);
+                        squared += (predicted[row + 1024 + q * dim + k] - e).powi(2);
+                    }
+                    touches += 1;
+                }
+            }
+        }
+    }
+    assert_eq!((batch.points, batch.touches), (points as f64, touches as f64));
+    assert!(touches > 0 && touches < points);
+    let (contact, embedding_term) = (bce / points as f64, squared / touches as f64);
+    let close = |got: f64, want: f64, what: &str| {
+        assert!((got - want).abs() <= 1e-5 * want.abs(), "{what}: {got} vs {want} computed here");
+    };
+    close(scalar(loss.contact), contact, "BCE");
+    close(scalar(loss.embedding), embedding_term, "embedding term");
+    close(scalar(loss.total), 0.3 * contact + 2.5 * embedding_term, "λ-weighted total");
 }
 
 #[test]

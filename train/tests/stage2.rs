@@ -281,20 +281,21 @@ fn penetration_is_zero_away_from_a_box_positive_inside_it_and_a_step_pushes_the_
         let vertices = mano.forward(input.clone(), &shaped).vertices;
         let objects = Tensor::<2>::from_data(TensorData::new(grid(center, half), [512, 3]), &device);
         let (sum, count) = stage.penetration(&vertices, &objects, &mask, 1);
-        let loss = sum / count.clone().clamp_min(1.0);
-        (loss, count, input)
+        (sum, count, input)
     };
     // far away: nothing inside
-    let (loss, count, _) = pen(&rest, [centroid[0] + 1.0, centroid[1], centroid[2]], 0.02);
-    assert_eq!((scalar(loss), scalar(count)), (0.0, 0.0));
-    // a box through the hand's middle: points inside the hand, a positive loss
-    let (loss, count, input) = pen(&rest, centroid, 0.03);
-    let (before, inside) = (scalar(loss.clone()), scalar(count));
-    assert!(before > 0.0 && inside > 0.0, "loss {before}, {inside} points inside");
-    let gradient = values(input.grad(&loss.backward()).unwrap());
-    let stepped: Vec<f32> = rest.iter().zip(&gradient).map(|(x, g)| x - 0.05 * *g as f32).collect();
-    let (after, _, _) = pen(&stepped, centroid, 0.03);
-    let after = scalar(after);
+    let (sum, count, _) = pen(&rest, [centroid[0] + 1.0, centroid[1], centroid[2]], 0.02);
+    assert_eq!((scalar(sum), scalar(count)), (0.0, 0.0));
+    // a box through the hand's middle: points inside the hand, a positive depth
+    let (sum, count, input) = pen(&rest, centroid, 0.03);
+    let (before, inside) = (scalar(sum.clone()), scalar(count));
+    assert!(before > 0.0 && inside > 0.0, "depth {before}, {inside} points inside");
+    // a step down the gradient of the summed depth leaves less of the points inside
+    let gradient = values(input.grad(&sum.backward()).unwrap());
+    let stepped: Vec<f32> = rest.iter().zip(&gradient).map(|(x, g)| x - 0.5 * *g as f32).collect();
+    let (after, after_inside, _) = pen(&stepped, centroid, 0.03);
+    let (after, after_inside) = (scalar(after), scalar(after_inside));
+    println!("summed depth {before} → {after}, {inside} → {after_inside} points inside");
     assert!(after < before, "one gradient step: {before} → {after}");
 }
 
@@ -405,4 +406,216 @@ fn correspondences_from_the_true_maps_equal_the_shards() {
         }
     }
     assert!(frames_checked >= 10 && weighted > 0, "{frames_checked} hands, {weighted} weights > 0");
+}
+
+#[test]
+fn each_term_is_its_definition_computed_here_for_hands_moved_by_a_known_translation() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex();
+    let lambda = stage2::Stage2Weights {
+        data: 0.5,
+        joints: 2.0,
+        velocity: 3.0,
+        attraction: 0.25,
+        consistency: 4.0,
+        penetration: 1.0,
+    };
+    let stage = open(&data, Stage2Config { loss: lambda.clone(), ..Stage2Config::default() }, &device);
+    let models = hand_model_of(&data, &TrainConfig::default()).unwrap();
+    // GRAB: 50 of 120 frames valid; HOI4D: no left hand
+    let w = windows(&data, &[("grab/s1/cylinder", 0), ("hoi4d/", 0)]);
+    let batch = stage.batch(&w, &stage2::contexts(&data, &w), &device);
+    // ẑ: every hand of frame f moved by δ_f along x (its 99-vector's translation), so that
+    // every vertex and joint moves by exactly δ_f
+    let delta = |f: usize| 0.002 * (1 + f % 4) as f64;
+    let mut shift = vec![0f32; 2 * 120 * TARGET];
+    for row in 0..240 {
+        for h in 0..2 {
+            shift[row * TARGET + h * HAND] = delta(row % 120) as f32;
+        }
+    }
+    let z_hat = batch.z.clone() + Tensor::<3>::from_data(TensorData::new(shift, [2, 120, TARGET]), &device);
+    let loss = stage.loss(z_hat, &batch, false);
+    let got: Vec<f64> = loss.terms.iter().map(|t| scalar(t.clone())).collect();
+    // by hand: sums over the valid frames' present hands
+    let sigma = data.manifest.config.contact_sigma;
+    let (mut hands, mut pairs) = (0usize, 0usize);
+    let (mut squared, mut step_squared, mut attraction, mut weights) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut consistency, mut contacts) = (0.0f64, 0.0f64);
+    for win in &w {
+        let Values::Bool(present) = &win.columns["hand_present"].1 else { panic!() };
+        let used = |f: usize, h: usize| f < 120 && win.valid[f] && present[2 * f + h];
+        for f in 0..120 {
+            for h in 0..2 {
+                if !used(f, h) {
+                    continue;
+                }
+                hands += 1;
+                squared += delta(f).powi(2);
+                if used(f + 1, h) {
+                    pairs += 1;
+                    step_squared += (delta(f + 1) - delta(f)).powi(2);
+                }
+                let weight = &f32s(win, "correspondence_weight")[(2 * f + h) * 778..(2 * f + h + 1) * 778];
+                let total: f64 = weight.iter().map(|&x| f64::from(x)).sum();
+                attraction += total * delta(f);
+                weights += total;
+                // consistency: Σ_j C_j |‖h_{i*(j)}(ẑ) − o_j‖ − P2D(C_j)| over Σ_j C_j, the
+                // hand posed here by pipeline::hand and moved by δ_f
+                let model = if h == 0 { &models.left } else { &models.right };
+                let posed = posed_f64(&data, win, model, f, h);
+                let (c, near) = (f32s(win, "contact"), u16s(win, "nearest_vertex"));
+                for q in 0..512 {
+                    let at = (2 * f + h) * 512 + q;
+                    let cj = f64::from(c[at]);
+                    let v = posed[near[at] as usize];
+                    let moved = Vector3::new(v[0] + delta(f), v[1], v[2]);
+                    let p2d = (-2.0 * sigma * sigma * cj.max(1e-6).ln()).max(0.0).sqrt();
+                    consistency += cj * ((moved - object_point(&data, win, f, q)).norm() - p2d).abs();
+                    contacts += cj;
+                }
+            }
+        }
+    }
+    let want = [
+        squared / (hands as f64 * 99.0),   // one of the 99 values moved by δ
+        squared / hands as f64 / 3.0,      // each joint moved by δ along x
+        step_squared / pairs as f64 / 3.0, // consecutive joints' change
+        attraction / weights,              // every vertex moved by δ
+        consistency / contacts,
+        0.0, // not asked for
+    ];
+    for ((name, g), e) in stage2::TERMS.iter().zip(&got).zip(want) {
+        let tolerance = if *name == "consistency" { 2e-6 } else { 1e-5 * e.abs() + 1e-7 };
+        assert!((g - e).abs() <= tolerance, "{name}: {g} vs {e} computed here");
+    }
+    assert!(want[..5].iter().all(|&x| x > 0.0), "{want:?}");
+    let total: f64 = got.iter().zip(lambda.as_array()).map(|(t, l)| t * l).sum();
+    assert!((scalar(loss.total) - total).abs() <= 1e-5 * total, "the total is Σ λ·term");
+}
+
+#[test]
+fn each_baseline_switch_removes_exactly_its_part_of_the_condition_and_a_zero_weight_its_term() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex();
+    let dim = data.embedding_dim;
+    let w = windows(&data, &[("arctic/s01/box_use", 0)]);
+    let full = open(&data, Stage2Config::default(), &device);
+    let batch = full.batch(&w, &stage2::contexts(&data, &w), &device);
+    // noisy hands, so that the residual is not that of the true hands
+    let mut rng = SplitMix64::new(9);
+    let noise: Vec<f32> =
+        (0..120 * TARGET).map(|_| (rng.next_53() / (1u64 << 53) as f64 - 0.5) as f32 * 0.02).collect();
+    let z_t = batch.z.clone() + Tensor::<3>::from_data(TensorData::new(noise, [1, 120, TARGET]), &device);
+    let keep = Tensor::<2>::ones([1, 120], &device);
+    let whole: Vec<f32> = full.condition(&z_t, &batch, &keep).into_data().try_to_vec().unwrap();
+    // the parts of the full condition per frame: ψ, C, E_map, r
+    let widths = [stage1_condition(), 1024, 1024 * dim, 2 * 778 * 3];
+    let wide: usize = widths.iter().sum();
+    assert_eq!(full.condition_width(), wide);
+    let part = |f: usize, p: usize| {
+        let from = f * wide + widths[..p].iter().sum::<usize>();
+        &whole[from..from + widths[p]]
+    };
+    let configs = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/configs");
+    for (name, parts) in [
+        ("stage2_mdm", vec![0]),
+        ("stage2_cmap", vec![0, 1]),
+        ("stage2_cemap", vec![0, 1, 2]),
+        ("stage2_cemap_star", vec![0, 1, 2]),
+        ("stage2_manidext", vec![0, 1, 2, 3]),
+    ] {
+        let config = TrainConfig::load(&configs.join(format!("{name}.toml"))).unwrap();
+        let stage = open(&data, config.stage2.clone(), &device);
+        let mine = stage.batch(&w, &stage2::contexts(&data, &w), &device);
+        let got: Vec<f32> = stage.condition(&z_t, &mine, &keep).into_data().try_to_vec().unwrap();
+        let want: Vec<f32> = (0..120).flat_map(|f| parts.iter().flat_map(move |&p| part(f, p).to_vec())).collect();
+        assert_eq!(stage.condition_width(), parts.iter().map(|&p| widths[p]).sum::<usize>(), "{name}");
+        assert!(got == want, "{name}: the condition is exactly the parts {parts:?} of ManiDext's");
+        // a zero weight removes its term; the total is Σ λ·term
+        let z_hat = z_t.clone();
+        let loss = stage.loss(z_hat, &mine, false);
+        let terms: Vec<f64> = loss.terms.iter().map(|t| scalar(t.clone())).collect();
+        let lambda = config.stage2.loss.as_array();
+        for k in [3, 4] {
+            if lambda[k] == 0.0 {
+                assert_eq!(terms[k], 0.0, "{name}: {} has weight 0", stage2::TERMS[k]);
+            } else {
+                assert!(terms[k] > 0.0, "{name}: {} counts", stage2::TERMS[k]);
+            }
+        }
+        let total: f64 = terms.iter().zip(lambda).map(|(t, l)| t * l).sum();
+        assert!((scalar(loss.total) - total).abs() <= 1e-5 * total, "{name}: total");
+    }
+}
+
+fn stage1_condition() -> usize {
+    train::learn::stage1::CONDITION
+}
+
+/// The generalised winding number of a closed mesh about `p` (the solid angles of its
+/// triangles over 4π, Van Oosterom and Strackee's formula): 1 inside, 0 outside.
+fn winding_number(vertices: &[[f64; 3]], faces: &[[u32; 3]], p: &[f64; 3]) -> f64 {
+    let mut total = 0.0;
+    for f in faces {
+        let [a, b, c] = f.map(|i| Vector3::from(vertices[i as usize]) - Vector3::from(*p));
+        let (la, lb, lc) = (a.norm(), b.norm(), c.norm());
+        let numerator = a.dot(&b.cross(&c));
+        let denominator = la * lb * lc + a.dot(&b) * lc + b.dot(&c) * la + c.dot(&a) * lb;
+        total += 2.0 * numerator.atan2(denominator);
+    }
+    total / (4.0 * std::f64::consts::PI)
+}
+
+#[test]
+fn the_penetration_inside_test_agrees_with_the_winding_number_of_the_closed_hand_away_from_its_surface() {
+    use train::eval::solid::{Closure, Solid};
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let models = hand_model_of(&data, &TrainConfig::default()).unwrap();
+    let w = windows(&data, &[("arctic/s01/box_use", 0)]);
+    let (mut compared, mut inside, mut differ) = (0usize, 0usize, Vec::new());
+    for (h, f) in [(1usize, 30usize), (0, 60)] {
+        let model = if h == 0 { &models.left } else { &models.right };
+        // a grasping hand of the data, posed by pipeline::hand
+        let hand = posed_f64(&data, &w[0], model, f, h);
+        let closure = Closure::new(778, &model.faces).unwrap();
+        let closed = closure.close(&hand);
+        let solid = Solid::new(closed.clone(), closure.faces.clone(), 0.005);
+        let (lo, hi) = hand.iter().fold(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]), |(lo, hi), p| {
+            (std::array::from_fn(|k| lo[k].min(p[k])), std::array::from_fn(|k| hi[k].max(p[k])))
+        });
+        let n = 24;
+        let points: Vec<[f64; 3]> = (0..n * n * n)
+            .map(|i| {
+                let ijk = [i % n, (i / n) % n, i / (n * n)];
+                std::array::from_fn(|k| lo[k] - 0.01 + (hi[k] - lo[k] + 0.02) * (ijk[k] as f64 + 0.5) / n as f64)
+            })
+            .collect();
+        let found = stage2::inside_points(&hand, &closure, &points);
+        for (p, nearest) in points.iter().zip(&found) {
+            if solid.surface_distance(p) <= 0.003 {
+                continue;
+            }
+            compared += 1;
+            let parity = winding_number(&closed, &closure.faces, p) > 0.5;
+            assert_eq!(parity, solid.contains(p), "the winding number and ray parity at {p:?}");
+            inside += usize::from(parity);
+            if nearest.is_some() != parity {
+                differ.push((h, *p, parity));
+            }
+            // and the vertex the depth is measured to is the nearest one (by brute force)
+            if let Some(i) = nearest {
+                let d = |v: &[f64; 3]| (0..3).map(|k| (v[k] - p[k]).powi(2)).sum::<f64>();
+                assert!(hand.iter().all(|v| d(&hand[*i]) <= d(v)), "the nearest vertex of {p:?}");
+            }
+        }
+    }
+    println!("{compared} points more than 3 mm from the surface, {inside} inside, {} differ", differ.len());
+    assert!(inside > 100, "{inside} points inside the hands");
+    assert!(
+        differ.is_empty(),
+        "the loss's inside test and ray parity differ at {} points: {:?}",
+        differ.len(),
+        &differ[..differ.len().min(5)]
+    );
 }

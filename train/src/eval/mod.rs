@@ -1,8 +1,9 @@
 //! The paper's metrics: `eval/` may import [`crate::sample`] (the generated folder),
 //! [`crate::run`], [`crate::learn`], [`crate::data`], `pipeline` and `schemas`. This file
 //! evaluates a folder and aggregates ([`evaluate`], [`summarise`], [`table`],
-//! [`write_scores`]); [`score`] scores frames and sequences; [`solid`] is the inside test
-//! and voxelisation of Pen; [`physics`] CAMS' contact-movement and articulation scores.
+//! [`write_scores`]); [`score`] scores frames and sequences; [`solid`] (re-exported from
+//! `pipeline::geometry`, where stage 2's penetration loss shares it) is the inside test and
+//! voxelisation of Pen; [`physics`] CAMS' contact-movement and articulation scores.
 //!
 //! The paper's metrics (§6.3, Tab. 1–3; METHOD.md §7) on a generated folder, beside the
 //! same metrics of the data's own hands (the ground-truth-versus-ground-truth sanity row).
@@ -10,7 +11,7 @@
 //! Per frame, in the object frame (articulation applied), for each present hand posed by
 //! MANO (its shard's betas and template):
 //! - **Pen** (cm³): the volume the hand shares with the object, both voxelised at 5 mm on
-//!   one grid (voxel centres inside both solids; [`crate::eval::solid`]); MANO's open wrist is
+//!   one grid (voxel centres inside both solids; [`solid`]); MANO's open wrist is
 //!   closed first by a fan around each boundary loop's centroid. An object of two parts is
 //!   the union of its parts' solids. Summed over the hands, averaged over frames.
 //! - **V-Contact**: among the (frame, hand) pairs whose stage-1 max contact probability
@@ -34,7 +35,7 @@
 
 pub mod physics;
 pub mod score;
-pub mod solid;
+pub use pipeline::geometry::solid;
 
 use score::add_physics;
 pub use score::{

@@ -31,10 +31,10 @@
 
 use crate::data::counter_rng;
 use crate::data::objects::Object;
-use crate::eval::solid::Solid;
 use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, Vector3};
 use pipeline::datasets::Articulation;
 use pipeline::geometry::rng::SplitMix64;
+use pipeline::geometry::solid::Solid;
 use pipeline::posing::Rigid;
 
 /// Non-negative least squares (Lawson and Hanson's active set method, as scipy's `nnls`):

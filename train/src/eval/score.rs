@@ -5,10 +5,10 @@
 use super::{EvalOptions, V};
 use crate::data::objects::Object;
 use crate::data::{Columns, Values};
-use crate::eval::solid::{Closure, Solid, shared_voxels};
 use crate::learn::mano::{HAND, Mano};
 use crate::run::{Result, RunError};
 use burn::tensor::{Device, Tensor, TensorData};
+use pipeline::geometry::solid::{Closure, Solid, shared_voxels};
 use schemas::tables::frames;
 use schemas::{BPS_POINTS, HAND_BETAS};
 

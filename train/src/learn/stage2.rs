@@ -18,15 +18,19 @@
 //!   √(−2σ_c² ln max(C, 1e−6))`, σ_c the prep's contact σ. `i*(j) = argmin_i ‖E_i −
 //!   E_map_j‖`: with the ground-truth maps E_map_j = E_{nearest_vertex(j)}, so i* is the
 //!   shards' `nearest_vertex` (for an embedding with distinct rows; checked at start);
-//! - penetration (from `pen_start`): object points inside the hand, i.e. with
-//!   `(h_nn − o_j)·n_nn > 0` for the nearest hand vertex h_nn and its normal n_nn (found
-//!   without gradient, by an exact kd-tree search on the CPU), contribute `‖o_j − h_nn‖`
-//!   (h_nn gathered again with gradient); the mean over inside points (0 when none).
+//! - penetration (from `pen_start`): object points inside the hand, by ray parity on the
+//!   hand closed at the wrist (Pen's and the penetration rate's test, [`inside_points`];
+//!   found without gradient on the CPU), contribute `‖o_j − h_nn‖` for their nearest hand
+//!   vertex h_nn (an exact kd-tree search; gathered again with gradient); the mean over
+//!   inside points (0 when none). The sign of the nearest vertex's normal, used before,
+//!   called 3 % of the points outside a grasping hand inside, some 3.5 cm beyond its open
+//!   wrist (`tests/stage2.rs`, the inside test against ray parity).
 
 use crate::data::{Values, Window};
 use crate::learn::mano::{HAND, JOINTS, Mano, Shaped};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use pipeline::geometry::rng::SplitMix64;
+use pipeline::geometry::solid::{Closure, Solid};
 use schemas::tables::frames;
 use schemas::{BPS_POINTS, HAND_BETAS, HAND_VERTICES};
 use serde::{Deserialize, Serialize};
@@ -215,6 +219,8 @@ pub struct Stage2 {
     mano: [Mano; 2],
     /// Per side: the model's v_template (778 × 3), for hands without a personal template.
     v_template: [Vec<f32>; 2],
+    /// Per side: the fan that closes the mesh's wrist (the penetration term's solid).
+    closures: [Closure; 2],
     sigma: f64,
 }
 
@@ -319,6 +325,27 @@ pub fn vertex_normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Vec<[f64; 3]
         .collect()
 }
 
+/// The penetration loss's inside test of one hand (vertices `hand` of the mesh that
+/// `closure` closes at the wrist): per point, the nearest hand vertex h_nn (an exact
+/// kd-tree search, ties to the lower vertex id) when the point is inside the closed hand by
+/// ray parity, the test Pen and the penetration rate use ([`Solid::contains`]); else None.
+/// Points outside the hand's bounding box are outside without building the solid.
+pub fn inside_points(hand: &[[f64; 3]], closure: &Closure, points: &[[f64; 3]]) -> Vec<Option<usize>> {
+    let (lower, upper) = hand.iter().fold(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]), |(lo, hi), p| {
+        (std::array::from_fn(|k| lo[k].min(p[k])), std::array::from_fn(|k| hi[k].max(p[k])))
+    });
+    let within = |p: &[f64; 3]| (0..3).all(|k| p[k] >= lower[k] && p[k] <= upper[k]);
+    if !points.iter().any(within) {
+        return vec![None; points.len()];
+    }
+    let solid = Solid::new(closure.close(hand), closure.faces.clone(), 0.005);
+    let tree = pipeline::geometry::kdtree::KdTree::new(hand);
+    points
+        .iter()
+        .map(|o| (within(o) && solid.contains(o)).then(|| tree.nearest(o).expect("a hand has vertices").0))
+        .collect()
+}
+
 /// The context of each window: its dataset's basis, its hands' templates.
 pub fn contexts<'a>(data: &'a crate::data::PrepData, windows: &[Window]) -> Vec<WindowContext<'a>> {
     windows
@@ -368,8 +395,14 @@ impl Stage2 {
             let t: Vec<f32> = mano[s].template().into_data().try_to_vec::<f32>().expect("f32 template");
             t
         });
+        let closure = |m: &Mano| {
+            Closure::new(m.num_vertices(), m.faces())
+                .map_err(|e| format!("the {:?} hand model's mesh cannot be closed at the wrist: {e}", m.side))
+        };
+        let closures = [closure(&mano[0])?, closure(&mano[1])?];
         Ok(Stage2 {
             config,
+            closures,
             embedding: Tensor::from_data(TensorData::new(embedding.to_vec(), [vertices, dim]), device),
             dim,
             mano,
@@ -631,8 +664,8 @@ impl Stage2 {
     }
 
     /// The penetration of one side: Σ over object points inside the hand of ‖o_j − h_nn‖,
-    /// and their count. The nearest vertex (an exact kd-tree search, ties to the lower
-    /// vertex id), its normal and the inside test are computed on the CPU without gradient,
+    /// and their count. The inside test and the nearest vertex ([`inside_points`]) are computed
+    /// on the CPU without gradient,
     /// per hand in parallel and in a fixed order (deterministic); the sum has a gradient
     /// through the chosen vertices, gathered again on the device. Hands with `mask` 0 are
     /// skipped.
@@ -650,7 +683,7 @@ impl Stage2 {
         let fixed = cpu(vertices.clone().detach().reshape([n * v, 3]));
         let points = cpu(objects.clone());
         let used = mask.clone().into_data().try_to_vec::<f32>().expect("f32");
-        let faces = self.mano[s].faces();
+        let closure = &self.closures[s];
         let found: Vec<(Vec<i64>, Vec<i64>)> = (0..n)
             .into_par_iter()
             .map(|k| {
@@ -659,14 +692,12 @@ impl Stage2 {
                 }
                 let hand: Vec<[f64; 3]> =
                     (0..v).map(|i| [0, 1, 2].map(|c| f64::from(fixed[(k * v + i) * 3 + c]))).collect();
-                let normals = vertex_normals(&hand, faces);
-                let tree = pipeline::geometry::kdtree::KdTree::new(&hand);
+                let frame: Vec<[f64; 3]> = (0..BPS_POINTS)
+                    .map(|q| [0, 1, 2].map(|c| f64::from(points[(k * BPS_POINTS + q) * 3 + c])))
+                    .collect();
                 let (mut vertex_rows, mut point_rows) = (Vec::new(), Vec::new());
-                for q in 0..BPS_POINTS {
-                    let o = [0, 1, 2].map(|c| f64::from(points[(k * BPS_POINTS + q) * 3 + c]));
-                    let (i, _) = tree.nearest(&o).expect("a hand has vertices");
-                    let inward: f64 = (0..3).map(|c| (hand[i][c] - o[c]) * normals[i][c]).sum();
-                    if inward > 0.0 {
+                for (q, nearest) in inside_points(&hand, closure, &frame).into_iter().enumerate() {
+                    if let Some(i) = nearest {
                         vertex_rows.push((k * v + i) as i64);
                         point_rows.push((k * BPS_POINTS + q) as i64);
                     }

@@ -31,7 +31,7 @@ pub mod generated;
 pub mod sampler;
 pub mod trajectory;
 
-pub use sampler::{Sampler, stitch, window_plan};
+pub use sampler::{Predict, Sampler, denoise, over_windows, stitch, window_plan};
 
 use crate::data::{self, Columns, PrepData, Values, Window, WindowRef};
 use crate::learn::stage2::{self};

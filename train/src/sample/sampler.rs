@@ -5,7 +5,6 @@
 use super::{ABSENT, POINTS, SampleOptions, SequenceInput, V};
 use crate::data::{self, Columns, PrepData, Values, Window};
 use crate::learn::diffusion::Schedule;
-use crate::learn::model::Denoiser;
 use crate::learn::stage1::Stage1;
 use crate::learn::stage2::{self, Stage2, WindowContext};
 use crate::run::{self, Result, RunError, TrainedRun};
@@ -44,11 +43,18 @@ pub fn stitch(out: &mut [f32], width: usize, window: &[f32], start: usize, known
     }
 }
 
-/// The ancestral sampling loop over one batch of windows `[S, L, W]`, with the first
-/// `known` frames inpainted from `known_x0` (replaced at every step by `q_sample` of it).
+/// The denoiser's prediction x̂0 from `(x_k, the base step of each sample, the condition)`:
+/// a trained model's forward pass, or any function of them (tests use oracles).
+pub type Predict<'a> = dyn Fn(Tensor<3>, &[usize], Tensor<3>) -> Tensor<3> + 'a;
+
+/// The ancestral sampling loop over one batch of windows `[S, L, W]`: from
+/// `x_K = noise(K, 0)`, for k = K−1 … 0, the first `known` frames replaced by
+/// `q_sample(known_x0, k, noise(k, 1))` (inpainting), `c = condition(x_k)`,
+/// `x̂0 = post(predict(x_k, timesteps[k], c))` and `x_{k−1} = μ(x̂0, x_k) + 1[k≠0] σ_k
+/// noise(k, 2)`; every x zero on the frames `valid` marks padded.
 #[allow(clippy::too_many_arguments)]
-fn denoise(
-    model: &Denoiser,
+pub fn denoise(
+    predict: &Predict<'_>,
     schedule: &Schedule,
     shape: [usize; 3],
     valid: &Tensor<2, Bool>,
@@ -66,11 +72,59 @@ fn denoise(
             x = x.clone() * (mask.ones_like() - mask.clone()) + at_k * mask.clone();
         }
         let c = condition(&x);
-        let x0_hat = post(model.forward(x.clone(), &vec![schedule.timesteps[k]; s], c, valid.clone()));
+        let x0_hat = post(predict(x.clone(), &vec![schedule.timesteps[k]; s], c));
         let eps = if k == 0 { x.zeros_like() } else { noise(k, 2) };
         x = schedule.p_sample(x0_hat, x, k, eps) * frame_mask.clone();
     }
     x
+}
+
+/// The first `known` frames of each sample's stitched values from `start`, as a
+/// `[S, L, W]` tensor and its frame mask: what a window inpaints.
+fn known_frames(
+    stitched: &[Vec<f32>],
+    width: usize,
+    length: usize,
+    start: usize,
+    known: usize,
+    device: &Device,
+) -> (Tensor<3>, Tensor<3>) {
+    let s = stitched.len();
+    let mut x0 = vec![0f32; s * length * width];
+    let mut mask = vec![0f32; s * length * width];
+    for (k, values) in stitched.iter().enumerate() {
+        let at = k * length * width;
+        x0[at..at + known * width].copy_from_slice(&values[start * width..(start + known) * width]);
+        mask[at..at + known * width].fill(1.0);
+    }
+    let t = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [s, length, width]), device);
+    (t(x0), t(mask))
+}
+
+/// A sequence of `frames` frames generated in the windows of [`window_plan`]`(frames,
+/// length, overlap)`, `samples` at once: `window(k, start, known)` returns window k's
+/// `S·L·W` values, given the frames it shares with the windows before (the stitched values
+/// so far and their mask, see [`known_frames`]) when `known > 0`; its valid frames are
+/// [`stitch`]ed into each sample's `frames × width` values.
+pub fn over_windows(
+    frames: usize,
+    length: usize,
+    overlap: usize,
+    samples: usize,
+    width: usize,
+    device: &Device,
+    window: &mut dyn FnMut(usize, usize, Option<(Tensor<3>, Tensor<3>)>) -> Vec<f32>,
+) -> Vec<Vec<f32>> {
+    let mut stitched = vec![vec![0f32; frames * width]; samples];
+    for (k, &(start, known)) in window_plan(frames, length, overlap).iter().enumerate() {
+        let known_x0 = (known > 0).then(|| known_frames(&stitched, width, length, start, known, device));
+        let values = window(k, start, known_x0);
+        let valid_frames = (frames - start).min(length);
+        for (j, out) in stitched.iter_mut().enumerate() {
+            stitch(out, width, &values[j * length * width..(j + 1) * length * width], start, known, valid_frames);
+        }
+    }
+    stitched
 }
 
 fn to_vec(t: Tensor<3>) -> Vec<f32> {
@@ -193,54 +247,25 @@ impl Sampler {
         Tensor::cat(parts, 0)
     }
 
-    /// The first `known` frames of each sample's stitched values from `start`, as a
-    /// `[S, L, W]` tensor and its frame mask.
-    fn known(
-        &self,
-        stitched: &[Vec<f32>],
-        width: usize,
-        length: usize,
-        start: usize,
-        known: usize,
-    ) -> (Tensor<3>, Tensor<3>) {
-        let s = stitched.len();
-        let mut x0 = vec![0f32; s * length * width];
-        let mut mask = vec![0f32; s * length * width];
-        for (k, values) in stitched.iter().enumerate() {
-            let at = k * length * width;
-            x0[at..at + known * width].copy_from_slice(&values[start * width..(start + known) * width]);
-            mask[at..at + known * width].fill(1.0);
-        }
-        let t = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [s, length, width]), &self.device);
-        (t(x0), t(mask))
-    }
-
     /// Stage 1's maps `[C | E_map]` of every frame, per sample (frames × 1024·(1+d)).
     fn sample_maps(&self, input: &SequenceInput, sequence: u64) -> Vec<Vec<f32>> {
         let (n, length, width) = (input.frames, self.stage1.record.config.window, self.first.target_width());
         let s = self.options.samples;
-        let mut stitched = vec![vec![0f32; n * width]; s];
-        for (k, &(start, known)) in window_plan(n, length, self.overlaps[0]).iter().enumerate() {
+        let mut stitched = over_windows(n, length, self.overlaps[0], s, width, &self.device, &mut |k, start, known| {
             let window = input.window(start, length, &BTreeMap::new());
-            let valid_frames = window.valid.iter().filter(|&&v| v).count();
             let batch = self.first.batch(&vec![window; s], &self.device);
-            let known_x0 = (known > 0).then(|| self.known(&stitched, width, length, start, known));
             let condition = batch.condition.clone();
-            let x = denoise(
-                &self.stage1.model,
+            to_vec(denoise(
+                &|x, t, c| self.stage1.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[0],
                 [s, length, width],
                 &batch.valid,
-                known_x0,
+                known,
                 &mut |_| condition.clone(),
                 &|x0| self.first.to_sample(x0),
                 &|step, purpose| self.noise(sequence, 1, k as u64, [length, width], step, purpose),
-            );
-            let values = to_vec(x);
-            for (j, out) in stitched.iter_mut().enumerate() {
-                stitch(out, width, &values[j * length * width..(j + 1) * length * width], start, known, valid_frames);
-            }
-        }
+            ))
+        });
         for out in &mut stitched {
             for f in 0..n {
                 for c in &mut out[f * width..f * width + POINTS] {
@@ -336,31 +361,24 @@ impl Sampler {
         let clock = std::time::Instant::now();
         let (n, length, width) = (input.frames, self.stage2.record.config.window, stage2::TARGET);
         let s = self.options.samples;
-        let mut hands = vec![vec![0f32; n * width]; s];
         let context = WindowContext { basis: &input.basis, templates: [0, 1].map(|h| input.templates[h].as_deref()) };
-        for (k, &(start, known)) in window_plan(n, length, self.overlaps[1]).iter().enumerate() {
+        let hands = over_windows(n, length, self.overlaps[1], s, width, &self.device, &mut |k, start, known| {
             let windows: Vec<Window> = replaced.iter().map(|r| input.window(start, length, r)).collect();
-            let valid_frames = windows[0].valid.iter().filter(|&&v| v).count();
             let contexts: Vec<WindowContext<'_>> =
                 (0..s).map(|_| WindowContext { basis: context.basis, templates: context.templates }).collect();
             let batch = self.second.batch(&windows, &contexts, &self.device);
             let keep = Tensor::<2>::ones([s, length], &self.device);
-            let known_x0 = (known > 0).then(|| self.known(&hands, width, length, start, known));
-            let x = denoise(
-                &self.stage2.model,
+            to_vec(denoise(
+                &|x, t, c| self.stage2.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[1],
                 [s, length, width],
                 &batch.valid,
-                known_x0,
+                known,
                 &mut |x_t| self.second.condition(x_t, &batch, &keep),
                 &|x0| x0,
                 &|step, purpose| self.noise(sequence, 2, k as u64, [length, width], step, purpose),
-            );
-            let values = to_vec(x);
-            for (j, out) in hands.iter_mut().enumerate() {
-                stitch(out, width, &values[j * length * width..(j + 1) * length * width], start, known, valid_frames);
-            }
-        }
+            ))
+        });
         let stage2_seconds = clock.elapsed().as_secs_f64();
         let present = input.present();
         let samples = hands
