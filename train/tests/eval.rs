@@ -293,6 +293,51 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
         datasets += 1;
     }
     assert_eq!(datasets, 3, "arctic, grab, hoi4d");
+    // the prior AUC of each dataset, computed here: the train split's mean C per (hand,
+    // point) over the frames with the hand present, scored against the test split's labels
+    // C > 0.5, binned as the histograms bin (1000 bins), by the rank-sum formula
+    for (dataset, method, _, score) in &summary {
+        let (mut sum, mut count) = (vec![0.0f64; 1024], vec![0.0f64; 1024]);
+        let mut scored: Vec<(usize, bool)> = Vec::new();
+        for entry in data.sequences.iter().filter(|e| &e.dataset == dataset) {
+            let decoded = train::data::decode_sequence(entry, &["contact", "hand_present"]).unwrap();
+            let (train::data::Values::F32(c), train::data::Values::Bool(present)) =
+                (&decoded.columns["contact"].1, &decoded.columns["hand_present"].1)
+            else {
+                panic!()
+            };
+            for (k, &x) in c.iter().enumerate() {
+                let (frame, q) = (k / 1024, k % 1024);
+                if present[2 * frame + q / 512] {
+                    if entry.split == "train" {
+                        sum[q] += f64::from(x);
+                        count[q] += 1.0;
+                    } else if entry.split == "test" {
+                        scored.push((q, x > 0.5));
+                    }
+                }
+            }
+        }
+        let prior: Vec<f64> = sum.iter().zip(&count).map(|(s, n)| s / n.max(1.0)).collect();
+        let bin = |p: f64| ((p as f32 as f64).clamp(0.0, 1.0) * 1000.0) as usize;
+        let mut ranked: Vec<(usize, bool)> = scored.iter().map(|&(q, l)| (bin(prior[q]).min(999), l)).collect();
+        ranked.sort_unstable();
+        // midranks over equal bins, then U = Σ positive ranks − P(P+1)/2
+        let (mut rank_sum, mut i) = (0.0f64, 0usize);
+        while i < ranked.len() {
+            let j = (i..ranked.len()).find(|&j| ranked[j].0 != ranked[i].0).unwrap_or(ranked.len());
+            let midrank = (i + 1 + j) as f64 / 2.0;
+            rank_sum += midrank * ranked[i..j].iter().filter(|r| r.1).count() as f64;
+            i = j;
+        }
+        let p = ranked.iter().filter(|r| r.1).count() as f64;
+        let n = ranked.len() as f64 - p;
+        let want = (rank_sum - p * (p + 1.0) / 2.0) / (p * n);
+        let got = score.prior.auc().unwrap();
+        assert!((got - want).abs() < 1e-9, "{dataset} {method}: prior AUC {got} vs {want} computed here");
+        // the data's own C against its label C > 0.5: only pairs that share bin 500 tie
+        assert!(score.stage1.auc().unwrap() > 0.999, "{dataset} {method}");
+    }
     assert!(summary.iter().any(|(_, _, _, s)| s.mpvpe_vertices > 0), "some vertices are in contact");
     // eval.parquet is written and read back
     train::eval::write_scores(&dir.join("eval.parquet"), &rows).unwrap();
@@ -353,4 +398,67 @@ fn the_contact_auc_is_the_share_of_correctly_ordered_pairs() {
     b.push(0.7, false);
     a.add(&b);
     assert!((a.auc().unwrap() - 4.0 / 6.0).abs() < 1e-12);
+}
+
+#[test]
+fn a_dataset_pools_its_sequences_counts_and_spreads_the_physics_over_seeds() {
+    use train::eval::{Score, SequenceScore};
+    let row = |dataset: &str, method: &str, id: &str, score: Score| SequenceScore {
+        sequence_id: id.into(),
+        dataset: dataset.into(),
+        method: method.into(),
+        sample: (method == "generated").then_some(0),
+        score,
+    };
+    let s1 = Score {
+        frames: 10,
+        pen_cm3: 5.0,
+        contact_pairs: 4,
+        contact_hits: 1,
+        mpvpe_cm: 2.0,
+        mpvpe_vertices: 1,
+        deep_vertices: 3,
+        hand_vertices: 100,
+        physics: vec![1.0, 0.4],
+        physics_sequences: 1,
+        ..Score::default()
+    };
+    let s2 = Score {
+        frames: 30,
+        pen_cm3: 55.0,
+        mpvpe_cm: 10.0,
+        mpvpe_vertices: 4,
+        hand_vertices: 300,
+        physics: vec![0.0, 0.8],
+        physics_sequences: 1,
+        ..Score::default()
+    };
+    let truth = Score { frames: 40, hand_vertices: 400, ..Score::default() };
+    let rows = vec![
+        row("b", "generated", "b/1", s1),
+        row("b", "ground truth", "b/1", truth.clone()),
+        row("b", "generated", "b/2", s2),
+        row("a", "generated", "a/1", Score { frames: 5, pen_cm3: 1.0, ..Score::default() }),
+    ];
+    let summary = train::eval::summarise(&rows);
+    let keys: Vec<(&str, &str, usize)> = summary.iter().map(|(d, m, n, _)| (d.as_str(), m.as_str(), *n)).collect();
+    assert_eq!(
+        keys,
+        [("a", "generated", 1), ("b", "ground truth", 1), ("b", "generated", 2)],
+        "datasets in order, the ground truth first"
+    );
+    let b = &summary[2].3;
+    // pooled over frames, pairs and vertices, not the mean of the sequences' means
+    assert_eq!(b.frames, 40);
+    assert_eq!(b.pen(), 60.0 / 40.0, "(5 + 55) cm³ over 40 frames (the mean of means would be 1.17)");
+    assert_eq!(b.v_contact(), Some(0.25), "1 of 4 pairs (b/2 has none)");
+    assert_eq!(b.v_mpvpe(), Some(12.0 / 5.0), "12 cm over 5 vertices (the mean of means would be 2.25)");
+    assert_eq!(b.penetration_rate(), 3.0 / 400.0);
+    // physics: per seed the mean over sequences, [0.5, 0.6]; their mean and population std
+    let (mean, std) = b.contact_movement().unwrap();
+    assert!((mean - 0.55).abs() < 1e-12 && (std - 0.05).abs() < 1e-12, "{mean} ± {std}");
+    assert_eq!(b.articulation_consistency(), None, "no sequence scored");
+    assert_eq!(summary[1].3, truth);
+    assert_eq!(summary[0].3.v_contact(), None);
+    assert_eq!(summary[0].3.pen(), 0.2);
 }

@@ -134,3 +134,65 @@ fn articulation_consistency_is_one_for_a_rigid_object_and_undefined_without_rela
     let s = articulation(&hinged, &world, &opening, &vec![Vec::new(); t], 0).unwrap();
     assert!((0.0..=1.0).contains(&s));
 }
+
+/// A closed box `[lo, lo + size]` (8 vertices, 12 outward triangles) appended to a mesh.
+fn push_box(v: &mut Vec<[f64; 3]>, f: &mut Vec<[u32; 3]>, lo: [f64; 3], size: [f64; 3]) {
+    let base = v.len() as u32;
+    for i in 0..8usize {
+        v.push(std::array::from_fn(|k| lo[k] + size[k] * ((i >> k) & 1) as f64));
+    }
+    for t in [
+        [0, 2, 1],
+        [1, 2, 3],
+        [4, 5, 6],
+        [5, 7, 6],
+        [0, 1, 4],
+        [1, 5, 4],
+        [2, 6, 3],
+        [3, 6, 7],
+        [0, 4, 2],
+        [2, 4, 6],
+        [1, 3, 5],
+        [3, 7, 5],
+    ] {
+        f.push(t.map(|i| base + i));
+    }
+}
+
+#[test]
+fn articulation_consistency_of_two_flaps_on_a_hinge_is_the_share_of_frames_whose_torques_pass() {
+    // two 4 cm boxes either side of a hinge along x through the origin: part 0 (the base)
+    // at y ∈ [−6, −2] cm, part 1 at y ∈ [2, 6] cm, both z ∈ [0, 4] cm; lifted off the
+    // table after frame 0, so no table force acts on frames 1 … T−1
+    let (mut v, mut f) = (Vec::new(), Vec::new());
+    push_box(&mut v, &mut f, [0.0, -0.06, 0.0], [0.04; 3]);
+    push_box(&mut v, &mut f, [0.0, 0.02, 0.0], [0.04; 3]);
+    let labels: Vec<u8> = (0..16).map(|i| u8::from(i >= 8)).collect();
+    let model = ObjectModel::new("flaps", v.clone(), f, labels, Some([1.0, 0.0, 0.0]));
+    let flaps = Object { model, articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0; 3] } };
+    let t = 6;
+    let world: Vec<Rigid> = (0..t).map(|k| at(if k == 0 { 0.0 } else { 0.1 })).collect();
+    // frame 0 → 1 does not move the hinge: frames 1, 2, 3 and 4 are the moving ones
+    let opening: Vec<f64> = [0.0, 0.0, 0.01, 0.02, 0.03, 0.04].to_vec();
+    let closing: Vec<f64> = opening.iter().map(|a| -a).collect();
+    let none: Vec<Vec<[f64; 3]>> = vec![Vec::new(); t];
+    // By hand, with the axis oriented as the motion (+x opening, −x closing) and d̄ the
+    // mean distance of a part's vertices to the axis, (2 + 6 + √52 + √20)/4 cm = 4.92 cm:
+    // gravity at the COMs (y = ∓4 cm, z = 2 cm) has torques ∓4 cm·N about +x. Opening, part
+    // 0's largest torque is then 0 and no frame passes; closing, both parts' torques are
+    // 4/4.92 = 0.81 > 0.3 the right way and every frame passes.
+    assert_eq!(articulation(&flaps, &world, &opening, &none, 0), Some(0.0));
+    assert_eq!(articulation(&flaps, &world, &closing, &none, 0), Some(1.0));
+    // Opening with a hand under each flap's outer bottom edge (at its vertices, y = ∓6 cm,
+    // z = 0) in frames 1 and 3: the contact forces −n push up and in, with torques ±6 cm ·
+    // n_z about +x, n_z ≥ 1/3 for a box corner's area-weighted normal: at least
+    // 6/3/4.92 = 0.41 > 0.3 for both parts. Two of the four moving frames pass.
+    let corners: Vec<[f64; 3]> = v.iter().filter(|p| p[1].abs() > 0.059 && p[2] == 0.0).copied().collect();
+    assert_eq!(corners.len(), 4);
+    let held: Vec<Vec<[f64; 3]>> =
+        (0..t).map(|k| if k == 1 || k == 3 { corners.clone() } else { Vec::new() }).collect();
+    assert_eq!(articulation(&flaps, &world, &opening, &held, 0), Some(0.5));
+    // a hand under one flap only holds nothing open
+    let one: Vec<Vec<[f64; 3]>> = held.iter().map(|h| h.iter().filter(|p| p[1] < 0.0).copied().collect()).collect();
+    assert_eq!(articulation(&flaps, &world, &opening, &one, 0), Some(0.0));
+}
