@@ -223,33 +223,51 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
             .status
             .success()
     );
-    // same embedding for the interrupted run, so that only prep itself is timed
+    // the interrupted run: the last sequence's object file becomes a named pipe that
+    // nobody writes, so prep blocks there after it has written the shards before it, and
+    // is killed while it waits (no race with its finishing)
+    let s10 = root.join("raw_seqs/s10");
+    let mut objects: Vec<PathBuf> = std::fs::read_dir(&s10)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".object.npy"))
+        .collect();
+    objects.sort();
+    let last = objects.pop().unwrap();
+    let target = std::fs::read_link(&last).unwrap();
+    std::fs::remove_file(&last).unwrap();
+    assert!(Command::new("mkfifo").arg(&last).status().unwrap().success(), "mkfifo");
+    // the same embedding, so that the interrupted run does not compute it again
     let killed = dir.join("killed");
     std::fs::create_dir_all(&killed).unwrap();
     std::fs::copy(whole.join("hand_embedding.parquet"), killed.join("hand_embedding.parquet")).unwrap();
     let mut child = manidext()
         .args(["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
     let journal = killed.join(".prep-journal.json");
     let start = std::time::Instant::now();
-    let mut interrupted = false;
-    while start.elapsed().as_secs() < 60 {
-        if let Ok(text) = std::fs::read(&journal) {
-            let j: serde_json::Value = serde_json::from_slice(&text).unwrap_or_default();
-            if j["shards"].as_array().is_some_and(|s| !s.is_empty()) {
-                child.kill().unwrap();
-                interrupted = true;
-                break;
-            }
+    let shards = loop {
+        let j: serde_json::Value =
+            std::fs::read(&journal).ok().and_then(|t| serde_json::from_slice(&t).ok()).unwrap_or_default();
+        let n = j["shards"].as_array().map_or(0, Vec::len);
+        if n > 0 {
+            break n;
         }
-        if child.try_wait().unwrap().is_some() {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(2));
-    }
+        assert!(child.try_wait().unwrap().is_none(), "prep ended before the pipe");
+        assert!(start.elapsed().as_secs() < 300, "no shard after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    // the journal is written after each shard; give prep time to block on the pipe
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    assert!(child.try_wait().unwrap().is_none(), "prep is waiting on the pipe");
+    child.kill().unwrap();
     let _ = child.wait();
-    assert!(interrupted, "the run finished before it could be interrupted");
+    assert!(shards > 0);
+    std::fs::remove_file(&last).unwrap();
+    std::os::unix::fs::symlink(&target, &last).unwrap();
     assert!(!killed.join("manifest.json").exists(), "no manifest after a kill");
     let out =
         run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap(), "--resume"]);

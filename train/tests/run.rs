@@ -163,6 +163,9 @@ fn stage2_runs_are_reproducible_and_resumable() {
     assert_eq!(names, train::learn::stage2::TERMS);
     let penetration = |r: &Row| r.2[5].1;
     assert!(reference[..3].iter().all(|r| penetration(r) == 0.0), "no penetration term before pen_start");
+    // from pen_start on it is computed: the tiny model's hands reach into the object in
+    // some step (here step 5 of 3 … 5, on this machine's CPU)
+    assert!(reference[3..].iter().any(|r| penetration(r) > 0.0), "the penetration term counts from pen_start");
     assert!(reference.iter().all(|r| r.1.is_finite() && r.2.iter().all(|t| t.1.is_finite())));
     let again = temp("s2-again");
     train_stage(2, TrainConfig { loader_workers: 3, ..tiny2() }, &again, false).unwrap();
