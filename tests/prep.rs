@@ -241,12 +241,22 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
     let killed = dir.join("killed");
     std::fs::create_dir_all(&killed).unwrap();
     std::fs::copy(whole.join("hand_embedding.parquet"), killed.join("hand_embedding.parquet")).unwrap();
-    let mut child = manidext()
-        .args(["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap()])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    // killed when dropped, so that a failed assertion leaves no prep waiting on the pipe
+    struct KillOnDrop(std::process::Child);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = KillOnDrop(
+        manidext()
+            .args(["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let journal = killed.join(".prep-journal.json");
     let start = std::time::Instant::now();
     let shards = loop {
@@ -256,15 +266,14 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
         if n > 0 {
             break n;
         }
-        assert!(child.try_wait().unwrap().is_none(), "prep ended before the pipe");
+        assert!(child.0.try_wait().unwrap().is_none(), "prep ended before the pipe");
         assert!(start.elapsed().as_secs() < 300, "no shard after 300 s");
         std::thread::sleep(std::time::Duration::from_millis(50));
     };
     // the journal is written after each shard; give prep time to block on the pipe
     std::thread::sleep(std::time::Duration::from_millis(500));
-    assert!(child.try_wait().unwrap().is_none(), "prep is waiting on the pipe");
-    child.kill().unwrap();
-    let _ = child.wait();
+    assert!(child.0.try_wait().unwrap().is_none(), "prep is waiting on the pipe");
+    drop(child);
     assert!(shards > 0);
     std::fs::remove_file(&last).unwrap();
     std::os::unix::fs::symlink(&target, &last).unwrap();

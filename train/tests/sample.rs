@@ -166,62 +166,66 @@ fn values(t: burn::tensor::Tensor<3>) -> Vec<f32> {
 #[test]
 fn windows_are_inpainted_from_the_stitched_frames_and_crossfaded_exactly() {
     let device = train::learn::device::open("flex").unwrap();
-    // an oracle for window k of sample j: every frame and channel c holds 10^k·(j+1) + c
-    let value = |k: usize, j: usize, c: usize| 10f32.powi(k as i32) * (j + 1) as f32 + c as f32;
+    // an oracle for window k of sample j: at its frame f and channel c, 10^k·(j+1) + c + f/10
+    let value = |k: usize, j: usize, f: usize, c: usize| {
+        (10f64.powi(k as i32) * (j + 1) as f64 + c as f64 + 0.1 * f as f64) as f32
+    };
     let (width, samples, length) = (2, 2, 6);
-    for (frames, overlap) in [(10, 2), (9, 2), (5, 2)] {
+    for (frames, overlap) in [(10, 2), (9, 2), (11, 4), (5, 2)] {
         let plan = window_plan(frames, length, overlap);
         let mut seen = Vec::new();
         let out = over_windows(frames, length, overlap, samples, width, &device, &mut |k, start, known| {
             seen.push((k, start, known.map(|(x0, mask)| (values(x0), values(mask)))));
-            (0..samples * length * width).map(|i| value(k, i / (length * width), i % width)).collect()
+            (0..samples * length * width)
+                .map(|i| value(k, i / (length * width), (i / width) % length, i % width))
+                .collect()
         });
         assert_eq!(
             seen.iter().map(|s| (s.0, s.1)).collect::<Vec<_>>(),
             plan.iter().enumerate().map(|(k, p)| (k, p.0)).collect::<Vec<_>>()
         );
+        // the stitched frames, window by window: over the first `known` frames a window
+        // shares, a linear crossfade with weight (f+1)/(known+1) on it, then it alone; a
+        // window is given the stitched values of the frames it shares, masked 1
+        let mut want = vec![vec![0f64; frames * width]; samples];
         for (k, &(start, known)) in plan.iter().enumerate() {
             let given = &seen[k].2;
             assert_eq!(given.is_some(), known > 0, "{frames} frames, window {k}");
-            if let Some((x0, mask)) = given {
-                // the frames it shares hold the previous window's values (the only one
-                // before it here), the rest is free
-                for j in 0..samples {
-                    for f in 0..length {
-                        for c in 0..width {
-                            let at = (j * length + f) * width + c;
-                            let (want_x0, want_mask) = if f < known { (value(k - 1, j, c), 1.0) } else { (0.0, 0.0) };
-                            assert_eq!((x0[at], mask[at]), (want_x0, want_mask), "window {k}: sample {j} frame {f}");
+            for j in 0..samples {
+                for f in 0..length {
+                    for c in 0..width {
+                        let at = (j * length + f) * width + c;
+                        if let Some((x0, mask)) = given {
+                            let expected =
+                                if f < known { (want[j][(start + f) * width + c] as f32, 1.0) } else { (0.0, 0.0) };
+                            assert!(
+                                (x0[at] - expected.0).abs() <= 1e-5 * expected.0.abs() && mask[at] == expected.1,
+                                "{frames} frames, window {k}: sample {j} frame {f}: given {} (mask {}), want {expected:?}",
+                                x0[at],
+                                mask[at]
+                            );
+                        }
+                        if start + f < frames {
+                            let a = if f < known { (f + 1) as f64 / (known + 1) as f64 } else { 1.0 };
+                            let slot = &mut want[j][(start + f) * width + c];
+                            *slot = (1.0 - a) * *slot + a * f64::from(value(k, j, f, c));
                         }
                     }
                 }
             }
-            let _ = start;
         }
-        // the stitched frames: window 0 alone, then over the shared frames a linear
-        // crossfade with weight (f+1)/(known+1) on the new window, then the new window alone
         for j in 0..samples {
-            for f in 0..frames {
-                for c in 0..width {
-                    let mut want = f64::from(value(0, j, c));
-                    for (k, &(start, known)) in plan.iter().enumerate().skip(1) {
-                        if f >= start {
-                            let a = if f < start + known { (f - start + 1) as f64 / (known + 1) as f64 } else { 1.0 };
-                            want = (1.0 - a) * want + a * f64::from(value(k, j, c));
-                        }
-                    }
-                    let got = f64::from(out[j][f * width + c]);
-                    assert!(
-                        (got - want).abs() <= 1e-5 * want.abs(),
-                        "{frames} frames: sample {j} frame {f} channel {c}: {got} vs {want}"
-                    );
-                }
+            for (i, (got, w)) in out[j].iter().zip(&want[j]).enumerate() {
+                let got = f64::from(*got);
+                assert!((got - w).abs() <= 1e-5 * w.abs(), "{frames} frames: sample {j} value {i}: {got} vs {w}");
             }
         }
     }
-    // the plans the cases above walk through
+    // the plans the cases above walk through: two windows, a last one that shares more,
+    // four windows (the third inpainted from crossfaded frames), one padded window
     assert_eq!(window_plan(10, 6, 2), vec![(0, 0), (4, 2)]);
     assert_eq!(window_plan(9, 6, 2), vec![(0, 0), (3, 3)]);
+    assert_eq!(window_plan(11, 6, 4), vec![(0, 0), (2, 4), (4, 4), (5, 5)]);
     assert_eq!(window_plan(5, 6, 2), vec![(0, 0)]);
 }
 
@@ -236,8 +240,10 @@ fn alpha_bar_at(i: usize, t: usize) -> f64 {
 fn one_denoising_chain_is_the_posterior_of_the_prediction_with_inpainting_and_padding() {
     use burn::tensor::{Bool, Tensor, TensorData};
     let device = train::learn::device::open("flex").unwrap();
-    let schedule = train::learn::diffusion::Schedule::cosine(1000).respaced(2).unwrap();
-    assert_eq!(schedule.timesteps, vec![0, 999]);
+    // a base schedule of three steps, so that the middle posterior mixes x̂0 and x_t and
+    // the last β is clipped at 0.999 (respacing has its own tests)
+    let schedule = train::learn::diffusion::Schedule::cosine(3);
+    assert_eq!(schedule.timesteps, vec![0, 1, 2]);
     let (s, l, w) = (2, 3, 2);
     let n = s * l * w;
     let tensor = |v: Vec<f64>| {
@@ -272,30 +278,35 @@ fn one_denoising_chain_is_the_posterior_of_the_prediction_with_inpainting_and_pa
         &|x0| x0 + 1.0,
         &|k, purpose| tensor(eps(k, purpose)),
     );
-    // by hand: ᾱ of the kept steps 0 and 999, β' from consecutive ᾱ
-    let (a0, a1) = (alpha_bar_at(0, 1000), alpha_bar_at(999, 1000));
-    let beta1 = 1.0 - a1 / a0;
-    let coef1 = beta1 * a0.sqrt() / (1.0 - a1);
-    let coef2 = (1.0 - a0) * (1.0 - beta1).sqrt() / (1.0 - a1);
-    let sigma1 = (beta1 * (1.0 - a0) / (1.0 - a1)).sqrt();
-    let inpaint = |x: &[f64], k: usize, a: f64| -> Vec<f64> {
-        let e = eps(k, 1);
+    // by hand: ᾱ of steps 0, 1, 2, β' from consecutive ᾱ, the posterior
+    // μ = β'√ᾱ_prev/(1−ᾱ)·x̂0 + (1−ᾱ_prev)√(1−β')/(1−ᾱ)·x_t, σ² = β'(1−ᾱ_prev)/(1−ᾱ)
+    let kept = [0, 1, 2].map(|i| alpha_bar_at(i, 3));
+    let inpaint = |x: &[f64], k: usize| -> Vec<f64> {
+        let (a, e) = (kept[k], eps(k, 1));
         (0..n).map(|i| if is_known(i) { a.sqrt() * known_x0[i] + (1.0 - a).sqrt() * e[i] } else { x[i] }).collect()
     };
     let pad = |x: Vec<f64>| -> Vec<f64> {
         x.iter().enumerate().map(|(i, v)| if frame_valid(i) { *v } else { 0.0 }).collect()
     };
-    let x2 = pad(eps(2, 0));
-    let x2 = inpaint(&x2, 1, a1);
-    let e1 = eps(1, 2);
-    let x1 = pad((0..n).map(|i| coef1 * (oracle[i] + 1.0) + coef2 * x2[i] + sigma1 * e1[i]).collect());
-    let x1 = inpaint(&x1, 0, a0);
-    // at step 0 the posterior mean is x̂0 itself (β'_0 = 1 − ᾱ_0, ᾱ_prev = 1) and no noise
-    let x0 = pad(oracle.iter().map(|o| o + 1.0).collect());
+    let mut x = pad(eps(3, 0));
+    let mut inputs = Vec::new();
+    for k in (0..3).rev() {
+        x = inpaint(&x, k);
+        inputs.push(x.clone());
+        let (a, prev) = (kept[k], if k == 0 { 1.0 } else { kept[k - 1] });
+        let beta = 1.0 - a / prev;
+        let (c1, c2) = (beta * prev.sqrt() / (1.0 - a), (1.0 - prev) * (1.0 - beta).sqrt() / (1.0 - a));
+        let sigma = if k == 0 { 0.0 } else { (beta * (1.0 - prev) / (1.0 - a)).sqrt() };
+        let e = eps(k, 2);
+        x = pad((0..n).map(|i| c1 * (oracle[i] + 1.0) + c2 * x[i] + sigma * e[i]).collect());
+        if k == 1 {
+            assert!(c2 > 0.1 && c1 > 0.1, "the middle step mixes both: {c1}, {c2}");
+        }
+    }
     let calls = calls.into_inner();
     assert_eq!(
         calls.iter().map(|c| c.1.clone()).collect::<Vec<_>>(),
-        vec![vec![999, 999], vec![0, 0]],
+        vec![vec![2, 2], vec![1, 1], vec![0, 0]],
         "the network sees the base steps"
     );
     let close = |got: &[f32], want: &[f64], what: &str| {
@@ -303,11 +314,13 @@ fn one_denoising_chain_is_the_posterior_of_the_prediction_with_inpainting_and_pa
             assert!((f64::from(*g) - e).abs() <= 2e-6 * (1.0 + e.abs()), "{what}[{i}]: {g} vs {e}");
         }
     };
-    close(&calls[0].0, &x2, "x_2, inpainted");
-    close(&calls[1].0, &x1, "x_1, inpainted");
     let conditions = conditions.into_inner();
-    close(&conditions[0], &x2.iter().map(|x| 2.0 * x).collect::<Vec<_>>(), "the condition of x_2");
-    close(&conditions[1], &x1.iter().map(|x| 2.0 * x).collect::<Vec<_>>(), "the condition of x_1");
+    for (k, (call, input)) in calls.iter().zip(&inputs).enumerate() {
+        close(&call.0, input, &format!("call {k}: x_t, inpainted"));
+        close(&conditions[k], &input.iter().map(|x| 2.0 * x).collect::<Vec<_>>(), &format!("call {k}: its condition"));
+    }
+    // at step 0 the posterior mean is x̂0 itself (β'_0 = 1 − ᾱ_0, ᾱ_prev = 1), without noise
+    let x0 = x;
     close(&values(out), &x0, "x_0");
 }
 

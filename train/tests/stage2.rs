@@ -290,13 +290,19 @@ fn penetration_is_zero_away_from_a_box_positive_inside_it_and_a_step_pushes_the_
     let (sum, count, input) = pen(&rest, centroid, 0.03);
     let (before, inside) = (scalar(sum.clone()), scalar(count));
     assert!(before > 0.0 && inside > 0.0, "depth {before}, {inside} points inside");
-    // a step down the gradient of the summed depth leaves less of the points inside
+    // 1 mm-sized steps along the gradient of the summed depth: down it the depth falls, up
+    // it the depth grows
     let gradient = values(input.grad(&sum.backward()).unwrap());
-    let stepped: Vec<f32> = rest.iter().zip(&gradient).map(|(x, g)| x - 0.5 * *g as f32).collect();
-    let (after, after_inside, _) = pen(&stepped, centroid, 0.03);
-    let (after, after_inside) = (scalar(after), scalar(after_inside));
-    println!("summed depth {before} → {after}, {inside} → {after_inside} points inside");
-    assert!(after < before, "one gradient step: {before} → {after}");
+    let norm = gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
+    assert!(norm > 0.0);
+    let step = |sign: f64| -> Vec<f32> {
+        rest.iter().zip(&gradient).map(|(x, g)| x + (sign * 0.001 * g / norm) as f32).collect()
+    };
+    let (down, down_inside, _) = pen(&step(-1.0), centroid, 0.03);
+    let (up, _, _) = pen(&step(1.0), centroid, 0.03);
+    let (down, down_inside, up) = (scalar(down), scalar(down_inside), scalar(up));
+    assert!(down < before, "down the gradient: {before} → {down} ({inside} → {down_inside} points inside)");
+    assert!(up > before, "up the gradient: {before} → {up}");
 }
 
 #[test]
@@ -427,11 +433,12 @@ fn each_term_is_its_definition_computed_here_for_hands_moved_by_a_known_translat
     let batch = stage.batch(&w, &stage2::contexts(&data, &w), &device);
     // ẑ: every hand of frame f moved by δ_f along x (its 99-vector's translation), so that
     // every vertex and joint moves by exactly δ_f
-    let delta = |f: usize| 0.002 * (1 + f % 4) as f64;
+    // (the right hand twice the left's, so that a side mixed up shows)
+    let delta = |f: usize, h: usize| 0.002 * (1 + f % 4) as f64 * (1 + h) as f64;
     let mut shift = vec![0f32; 2 * 120 * TARGET];
     for row in 0..240 {
         for h in 0..2 {
-            shift[row * TARGET + h * HAND] = delta(row % 120) as f32;
+            shift[row * TARGET + h * HAND] = delta(row % 120, h) as f32;
         }
     }
     let z_hat = batch.z.clone() + Tensor::<3>::from_data(TensorData::new(shift, [2, 120, TARGET]), &device);
@@ -451,14 +458,14 @@ fn each_term_is_its_definition_computed_here_for_hands_moved_by_a_known_translat
                     continue;
                 }
                 hands += 1;
-                squared += delta(f).powi(2);
+                squared += delta(f, h).powi(2);
                 if used(f + 1, h) {
                     pairs += 1;
-                    step_squared += (delta(f + 1) - delta(f)).powi(2);
+                    step_squared += (delta(f + 1, h) - delta(f, h)).powi(2);
                 }
                 let weight = &f32s(win, "correspondence_weight")[(2 * f + h) * 778..(2 * f + h + 1) * 778];
                 let total: f64 = weight.iter().map(|&x| f64::from(x)).sum();
-                attraction += total * delta(f);
+                attraction += total * delta(f, h);
                 weights += total;
                 // consistency: Σ_j C_j |‖h_{i*(j)}(ẑ) − o_j‖ − P2D(C_j)| over Σ_j C_j, the
                 // hand posed here by pipeline::hand and moved by δ_f
@@ -469,7 +476,7 @@ fn each_term_is_its_definition_computed_here_for_hands_moved_by_a_known_translat
                     let at = (2 * f + h) * 512 + q;
                     let cj = f64::from(c[at]);
                     let v = posed[near[at] as usize];
-                    let moved = Vector3::new(v[0] + delta(f), v[1], v[2]);
+                    let moved = Vector3::new(v[0] + delta(f, h), v[1], v[2]);
                     let p2d = (-2.0 * sigma * sigma * cj.max(1e-6).ln()).max(0.0).sqrt();
                     consistency += cj * ((moved - object_point(&data, win, f, q)).norm() - p2d).abs();
                     contacts += cj;

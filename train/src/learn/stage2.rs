@@ -19,12 +19,15 @@
 //!   E_map_j‖`: with the ground-truth maps E_map_j = E_{nearest_vertex(j)}, so i* is the
 //!   shards' `nearest_vertex` (for an embedding with distinct rows; checked at start);
 //! - penetration (from `pen_start`): object points inside the hand, by ray parity on the
-//!   hand closed at the wrist (Pen's and the penetration rate's test, [`inside_points`];
-//!   found without gradient on the CPU), contribute `‖o_j − h_nn‖` for their nearest hand
-//!   vertex h_nn (an exact kd-tree search; gathered again with gradient); the mean over
-//!   inside points (0 when none). The sign of the nearest vertex's normal, used before,
-//!   called 3 % of the points outside a grasping hand inside, some 3.5 cm beyond its open
-//!   wrist (`tests/stage2.rs`, the inside test against ray parity).
+//!   hand closed at the wrist (the solid Pen voxelises, [`inside_points`]; found without
+//!   gradient on the CPU), contribute `‖o_j − h_nn‖` for their nearest hand vertex h_nn (an
+//!   exact kd-tree search; gathered again with gradient); the mean over inside points (0
+//!   when none). METHOD.md and TRAINING.md name GraspTTA's test, the sign of the nearest
+//!   vertex's normal `(h_nn − o_j)·n_nn > 0`; on two grasping hands of the sample it called
+//!   706 of 22 700 points outside the hand inside, 351 of them more than 1 cm from its
+//!   surface and up to 3.5 cm (beyond the open wrist, whose rim normals point sideways),
+//!   so the loss uses the metric's solid instead (`tests/stage2.rs` checks it against the
+//!   winding number).
 
 use crate::data::{Values, Window};
 use crate::learn::mano::{HAND, JOINTS, Mano, Shaped};
@@ -328,7 +331,7 @@ pub fn vertex_normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Vec<[f64; 3]
 /// The penetration loss's inside test of one hand (vertices `hand` of the mesh that
 /// `closure` closes at the wrist): per point, the nearest hand vertex h_nn (an exact
 /// kd-tree search, ties to the lower vertex id) when the point is inside the closed hand by
-/// ray parity, the test Pen and the penetration rate use ([`Solid::contains`]); else None.
+/// ray parity, the solid Pen voxelises ([`Solid::contains`]); else None.
 /// Points outside the hand's bounding box are outside without building the solid.
 pub fn inside_points(hand: &[[f64; 3]], closure: &Closure, points: &[[f64; 3]]) -> Vec<Option<usize>> {
     let (lower, upper) = hand.iter().fold(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]), |(lo, hi), p| {
@@ -339,10 +342,15 @@ pub fn inside_points(hand: &[[f64; 3]], closure: &Closure, points: &[[f64; 3]]) 
         return vec![None; points.len()];
     }
     let solid = Solid::new(closure.close(hand), closure.faces.clone(), 0.005);
+    let inside: Vec<bool> = points.iter().map(|o| within(o) && solid.contains(o)).collect();
+    if !inside.contains(&true) {
+        return vec![None; points.len()];
+    }
     let tree = pipeline::geometry::kdtree::KdTree::new(hand);
     points
         .iter()
-        .map(|o| (within(o) && solid.contains(o)).then(|| tree.nearest(o).expect("a hand has vertices").0))
+        .zip(inside)
+        .map(|(o, inside)| inside.then(|| tree.nearest(o).expect("a hand has vertices").0))
         .collect()
 }
 
