@@ -129,3 +129,63 @@ fn a_tiny_cache_gives_the_same_batches() {
     };
     assert_eq!(run(0), run(64 << 20));
 }
+
+#[test]
+fn a_damaged_nearest_vertex_is_refused_with_its_sequence_and_frame() {
+    use arrow_array::{Array, FixedSizeListArray, RecordBatch, UInt16Array};
+    use parquet::arrow::ArrowWriter;
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let data = PrepData::open(&prepared()).unwrap();
+    let mut entry = data.sequences.iter().find(|s| s.id.starts_with("arctic/s01/box_use")).unwrap().clone();
+    // a copy of its shard, row group for row group, with nearest_vertex of its frame 3,
+    // point 7 set to 900 (the hand has 778 vertices)
+    let damaged = std::env::temp_dir().join(format!("manidext-damaged-{}.parquet", std::process::id()));
+    let groups = {
+        let file = std::fs::File::open(&entry.shard).unwrap();
+        ParquetRecordBatchReaderBuilder::try_new(file).unwrap().metadata().num_row_groups()
+    };
+    let mut writer: Option<ArrowWriter<std::fs::File>> = None;
+    let mut row = 0usize;
+    for g in 0..groups {
+        let file = std::fs::File::open(&entry.shard).unwrap();
+        let reader = ParquetRecordBatchReaderBuilder::try_new(file).unwrap().with_row_groups(vec![g]).build().unwrap();
+        for batch in reader {
+            let batch = batch.unwrap();
+            let at = batch.schema().index_of("nearest_vertex").unwrap();
+            let list = batch.column(at).as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+            let width = list.value_length() as usize;
+            let mut values = list.values().as_any().downcast_ref::<UInt16Array>().unwrap().values().to_vec();
+            let target = entry.first_row as usize + 3;
+            if (row..row + batch.num_rows()).contains(&target) {
+                values[(target - row) * width + 7] = 900;
+            }
+            row += batch.num_rows();
+            let field = match batch.schema().field(at).data_type() {
+                arrow_schema::DataType::FixedSizeList(f, _) => f.clone(),
+                _ => unreachable!(),
+            };
+            let column = FixedSizeListArray::new(field, width as i32, Arc::new(UInt16Array::from(values)), None);
+            let mut columns = batch.columns().to_vec();
+            columns[at] = Arc::new(column);
+            let batch = RecordBatch::try_new(batch.schema(), columns).unwrap();
+            let w = writer.get_or_insert_with(|| {
+                ArrowWriter::try_new(std::fs::File::create(&damaged).unwrap(), batch.schema(), None).unwrap()
+            });
+            w.write(&batch).unwrap();
+        }
+        writer.as_mut().unwrap().flush().unwrap(); // one row group per row group
+    }
+    writer.unwrap().close().unwrap();
+    let original = entry.shard.clone();
+    entry.shard = damaged.clone();
+    let text = data::decode_sequence(&entry, &["nearest_vertex", "contact"]).err().unwrap().to_string();
+    assert!(
+        text.contains(&entry.id) && text.contains("frame 3") && text.contains("nearest_vertex[7] is 900"),
+        "{text}"
+    );
+    // the copy itself is sound: the same columns without the damaged one decode
+    assert!(data::decode_sequence(&entry, &["contact"]).is_ok());
+    entry.shard = original;
+    assert!(data::decode_sequence(&entry, &["nearest_vertex"]).is_ok());
+    let _ = std::fs::remove_file(damaged);
+}

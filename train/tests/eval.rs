@@ -183,6 +183,27 @@ fn v_contact_and_v_mpvpe_on_constructed_hands() {
     let s = frame_score(&frame, &hands, &closures, sigma, &options);
     assert_eq!(s.mpvpe_vertices, 4);
     assert!((s.v_mpvpe().unwrap() - 1.0).abs() < 1e-9, "{:?}", s.v_mpvpe());
+    // a coarse mesh: a 10 cm triangle, and a hand whose nearest point is 3 mm above its
+    // middle but 2.8 cm or more from each of its corners: in contact (to the surface), and
+    // its truth counted in V-MPVPE (3 mm < 6.68 mm); 8 mm above it, neither
+    let plate = Object {
+        model: ObjectModel::new(
+            "plate",
+            vec![[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, -0.01]],
+            vec![[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]],
+            vec![0; 4],
+            None,
+        ),
+        articulation: Articulation::Rigid,
+    };
+    let plate_frame = ObjectFrame::new(&plate, 0.0);
+    for (height, counts) in [(0.003, true), (0.008, false)] {
+        let (above, _) = cuboid([0.03, 0.03, height], [0.035, 0.035, height + 0.005]);
+        let hands = FrameHands { hands: [Some(&above), None], max_contact: [0.9, 0.0], truth: [Some(&above), None] };
+        let s = frame_score(&plate_frame, &hands, &closures, sigma, &options);
+        assert_eq!(s.contact_hits, u64::from(counts), "{height} m above the plate");
+        assert_eq!(s.mpvpe_vertices, if counts { 4 } else { 0 }, "{height} m above the plate: its bottom corners");
+    }
     // a hand sunk 1 cm into the cube: Pen = the shared volume, and vertices deeper than 5 mm
     let (sunk, _) = cuboid([0.010, 0.010, 0.020], [0.020, 0.020, 0.030]);
     let hands = FrameHands { hands: [Some(&sunk), None], max_contact: [0.9, 0.0], truth: [None, None] };

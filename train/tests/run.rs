@@ -163,9 +163,9 @@ fn stage2_runs_are_reproducible_and_resumable() {
     assert_eq!(names, train::learn::stage2::TERMS);
     let penetration = |r: &Row| r.2[5].1;
     assert!(reference[..3].iter().all(|r| penetration(r) == 0.0), "no penetration term before pen_start");
-    // from pen_start on it is computed: the tiny model's hands reach into the object in
-    // some step (here step 5 of 3 … 5, on this machine's CPU)
-    assert!(reference[3..].iter().any(|r| penetration(r) > 0.0), "the penetration term counts from pen_start");
+    // (that it counts from pen_start on, where the predicted hands hold object points, is
+    // `tests/stage2.rs`, the_stage_counts_penetration_from_its_start_step: a tiny model's
+    // hands rarely hold one of the 512 points)
     assert!(reference.iter().all(|r| r.1.is_finite() && r.2.iter().all(|t| t.1.is_finite())));
     let again = temp("s2-again");
     train_stage(2, TrainConfig { loader_workers: 3, ..tiny2() }, &again, false).unwrap();
@@ -181,6 +181,27 @@ fn stage2_runs_are_reproducible_and_resumable() {
     for dir in [whole, again, parts] {
         let _ = std::fs::remove_dir_all(dir);
     }
+}
+
+#[test]
+fn pen_start_is_resolved_once_and_a_resume_with_more_steps_keeps_it() {
+    let dir = temp("s2-pen-start");
+    let mut config = TrainConfig { steps: 4, ..tiny2() };
+    config.stage2.pen_start = 0.75; // of 4 steps: step 3
+    train_stage(2, config.clone(), &dir, false).unwrap();
+    let recorded = |dir: &std::path::Path| -> serde_json::Value {
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(dir.join("run.json")).unwrap()).unwrap()
+            ["pen_start_step"]
+            .clone()
+    };
+    assert_eq!(recorded(&dir), serde_json::json!(3));
+    // resumed with three times the steps: 0.75 of 12 would be step 9; it stays at 3
+    let resumed = train_stage(2, TrainConfig { steps: 12, ..config }, &dir, true).unwrap();
+    assert_eq!((resumed.first_step, resumed.last_step), (4, 12));
+    assert_eq!(recorded(&dir), serde_json::json!(3));
+    let rows = losses(&dir);
+    assert!(rows[..3].iter().all(|r| r.2[5].1 == 0.0), "no penetration before step 3");
+    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]

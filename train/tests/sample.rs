@@ -442,3 +442,59 @@ fn bad_trajectory_files_are_refused_with_the_line_and_field() {
     let text = parse(&format!("object = arctic/box\nspeed = 3\n{good}\n"));
     assert!(text.contains("line 2") && text.contains("unknown setting"), "{text}");
 }
+
+#[test]
+fn the_stage2_condition_from_the_ground_truths_maps_is_the_one_training_builds_bit_for_bit() {
+    use burn::tensor::{Tensor, TensorData};
+    use std::sync::Arc;
+    use train::learn::stage2::{self, Stage2Config, TARGET};
+    use train::run::{Stage, TrainConfig};
+    let data = Arc::new(data());
+    let device = train::learn::device::open("flex").unwrap();
+    let config = TrainConfig { stage2: Stage2Config::default(), ..TrainConfig::default() };
+    let stage = train::learn::stage2::Stage2::open(&data, &config, &device).unwrap();
+    let (length, dim) = (120, data.embedding_dim);
+    // ARCTIC (two hands), GRAB (a template, padded frames), HOI4D (no left hand)
+    for prefix in ["arctic/s01/box_use", "grab/s1/cylinder", "hoi4d/"] {
+        // training: the loader's window of the shards, masking off
+        let trained = common::windows_of(&data, &[(prefix, 0)], length, &stage2::COLUMNS);
+        let batch = stage.batch(&trained, &stage2::contexts(&data, &trained), &device);
+        // sampling: the ground truth's maps as stage 1 would give them, turned into stage 2's
+        // inputs as the sampler does, in the sampler's window
+        let input = input(&data, prefix);
+        let maps = train::sample::ground_truth_maps(&input, &data.embedding, dim);
+        let replaced = train::sample::stage2_inputs(&input, &data.embedding, dim, &maps);
+        let window = input.window(0, length, &replaced);
+        let context =
+            stage2::WindowContext { basis: &input.basis, templates: [0, 1].map(|h| input.templates[h].as_deref()) };
+        let sampled = stage.batch(&[window], &[context], &device);
+        // the same noisy hands in both (the sampler's batch holds no hands)
+        let mut rng = pipeline::geometry::rng::SplitMix64::new(3);
+        let noise: Vec<f32> =
+            (0..length * TARGET).map(|_| (rng.next_53() / (1u64 << 53) as f64 - 0.5) as f32 * 0.02).collect();
+        let z_t = batch.z.clone() + Tensor::<3>::from_data(TensorData::new(noise, [1, length, TARGET]), &device);
+        let keep = Tensor::<2>::ones([1, length], &device);
+        let a: Vec<f32> = stage.condition(&z_t, &batch, &keep).into_data().try_to_vec().unwrap();
+        let b: Vec<f32> = stage.condition(&z_t, &sampled, &keep).into_data().try_to_vec().unwrap();
+        let differ = a.iter().zip(&b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+        assert_eq!(differ, 0, "{prefix}: {differ} of {} condition values differ", a.len());
+        // and the condition's E_map is zero wherever C ≤ 0.5, in contact it is E[nearest_vertex]
+        let width = stage.condition_width();
+        let (c_at, e_at) = (train::learn::stage1::CONDITION, train::learn::stage1::CONDITION + 1024);
+        let (mut touching, mut gated) = (0, 0);
+        for f in 0..input.frames.min(length) {
+            let row = &a[f * width..(f + 1) * width];
+            for q in 0..1024 {
+                let e = &row[e_at + q * dim..e_at + (q + 1) * dim];
+                if row[c_at + q] > 0.5 {
+                    touching += 1;
+                    assert!(e.iter().any(|x| *x != 0.0), "{prefix} frame {f} point {q}: E_map in contact");
+                } else {
+                    gated += 1;
+                    assert!(e.iter().all(|x| *x == 0.0), "{prefix} frame {f} point {q}: E_map gated by C ≤ 0.5");
+                }
+            }
+        }
+        assert!(touching > 0 && gated > 0, "{prefix}: {touching} points in contact, {gated} not");
+    }
+}

@@ -202,3 +202,49 @@ fn a_tiny_model_overfits_one_sequence() {
     assert!(first / last >= 10.0, "loss {first} → {last}");
     assert!(model.num_params() > 0);
 }
+
+#[test]
+fn e_map_is_gated_by_contact_in_the_target_and_in_the_sampled_x0() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex();
+    let (dim, embedding) = (data.embedding_dim, &data.embedding);
+    let stage = Stage1::new(embedding, dim, &device);
+    let w = windows(&data, &[("arctic/s01/box_use", 0), ("hoi4d/", 0)]);
+    let batch = stage.batch(&w, &device);
+    let (l, width) = (120, stage.target_width());
+    let x0: Vec<f32> = batch.x0.clone().into_data().try_to_vec().unwrap();
+    let (mut touching, mut gated) = (0, 0);
+    for (s, win) in w.iter().enumerate() {
+        let Values::F32(contact) = &win.columns["contact"].1 else { panic!() };
+        let Values::U16(nearest) = &win.columns["nearest_vertex"].1 else { panic!() };
+        let Values::Bool(present) = &win.columns["hand_present"].1 else { panic!() };
+        for f in 0..l {
+            for q in 0..1024 {
+                let e = &x0[(s * l + f) * width + 1024 + q * dim..][..dim];
+                let used = win.valid[f] && present[2 * f + q / 512];
+                if used && contact[f * 1024 + q] > 0.5 {
+                    touching += 1;
+                    let id = nearest[f * 1024 + q] as usize;
+                    assert_eq!(e, &embedding[id * dim..(id + 1) * dim], "E[nearest_vertex] in contact");
+                } else {
+                    gated += 1;
+                    assert!(e.iter().all(|x| *x == 0.0), "sample {s} frame {f} point {q}: gated");
+                }
+            }
+        }
+    }
+    assert!(touching > 0 && gated > 0);
+    // the sampler's x̂0: C = σ(ℓ), E kept where σ(ℓ) > 0.5 (ℓ > 0) and zeroed elsewhere
+    let raw: Vec<f32> = (0..width).map(|i| if i < 1024 { if i % 2 == 0 { 1.5 } else { -1.5 } } else { 0.25 }).collect();
+    let sampled: Vec<f32> = stage
+        .to_sample(Tensor::<3>::from_data(TensorData::new(raw, [1, 1, width]), &device))
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    for q in 0..1024 {
+        let sigma = 1.0 / (1.0 + (-(if q % 2 == 0 { 1.5f64 } else { -1.5 })).exp());
+        assert!((f64::from(sampled[q]) - sigma).abs() < 1e-6);
+        let want = if q % 2 == 0 { 0.25 } else { 0.0 };
+        assert!(sampled[1024 + q * dim..1024 + (q + 1) * dim].iter().all(|x| *x == want), "point {q}");
+    }
+}

@@ -626,3 +626,92 @@ fn the_penetration_inside_test_agrees_with_the_winding_number_of_the_closed_hand
         &differ[..differ.len().min(5)]
     );
 }
+
+/// Sets a denoiser's output layer to a constant: weight 0, bias `z` (per frame).
+struct ConstantOutput {
+    path: Vec<String>,
+    z: Vec<f32>,
+    mapped: Vec<String>,
+}
+
+impl burn::module::ModuleMapper for ConstantOutput {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.to_owned());
+    }
+
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+
+    fn map_float<const D: usize>(&mut self, param: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+        // the denoiser's own `output` field (attention layers have `output`s deeper down)
+        if self.path.first().map(String::as_str) != Some("output") {
+            return param;
+        }
+        self.mapped.push(format!("{:?} {D}", self.path));
+        let z = self.z.clone();
+        param.map(
+            move |t| {
+                if D == 1 { Tensor::from_data(TensorData::new(z, t.shape()), &t.device()) } else { t.zeros_like() }
+            },
+        )
+    }
+}
+
+#[test]
+fn the_stage_counts_penetration_from_its_start_step() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex();
+    device.seed(2);
+    let mut config = TrainConfig::default();
+    config.stage2.pen_start = 10.0; // a step
+    let stage = <Stage2 as train::run::Stage>::open(&data, &config, &device).unwrap();
+    let w = windows(&data, &[("arctic/s01/box_use", 0)]);
+    // the rest hand (identity rotations) moved so that its vertices' centroid, which lies in
+    // the palm, is the object point 0 of frame 0 (the object barely moves in its own frame)
+    let mano = &stage.mano()[1];
+    let shaped = mano.shape(None, Tensor::zeros([1, 10], &device));
+    let mut rest = vec![0f32; HAND];
+    for j in 0..16 {
+        rest[3 + 6 * j] = 1.0;
+        rest[3 + 6 * j + 4] = 1.0;
+    }
+    let at_rest =
+        values(mano.forward(Tensor::from_data(TensorData::new(rest.clone(), [1, HAND]), &device), &shaped).vertices);
+    let o = object_point(&data, &w[0], 0, 0);
+    for k in 0..3 {
+        rest[k] = (o[k] - (0..778).map(|i| at_rest[i * 3 + k]).sum::<f64>() / 778.0) as f32;
+    }
+    let z: Vec<f32> = [rest.clone(), rest].concat(); // both hands there
+    let mut mapper = ConstantOutput { path: Vec::new(), z, mapped: Vec::new() };
+    let model = DenoiserConfig::new(TARGET, stage.condition_width())
+        .with_latent(32)
+        .with_layers(1)
+        .with_heads(2)
+        .with_feed_forward(64)
+        .with_dropout(0.0)
+        .init(&device)
+        .unwrap()
+        .map(&mut mapper);
+    assert_eq!(mapper.mapped.len(), 2, "the output layer's weight and bias: {:?}", mapper.mapped);
+    let schedule = Schedule::cosine(DIFFUSION_STEPS);
+    let penetration = |step: u64| {
+        let (_, terms) = <Stage2 as train::run::Stage>::loss(
+            &stage,
+            &model,
+            &w,
+            &data,
+            &schedule,
+            &[500],
+            None,
+            step,
+            &config,
+            &device,
+        );
+        scalar(terms[5].clone())
+    };
+    assert_eq!(penetration(9), 0.0, "before pen_start the term is not computed");
+    let from = penetration(10);
+    assert!(from > 0.0, "from pen_start on, object points inside the hands count: {from}");
+    assert_eq!(penetration(1000), from);
+}

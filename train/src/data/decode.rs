@@ -157,5 +157,25 @@ pub fn decode_sequence(entry: &SequenceEntry, columns: &[&str]) -> Result<Decode
     for (name, (width, values)) in &out {
         debug_assert_eq!(values.len(), width * rows, "{name}");
     }
+    // indices into the hand's vertices and the object's points: in range, or 65535 (an
+    // absent hand); a damaged shard is refused here rather than clamped by its readers
+    for (name, limit) in
+        [(frames::NEAREST_VERTEX, schemas::HAND_VERTICES), (frames::CORRESPONDENCE, schemas::BPS_POINTS)]
+    {
+        if let Some((width, Values::U16(v))) = out.get(name)
+            && let Some(k) = v.iter().position(|&x| x != u16::MAX && usize::from(x) >= limit)
+        {
+            return Err(bad(
+                path,
+                format!(
+                    "{}: frame {}: {name}[{}] is {}, past the {limit} it indexes (65535 marks an absent hand)",
+                    entry.id,
+                    k / width,
+                    k % width,
+                    v[k]
+                ),
+            ));
+        }
+    }
     Ok(Decoded { frames: rows, columns: out })
 }

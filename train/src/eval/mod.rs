@@ -15,11 +15,12 @@
 //!   closed first by a fan around each boundary loop's centroid. An object of two parts is
 //!   the union of its parts' solids. Summed over the hands, averaged over frames.
 //! - **V-Contact**: among the (frame, hand) pairs whose stage-1 max contact probability
-//!   exceeds 0.8, the share in contact: a hand vertex within 5 mm of an object vertex (the
-//!   prep's distance, `frames.min_distance`) or inside the object.
+//!   exceeds 0.8, the share in contact: a hand vertex within 5 mm of the object's surface
+//!   (the exact point–triangle distance, as GraspTTA and ContactGen measure; to the nearest
+//!   vertex it undercounts on coarse meshes) or inside the object.
 //! - **V-MPVPE** (cm): the mean distance between generated and ground-truth vertices over
-//!   the vertices whose ground-truth contact probability `exp(−d²/(2σ_c²))` exceeds 0.8 (d:
-//!   the ground-truth vertex's distance to the nearest object vertex), for hands generated
+//!   the vertices whose ground-truth contact probability `exp(−d²/(2σ_c²))` exceeds 0.8, i.e.
+//!   within `σ_c√(−2 ln 0.8)` of the object's surface, for hands generated
 //!   from the ground truth's contact information (`sample --gt-contact`); absent otherwise.
 //! - **Penetration rate** (the first of TRAINING.md's HOI4D scores, CAMS' `get_pen_depth`
 //!   on MANO vertices): hand vertices more than 5 mm inside a part (inside it and farther

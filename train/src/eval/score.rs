@@ -160,6 +160,9 @@ pub struct ObjectFrame<'a> {
     pub parts: Vec<pipeline::posing::Rigid>,
     /// One solid per part.
     pub solids: Vec<Solid>,
+    /// The mesh's longest edge: a point within d of the surface is within d + this of a
+    /// vertex.
+    longest_edge: f64,
 }
 
 impl<'a> ObjectFrame<'a> {
@@ -180,7 +183,28 @@ impl<'a> ObjectFrame<'a> {
                 Solid::new(posed.clone(), faces, 0.005)
             })
             .collect();
-        ObjectFrame { object, parts, solids }
+        let length = |a: [f64; 3], b: [f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt();
+        let longest_edge = object
+            .model
+            .faces
+            .iter()
+            .flat_map(|f| (0..3).map(move |k| (f[k], f[(k + 1) % 3])))
+            .map(|(a, b)| length(posed[a as usize], posed[b as usize]))
+            .fold(0.0f64, f64::max);
+        ObjectFrame { object, parts, solids, longest_edge }
+    }
+
+    /// Whether `p` lies within `distance` of the object's surface (the exact point–triangle
+    /// distance; its nearest vertex decides first when it is close enough or too far).
+    pub fn near_surface(&self, p: &[f64; 3], distance: f64) -> bool {
+        let vertex = self.object.model.nearest(&self.parts, p).1.sqrt();
+        if vertex <= distance {
+            return true;
+        }
+        if vertex > distance + self.longest_edge {
+            return false;
+        }
+        self.solids.iter().any(|s| s.surface_distance(p) <= distance)
     }
 
     fn inside(&self, p: &[f64; 3]) -> bool {
@@ -222,19 +246,19 @@ pub fn frame_score(
                 }
             }
         }
-        // V-Contact
+        // V-Contact: a vertex within `contact_distance` of the object's surface, or inside
         if hands.max_contact[h] > options.contact_probability {
             score.contact_pairs += 1;
-            let near = object.object.model.min_distance2(&object.parts, vertices).sqrt() <= options.contact_distance;
-            if near || inside.iter().any(|&x| x) {
+            if inside.iter().any(|&x| x) || vertices.iter().any(|v| object.near_surface(v, options.contact_distance)) {
                 score.contact_hits += 1;
             }
         }
-        // V-MPVPE on the ground truth's contact regions
+        // V-MPVPE on the ground truth's contact regions: exp(−d²/2σ²) > p for the distance d
+        // to the surface, i.e. d < σ√(−2 ln p)
         if let Some(truth) = hands.truth[h] {
+            let within = sigma * (-2.0 * options.contact_probability.ln()).sqrt();
             for (g, t) in vertices.iter().zip(truth) {
-                let (_, d2) = object.object.model.nearest(&object.parts, t);
-                if (-d2 / (2.0 * sigma * sigma)).exp() > options.contact_probability {
+                if object.near_surface(t, within) {
                     let e: f64 = (0..3).map(|a| (g[a] - t[a]).powi(2)).sum::<f64>().sqrt();
                     score.mpvpe_cm += e * 100.0;
                     score.mpvpe_vertices += 1;

@@ -3,13 +3,15 @@
 //! per-frame vector `[C_left | C_right | E_map_left | E_map_right]` (2·512·(1 + d) values),
 //! conditioned on ψ = (BPS offsets 512×3, ω 6, v 3, α 1).
 //!
-//! E_map is gathered on the device from the embedding E (778 × d, a constant) by the
-//! shards' `nearest_vertex`: the u16 ids travel, not d floats per point. The C part of the
-//! network's output is a logit ℓ; the loss is
+//! E_map is gated by contact, everywhere (METHOD.md §6): `E_map_j = E[nearest_vertex_j]`
+//! where `C_j > 0.5`, else 0, gathered on the device from the embedding E (778 × d, a
+//! constant) by the shards' `nearest_vertex` (the u16 ids travel, not d floats per point).
+//! The C part of the network's output is a logit ℓ; the loss is
 //! `λ_c · mean BCE(ℓ, C) + λ_e · mean ‖Ê − E_map‖²`, the BCE in its soft form
 //! `softplus(ℓ) − C·ℓ` (= −(C log σ(ℓ) + (1−C) log σ(−ℓ))) over the points of valid frames
-//! and present hands, the E term over those of them with C > 0.5. In the sampler the C
-//! part of x̂0 is σ(ℓ).
+//! and present hands, the E term over those of them with C > 0.5. In the sampler x̂0 is
+//! gated the same way by its own prediction at every step ([`Stage1::to_sample`]): the C
+//! part is σ(ℓ), the E part is kept where σ(ℓ) > 0.5 and zeroed elsewhere.
 
 use crate::data::{Values, Window};
 use burn::config::Config;
@@ -52,7 +54,8 @@ pub struct Stage1Weights {
 /// A batch as stage 1 trains on it.
 #[derive(Clone, Debug)]
 pub struct Stage1Batch {
-    /// x0 = `[C | E_map]`, `[B, L, target_width]`, zero on padded frames.
+    /// x0 = `[C | E_map]`, `[B, L, target_width]`, zero on padded frames and absent hands,
+    /// E_map zero where C ≤ 0.5.
     pub x0: Tensor<3>,
     /// ψ, `[B, L, CONDITION]`.
     pub condition: Tensor<3>,
@@ -153,14 +156,10 @@ impl Stage1 {
         let contact = Tensor::<3>::from_data(TensorData::new(contact, shape3(POINTS)), device);
         let ids = Tensor::<1, Int>::from_data(TensorData::new(ids, [batch * length * POINTS]), device);
         let point_mask = Tensor::<3>::from_data(TensorData::new(point_mask, shape3(POINTS)), device);
+        let touch_mask = Tensor::<3>::from_data(TensorData::new(touch_mask, shape3(POINTS)), device);
         let embedding_map = self.embedding.clone().select(0, ids).reshape(shape3(POINTS * self.dim));
-        // E_map only where the point is used (absent hands and padding are zero)
-        let embedding_map = embedding_map
-            * point_mask
-                .clone()
-                .reshape([batch, length, POINTS, 1])
-                .repeat_dim(3, self.dim)
-                .reshape(shape3(POINTS * self.dim));
+        // E_map only where the point is used and in contact (C > 0.5)
+        let embedding_map = embedding_map.mask_fill(self.per_coordinate(touch_mask.clone()).lower_elem(0.5), 0.0);
         Stage1Batch {
             x0: Tensor::cat(vec![contact.clone(), embedding_map], 2),
             condition: Tensor::from_data(TensorData::new(condition, shape3(CONDITION)), device),
@@ -168,7 +167,7 @@ impl Stage1 {
             contact,
             point_mask,
             points,
-            touch_mask: Tensor::from_data(TensorData::new(touch_mask, shape3(POINTS)), device),
+            touch_mask,
             touches,
         }
     }
@@ -187,11 +186,20 @@ impl Stage1 {
         Stage1Loss { total, contact, embedding }
     }
 
-    /// x̂0 as the sampler uses it: the C part as probabilities σ(ℓ).
+    /// A per-point `[B, L, 1024]` tensor repeated over the embedding's d coordinates,
+    /// `[B, L, 1024·d]` in E_map's layout.
+    fn per_coordinate(&self, points: Tensor<3>) -> Tensor<3> {
+        let [b, l, _] = points.dims();
+        points.reshape([b, l, POINTS, 1]).repeat_dim(3, self.dim).reshape([b, l, POINTS * self.dim])
+    }
+
+    /// x̂0 as the sampler uses it, gated as the target is: the C part as probabilities
+    /// σ(ℓ), the E part where σ(ℓ) > 0.5 and 0 elsewhere.
     pub fn to_sample(&self, x0_hat: Tensor<3>) -> Tensor<3> {
         let [b, l, width] = x0_hat.dims();
         let c = sigmoid(x0_hat.clone().slice([0..b, 0..l, 0..POINTS]));
-        Tensor::cat(vec![c, x0_hat.slice([0..b, 0..l, POINTS..width])], 2)
+        let off = self.per_coordinate(c.clone().lower_equal_elem(0.5).float()).greater_elem(0.5);
+        Tensor::cat(vec![c, x0_hat.slice([0..b, 0..l, POINTS..width]).mask_fill(off, 0.0)], 2)
     }
 }
 

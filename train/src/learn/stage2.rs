@@ -102,9 +102,14 @@ pub struct Stage2Config {
     /// Otherwise, probability that a frame's is.
     pub mask_frame: f64,
     /// First step of the penetration loss: a fraction of the run's steps when ≤ 1 (paper:
-    /// 250k of 300k), else a step.
+    /// 250k of 300k), else a step. Resolved to a step when a run starts
+    /// (`run.json`'s `pen_start_step`).
     pub pen_start: f64,
     pub loss: Stage2Weights,
+    /// The resolved first step, set by the training loop from `run.json` (never read from
+    /// or written to a config file, not part of the config's hash).
+    #[serde(skip)]
+    pub pen_start_at: Option<u64>,
 }
 
 impl Default for Stage2Config {
@@ -117,6 +122,7 @@ impl Default for Stage2Config {
             mask_frame: 0.3,
             pen_start: 250.0 / 300.0,
             loss: Stage2Weights::default(),
+            pen_start_at: None,
         }
     }
 }
@@ -148,8 +154,12 @@ impl Stage2Config {
             + if self.residual { 2 * V * 3 } else { 0 }
     }
 
-    /// The step from which the penetration term counts, for a run of `steps`.
+    /// The step from which the penetration term counts, for a run of `steps`: the resolved
+    /// step when the loop has set it, else `pen_start` of `steps`.
     pub fn pen_start_step(&self, steps: u64) -> u64 {
+        if let Some(step) = self.pen_start_at {
+            return step;
+        }
         if self.pen_start <= 1.0 { (self.pen_start * steps as f64).round() as u64 } else { self.pen_start as u64 }
     }
 }
@@ -181,7 +191,8 @@ pub struct Stage2Batch {
     pub z: Tensor<3>,
     /// ψ, `[B, L, 1546]`.
     pub psi: Tensor<3>,
-    /// C `[B, L, 1024]` and E_map `[B, L, 1024·d]`, zero where unused.
+    /// C `[B, L, 1024]` and E_map `[B, L, 1024·d]`, zero where unused, E_map zero where
+    /// C ≤ 0.5 (gated by contact, as stage 1's target and samples are).
     pub contact: Tensor<3>,
     pub embedding_map: Tensor<3>,
     /// Object points o_q in the object frame, `[B·L·512, 3]`.
@@ -269,16 +280,19 @@ pub fn correspondence_from_maps(
     }
     for i in 0..v {
         let e = &embedding[i * dim..(i + 1) * dim];
-        let mut best = (usize::MAX, f64::INFINITY);
+        let mut best = (usize::MAX, f32::INFINITY);
         for &j in &order {
             let m = &embedding_map[j * dim..(j + 1) * dim];
-            let d: f64 = e.iter().zip(m).map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2)).sum::<f64>().sqrt();
+            // the distance rounded to f32 before it is compared, as prep's distance table
+            // holds it (`pipeline::stages::labels`): the ground truth's maps give prep's j*
+            // and w bit for bit
+            let d = e.iter().zip(m).map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2)).sum::<f64>().sqrt() as f32;
             if d < best.1 {
                 best = (j, d);
             }
         }
         correspondence[i] = best.0 as u16;
-        weight[i] = ((-best.1).exp() * f64::from(contact[best.0])) as f32;
+        weight[i] = ((-f64::from(best.1)).exp() * f64::from(contact[best.0])) as f32;
     }
     (correspondence, weight)
 }
@@ -516,16 +530,20 @@ impl Stage2 {
             let len = v.len();
             Tensor::<1, Int>::from_data(TensorData::new(v, [len]), device)
         };
+        let contact_values = contact.clone();
         let contact = t3(contact, POINTS);
         let ids = int(ids);
-        let point_mask: Vec<f32> = hand_mask[0]
-            .iter()
-            .zip(&hand_mask[1])
-            .flat_map(|(&a, &b)| std::iter::repeat_n(a, BPS_POINTS).chain(std::iter::repeat_n(b, BPS_POINTS)))
-            .collect();
-        let point_mask = t3(point_mask, POINTS);
-        let embedding_map = self.embedding.clone().select(0, ids).reshape([b, l, POINTS * self.dim])
-            * point_mask.reshape([b, l, POINTS, 1]).repeat_dim(3, self.dim).reshape([b, l, POINTS * self.dim]);
+        // E_map gated by contact, as stage 1 diffuses it: E[i*] where the point is used and
+        // C > 0.5, else 0
+        let touch: Vec<f32> = contact_values.iter().map(|&c| if c > 0.5 { 1.0 } else { 0.0 }).collect();
+        // (filled with +0, so that the zeros do not carry the signs of the rows gathered)
+        let off = t3(touch, POINTS)
+            .reshape([b, l, POINTS, 1])
+            .repeat_dim(3, self.dim)
+            .reshape([b, l, POINTS * self.dim])
+            .lower_elem(0.5);
+        let embedding_map =
+            self.embedding.clone().select(0, ids).reshape([b, l, POINTS * self.dim]).mask_fill(off, 0.0);
         let [t_left, t_right] = templates;
         let [b_left, b_right] = betas;
         let shape = |s: usize, t: Vec<f32>, beta: Vec<f32>| {

@@ -22,6 +22,11 @@ pub struct RunRecord {
     pub config_hash: String,
     pub data: DataIdentity,
     pub seed: u64,
+    /// Stage 2: the step from which the penetration term counts, resolved from `pen_start`
+    /// and the steps of the run's first start, so that a resume with more `--steps` keeps
+    /// it (absent in stage-1 runs and in runs recorded before it was written down).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pen_start_step: Option<u64>,
 }
 
 /// `state.json` of a checkpoint.

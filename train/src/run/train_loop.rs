@@ -142,15 +142,16 @@ pub fn train_stage2(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'
 
 /// Trains stage `S` from `request`, reporting through `progress`.
 pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progress<'_>)) -> Result<RunSummary> {
-    let RunRequest { config, data: data_dir, run, resume, device, stop } = request;
+    let RunRequest { mut config, data: data_dir, run, resume, device, stop } = request;
     config.validate()?;
     let data = Arc::new(PrepData::open(&data_dir)?);
-    let record = RunRecord {
+    let mut record = RunRecord {
         stage: S::NAME.into(),
         config_hash: config.hash(),
         config: config.clone(),
         data: data.identity.clone(),
         seed: config.seed,
+        pen_start_step: (S::NAME == "stage2").then(|| config.stage2.pen_start_step(config.steps)),
     };
     // the run folder: a fresh one, or the same run resumed; nothing is overwritten otherwise
     let run_json = run.join(RUN_JSON);
@@ -170,6 +171,10 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
             ));
         }
         data.check_identity(&old.data)?;
+        // the penetration term starts where the first start put it, whatever --steps is now
+        record.pen_start_step = old
+            .pen_start_step
+            .or_else(|| (S::NAME == "stage2").then(|| old.config.stage2.pen_start_step(old.config.steps)));
         newest_checkpoint(&run)?
     } else {
         if run_json.exists() || run.join(CHECKPOINTS).exists() {
@@ -197,6 +202,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
     }
     let validation = data.split(&config.validation_split)?;
     let schedule = Schedule::cosine(config.diffusion_steps);
+    config.stage2.pen_start_at = record.pen_start_step;
     let stage = S::open(&data, &config, &device)?;
     let inner = device.clone().inner();
     let stage_valid = S::open(&data, &config, &inner)?;

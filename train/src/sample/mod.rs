@@ -31,7 +31,7 @@ pub mod generated;
 pub mod sampler;
 pub mod trajectory;
 
-pub use sampler::{Predict, Sampler, denoise, over_windows, stitch, window_plan};
+pub use sampler::{Predict, Sampler, denoise, ground_truth_maps, over_windows, stage2_inputs, stitch, window_plan};
 
 use crate::data::{self, Columns, PrepData, Values, Window, WindowRef};
 use crate::learn::stage2::{self};
@@ -122,7 +122,7 @@ impl SequenceInput {
 
     /// `length` frames from `start` as a loader window (zero-padded past the end), with
     /// `replace`'s columns instead of the input's.
-    fn window(&self, start: usize, length: usize, replace: &Columns) -> Window {
+    pub fn window(&self, start: usize, length: usize, replace: &Columns) -> Window {
         let valid = self.frames.saturating_sub(start).min(length);
         let columns = self
             .columns

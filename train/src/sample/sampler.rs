@@ -139,6 +139,80 @@ fn derive(embedding: &[f32], dim: usize, contact: &[f32], embedding_map: &[f32])
     (nearest, correspondence, weight)
 }
 
+/// The ground truth's maps in stage 1's layout (frames × `[C | E_map]`, for `gt_contact`),
+/// gated as stage 1 is trained: C of the present hands, `E_map = E[nearest_vertex]` where
+/// C > 0.5, else 0.
+pub fn ground_truth_maps(input: &SequenceInput, embedding: &[f32], dim: usize) -> Vec<f32> {
+    let (n, d) = (input.frames, dim);
+    let contact = input.floats(frames::CONTACT);
+    let Values::U16(nearest) = &input.columns[frames::NEAREST_VERTEX].1 else { panic!("u16") };
+    let present = input.present();
+    let mut maps = vec![0f32; n * POINTS * (1 + d)];
+    for f in 0..n {
+        let row = &mut maps[f * POINTS * (1 + d)..(f + 1) * POINTS * (1 + d)];
+        for q in 0..POINTS {
+            if !present[2 * f + q / BPS_POINTS] {
+                continue;
+            }
+            let c = contact[f * POINTS + q];
+            row[q] = c;
+            if c > 0.5 {
+                let id = (nearest[f * POINTS + q] as usize).min(V - 1);
+                row[POINTS + q * d..POINTS + (q + 1) * d].copy_from_slice(&embedding[id * d..(id + 1) * d]);
+            }
+        }
+    }
+    maps
+}
+
+/// Stage 2's inputs from one sample's maps (frames × `[C | E_map]`): C (0 where absent),
+/// i*, j*, w per frame, and zero hands, as columns that replace the input's.
+pub fn stage2_inputs(input: &SequenceInput, embedding: &[f32], dim: usize, maps: &[f32]) -> Columns {
+    use rayon::prelude::*;
+    let (n, d) = (input.frames, dim);
+    let present = input.present();
+    let per_frame: Vec<Derived> = (0..n)
+        .into_par_iter()
+        .map(|f| {
+            let row = &maps[f * POINTS * (1 + d)..(f + 1) * POINTS * (1 + d)];
+            let mut out = (vec![0f32; POINTS], vec![ABSENT; POINTS], vec![ABSENT; 2 * V], vec![0f32; 2 * V]);
+            for h in 0..2 {
+                if !present[2 * f + h] {
+                    continue;
+                }
+                let c = &row[h * BPS_POINTS..(h + 1) * BPS_POINTS];
+                let e = &row[POINTS + h * BPS_POINTS * d..POINTS + (h + 1) * BPS_POINTS * d];
+                let (nearest, correspondence, weight) = derive(embedding, d, c, e);
+                out.0[h * BPS_POINTS..(h + 1) * BPS_POINTS].copy_from_slice(c);
+                out.1[h * BPS_POINTS..(h + 1) * BPS_POINTS].copy_from_slice(&nearest);
+                out.2[h * V..(h + 1) * V].copy_from_slice(&correspondence);
+                out.3[h * V..(h + 1) * V].copy_from_slice(&weight);
+            }
+            out
+        })
+        .collect();
+    let mut columns = BTreeMap::new();
+    columns.insert(
+        frames::CONTACT.to_owned(),
+        (POINTS, Values::F32(per_frame.iter().flat_map(|p| p.0.iter().copied()).collect())),
+    );
+    columns.insert(
+        frames::NEAREST_VERTEX.to_owned(),
+        (POINTS, Values::U16(per_frame.iter().flat_map(|p| p.1.iter().copied()).collect())),
+    );
+    columns.insert(
+        frames::CORRESPONDENCE.to_owned(),
+        (2 * V, Values::U16(per_frame.iter().flat_map(|p| p.2.iter().copied()).collect())),
+    );
+    columns.insert(
+        frames::CORRESPONDENCE_WEIGHT.to_owned(),
+        (2 * V, Values::F32(per_frame.iter().flat_map(|p| p.3.iter().copied()).collect())),
+    );
+    // the ground truth's hands never reach stage 2
+    columns.insert(frames::HAND.to_owned(), (stage2::TARGET, Values::F32(vec![0.0; n * stage2::TARGET])));
+    columns
+}
+
 /// One frame's stage-2 inputs: C, i*, j*, w.
 type Derived = (Vec<f32>, Vec<u16>, Vec<u16>, Vec<f32>);
 
@@ -276,74 +350,6 @@ impl Sampler {
         stitched
     }
 
-    /// The ground truth's maps in stage 1's layout (for `gt_contact`).
-    fn ground_truth_maps(&self, input: &SequenceInput) -> Vec<Vec<f32>> {
-        let (n, d) = (input.frames, self.dim);
-        let contact = input.floats(frames::CONTACT);
-        let Values::U16(nearest) = &input.columns[frames::NEAREST_VERTEX].1 else { panic!("u16") };
-        let present = input.present();
-        let mut maps = vec![0f32; n * POINTS * (1 + d)];
-        for f in 0..n {
-            let row = &mut maps[f * POINTS * (1 + d)..(f + 1) * POINTS * (1 + d)];
-            for q in 0..POINTS {
-                if !present[2 * f + q / BPS_POINTS] {
-                    continue;
-                }
-                row[q] = contact[f * POINTS + q];
-                let id = (nearest[f * POINTS + q] as usize).min(V - 1);
-                row[POINTS + q * d..POINTS + (q + 1) * d].copy_from_slice(&self.embedding[id * d..(id + 1) * d]);
-            }
-        }
-        vec![maps; self.options.samples]
-    }
-
-    /// Stage 2's inputs from one sample's maps: C (0 where absent), i*, j*, w per frame.
-    fn stage2_columns(&self, input: &SequenceInput, maps: &[f32]) -> Columns {
-        use rayon::prelude::*;
-        let (n, d) = (input.frames, self.dim);
-        let present = input.present();
-        let per_frame: Vec<Derived> = (0..n)
-            .into_par_iter()
-            .map(|f| {
-                let row = &maps[f * POINTS * (1 + d)..(f + 1) * POINTS * (1 + d)];
-                let mut out = (vec![0f32; POINTS], vec![ABSENT; POINTS], vec![ABSENT; 2 * V], vec![0f32; 2 * V]);
-                for h in 0..2 {
-                    if !present[2 * f + h] {
-                        continue;
-                    }
-                    let c = &row[h * BPS_POINTS..(h + 1) * BPS_POINTS];
-                    let e = &row[POINTS + h * BPS_POINTS * d..POINTS + (h + 1) * BPS_POINTS * d];
-                    let (nearest, correspondence, weight) = derive(&self.embedding, d, c, e);
-                    out.0[h * BPS_POINTS..(h + 1) * BPS_POINTS].copy_from_slice(c);
-                    out.1[h * BPS_POINTS..(h + 1) * BPS_POINTS].copy_from_slice(&nearest);
-                    out.2[h * V..(h + 1) * V].copy_from_slice(&correspondence);
-                    out.3[h * V..(h + 1) * V].copy_from_slice(&weight);
-                }
-                out
-            })
-            .collect();
-        let mut columns = BTreeMap::new();
-        columns.insert(
-            frames::CONTACT.to_owned(),
-            (POINTS, Values::F32(per_frame.iter().flat_map(|p| p.0.iter().copied()).collect())),
-        );
-        columns.insert(
-            frames::NEAREST_VERTEX.to_owned(),
-            (POINTS, Values::U16(per_frame.iter().flat_map(|p| p.1.iter().copied()).collect())),
-        );
-        columns.insert(
-            frames::CORRESPONDENCE.to_owned(),
-            (2 * V, Values::U16(per_frame.iter().flat_map(|p| p.2.iter().copied()).collect())),
-        );
-        columns.insert(
-            frames::CORRESPONDENCE_WEIGHT.to_owned(),
-            (2 * V, Values::F32(per_frame.iter().flat_map(|p| p.3.iter().copied()).collect())),
-        );
-        // the ground truth's hands never reach stage 2
-        columns.insert(frames::HAND.to_owned(), (stage2::TARGET, Values::F32(vec![0.0; n * stage2::TARGET])));
-        columns
-    }
-
     /// Every sample of one sequence, with the seconds of stage 1, the derivation of the
     /// correspondences, and stage 2.
     pub fn sample(&self, input: &SequenceInput) -> Result<(Vec<Sample>, [f64; 3])> {
@@ -352,11 +358,14 @@ impl Sampler {
         }
         let sequence = crate::sample::generated::fnv(input.id.as_bytes());
         let clock = std::time::Instant::now();
-        let maps =
-            if self.options.gt_contact { self.ground_truth_maps(input) } else { self.sample_maps(input, sequence) };
+        let maps = if self.options.gt_contact {
+            vec![ground_truth_maps(input, &self.embedding, self.dim); self.options.samples]
+        } else {
+            self.sample_maps(input, sequence)
+        };
         let stage1_seconds = clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
-        let replaced: Vec<Columns> = maps.iter().map(|m| self.stage2_columns(input, m)).collect();
+        let replaced: Vec<Columns> = maps.iter().map(|m| stage2_inputs(input, &self.embedding, self.dim, m)).collect();
         let maps_seconds = clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
         let (n, length, width) = (input.frames, self.stage2.record.config.window, stage2::TARGET);
