@@ -465,8 +465,11 @@ fn the_stage2_condition_from_the_ground_truths_maps_is_the_one_training_builds_b
         let maps = train::sample::ground_truth_maps(&input, &data.embedding, dim);
         let replaced = train::sample::stage2_inputs(&input, &data.embedding, dim, &maps);
         let window = input.window(0, length, &replaced);
-        let context =
-            stage2::WindowContext { basis: &input.basis, templates: [0, 1].map(|h| input.templates[h].as_deref()) };
+        let context = stage2::WindowContext {
+            basis: &input.basis,
+            templates: [0, 1].map(|h| input.templates[h].as_deref()),
+            object: None,
+        };
         let sampled = stage.batch(&[window], &[context], &device);
         // the same noisy hands in both (the sampler's batch holds no hands)
         let mut rng = pipeline::geometry::rng::SplitMix64::new(3);

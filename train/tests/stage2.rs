@@ -279,17 +279,17 @@ fn penetration_is_zero_away_from_a_box_positive_inside_it_and_a_step_pushes_the_
     let pen = |hand: &[f32], center: [f64; 3], half: f64| {
         let input = Tensor::<2>::from_data(TensorData::new(hand.to_vec(), [1, HAND]), &device).require_grad();
         let vertices = mano.forward(input.clone(), &shaped).vertices;
-        let objects = Tensor::<2>::from_data(TensorData::new(grid(center, half), [512, 3]), &device);
-        let (sum, count) = stage.penetration(&vertices, &objects, &mask, 1);
-        (sum, count, input)
+        let points: Vec<[f64; 3]> = grid(center, half).chunks(3).map(|p| [p[0], p[1], p[2]].map(f64::from)).collect();
+        let (depth, hands) = stage.penetration(&vertices, &|_| points.clone(), &mask, 1);
+        (depth, hands as f64, input)
     };
     // far away: nothing inside
     let (sum, count, _) = pen(&rest, [centroid[0] + 1.0, centroid[1], centroid[2]], 0.02);
-    assert_eq!((scalar(sum), scalar(count)), (0.0, 0.0));
+    assert_eq!((scalar(sum), count), (0.0, 0.0));
     // a box through the hand's middle: points inside the hand, a positive depth
     let (sum, count, input) = pen(&rest, centroid, 0.03);
-    let (before, inside) = (scalar(sum.clone()), scalar(count));
-    assert!(before > 0.0 && inside > 0.0, "depth {before}, {inside} points inside");
+    let (before, inside) = (scalar(sum.clone()), count);
+    assert!(before > 0.0 && inside == 1.0, "depth {before}, {inside} hands with points inside");
     // 1 mm-sized steps along the gradient of the summed depth: down it the depth falls, up
     // it the depth grows
     let gradient = values(input.grad(&sum.backward()).unwrap());
@@ -300,8 +300,8 @@ fn penetration_is_zero_away_from_a_box_positive_inside_it_and_a_step_pushes_the_
     };
     let (down, down_inside, _) = pen(&step(-1.0), centroid, 0.03);
     let (up, _, _) = pen(&step(1.0), centroid, 0.03);
-    let (down, down_inside, up) = (scalar(down), scalar(down_inside), scalar(up));
-    assert!(down < before, "down the gradient: {before} → {down} ({inside} → {down_inside} points inside)");
+    let (down, up) = (scalar(down), scalar(up));
+    assert!(down < before, "down the gradient: {before} → {down} ({down_inside} hands with points inside)");
     assert!(up > before, "up the gradient: {before} → {up}");
 }
 
@@ -714,4 +714,62 @@ fn the_stage_counts_penetration_from_its_start_step() {
     let from = penetration(10);
     assert!(from > 0.0, "from pen_start on, object points inside the hands count: {from}");
     assert_eq!(penetration(1000), from);
+}
+
+#[test]
+fn a_fingertip_sunk_between_the_bps_points_is_penetration_on_the_dense_surface() {
+    use train::eval::solid::Closure;
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex();
+    let stage = <Stage2 as train::run::Stage>::open(&data, &TrainConfig::default(), &device).unwrap();
+    let models = hand_model_of(&data, &TrainConfig::default()).unwrap();
+    let closure = Closure::new(778, &models.right.faces).unwrap();
+    let w = windows(&data, &[("arctic/s01/box_use", 0)]);
+    let entry = &data.sequences[w[0].at.sequence];
+    // a frame whose right hand touches the box
+    let contact = f32s(&w[0], "contact");
+    let f = (0..120)
+        .find(|&f| w[0].valid[f] && contact[(2 * f + 1) * 512..(2 * f + 2) * 512].iter().any(|&c| c > 0.9))
+        .unwrap();
+    let hand = posed_f64(&data, &w[0], &models.right, f, 1);
+    let angle = f64::from(f32s(&w[0], "articulation")[f]);
+    let dense = stage.surface(&entry.dataset, &entry.object, angle).unwrap();
+    assert_eq!(dense.len(), 2048);
+    let bps: Vec<[f64; 3]> = (0..512).map(|q| object_point(&data, &w[0], f, q).into()).collect();
+    // the index fingertip's inside (the centroid of the vertices within 8 mm of its tip
+    // vertex) put on a surface point far from every BPS point: the hand moved rigidly
+    let tip = Vector3::from(hand[SMPLX_FINGERTIPS[1]]);
+    let ball: Vec<Vector3<f64>> = hand.iter().map(|p| Vector3::from(*p)).filter(|p| (p - tip).norm() < 0.008).collect();
+    let inner = ball.iter().sum::<Vector3<f64>>() / ball.len() as f64;
+    assert!(stage2::inside_points(&hand, &closure, &[inner.into()])[0].is_some(), "inside the fingertip");
+    let inside = |h: &[[f64; 3]], points: &[[f64; 3]]| {
+        stage2::inside_points(h, &closure, points).iter().filter(|i| i.is_some()).count()
+    };
+    let gap =
+        |p: &[f64; 3]| bps.iter().map(|b| (Vector3::from(*b) - Vector3::from(*p)).norm()).fold(f64::INFINITY, f64::min);
+    let mut candidates: Vec<&[f64; 3]> = dense.iter().filter(|p| gap(p) > 0.015).collect();
+    candidates.sort_by(|a, b| gap(b).total_cmp(&gap(a)));
+    let sunk = candidates
+        .iter()
+        .map(|p| {
+            let shift = Vector3::from(**p) - inner;
+            hand.iter().map(|v| (Vector3::from(*v) + shift).into()).collect::<Vec<[f64; 3]>>()
+        })
+        .find(|h| inside(h, &dense) > 0 && inside(h, &bps) == 0)
+        .expect("a surface point more than 1.5 cm from the BPS points that the fingertip can hold alone");
+    let (on_dense, on_bps) = (inside(&sunk, &dense), inside(&sunk, &bps));
+    println!(
+        "{} candidates; sunk: {on_dense} of 2048 surface points inside, {on_bps} of the 512 BPS points",
+        candidates.len()
+    );
+    // the term: positive on the dense surface, 0 on the BPS points
+    let vertices = Tensor::<3>::from_data(
+        TensorData::new(sunk.iter().flatten().map(|&x| x as f32).collect::<Vec<f32>>(), [1, 778, 3]),
+        &device,
+    );
+    let mask = Tensor::<1>::ones([1], &device);
+    let (depth, hands) = stage.penetration(&vertices, &|_| dense.clone(), &mask, 1);
+    assert!(scalar(depth) > 0.0 && hands == 1);
+    let (depth, hands) = stage.penetration(&vertices, &|_| bps.clone(), &mask, 1);
+    assert_eq!((scalar(depth), hands), (0.0, 0));
 }

@@ -29,6 +29,61 @@ impl Object {
     pub fn posed(&self, angle: f64) -> Vec<[f64; 3]> {
         self.model.posed(&self.parts(angle))
     }
+
+    /// `count` points on the surface, area-weighted (a face by its share of the area, a
+    /// point uniform in it: `a + √r₁(1 − r₂)(b − a) + √r₁ r₂ (c − a)`), from `seed`, in the
+    /// rest pose, each with its face's part (the part of the face's first vertex).
+    pub fn surface_sample(&self, count: usize, seed: u64) -> SurfaceSample {
+        let (v, faces) = (&self.model.vertices, &self.model.faces);
+        let area = |f: &[u32; 3]| {
+            let [a, b, c] = f.map(|i| v[i as usize]);
+            let (u, w) = ([0, 1, 2].map(|k| b[k] - a[k]), [0, 1, 2].map(|k| c[k] - a[k]));
+            let n = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
+            0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+        };
+        let mut cumulative = Vec::with_capacity(faces.len());
+        let mut total = 0.0;
+        for f in faces {
+            total += area(f);
+            cumulative.push(total);
+        }
+        let mut rng = pipeline::geometry::rng::SplitMix64::new(seed);
+        let mut u = move || rng.next_53() / (1u64 << 53) as f64;
+        let mut points = Vec::with_capacity(count);
+        let mut parts = Vec::with_capacity(count);
+        if total > 0.0 {
+            for _ in 0..count {
+                let pick = u() * total;
+                let k = cumulative.partition_point(|&c| c <= pick).min(faces.len() - 1);
+                let [a, b, c] = faces[k].map(|i| v[i as usize]);
+                let (r1, r2) = (u().sqrt(), u());
+                points.push(std::array::from_fn(|d| a[d] + r1 * (1.0 - r2) * (b[d] - a[d]) + r1 * r2 * (c[d] - a[d])));
+                parts.push(self.model.part_of_vertex[faces[k][0] as usize]);
+            }
+        }
+        SurfaceSample { points, parts }
+    }
+}
+
+/// Points on an object's surface in the rest pose with their parts ([`Object::surface_sample`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SurfaceSample {
+    pub points: Vec<[f64; 3]>,
+    pub parts: Vec<u8>,
+}
+
+impl SurfaceSample {
+    /// The points in the object frame for part transforms `parts` (`Object::parts(angle)`).
+    pub fn posed(&self, parts: &[Rigid]) -> Vec<[f64; 3]> {
+        self.points
+            .iter()
+            .zip(&self.parts)
+            .map(|(p, &part)| {
+                let t = &parts[usize::from(part).min(parts.len() - 1)];
+                (t.rotation * nalgebra::Vector3::from(*p) + t.translation).into()
+            })
+            .collect()
+    }
 }
 
 fn bad(path: &Path, message: impl Into<String>) -> DataError {

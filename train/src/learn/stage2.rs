@@ -18,17 +18,22 @@
 //!   √(−2σ_c² ln max(C, 1e−6))`, σ_c the prep's contact σ. `i*(j) = argmin_i ‖E_i −
 //!   E_map_j‖`: with the ground-truth maps E_map_j = E_{nearest_vertex(j)}, so i* is the
 //!   shards' `nearest_vertex` (for an embedding with distinct rows; checked at start);
-//! - penetration (from `pen_start`): object points inside the hand, by ray parity on the
-//!   hand closed at the wrist (the solid Pen voxelises, [`inside_points`]; found without
-//!   gradient on the CPU), contribute `‖o_j − h_nn‖` for their nearest hand vertex h_nn (an
-//!   exact kd-tree search; gathered again with gradient); the mean over inside points (0
-//!   when none). METHOD.md and TRAINING.md name GraspTTA's test, the sign of the nearest
+//! - penetration (from `pen_start`): points of a dense sample of the object's surface
+//!   (`surface_points`, 2 048, area-weighted, seeded by the object's id, parts posed per
+//!   frame; [`Stage2::with_objects`]) inside the hand, by ray parity on the hand closed at
+//!   the wrist (the solid Pen voxelises, [`inside_points`]; found without gradient on the
+//!   CPU), contribute `‖o_j − h_nn‖` for their nearest hand vertex h_nn (an exact kd-tree
+//!   search; gathered again with gradient): the mean over a hand's inside points, then over
+//!   the batch's hands (0 for a hand with none), so that one deep hand does not outweigh
+//!   the batch. The 512 BPS points lie 4–6 cm apart on ARCTIC objects: a finger sunk
+//!   between two of them was free. METHOD.md and TRAINING.md name GraspTTA's test, the sign of the nearest
 //!   vertex's normal `(h_nn − o_j)·n_nn > 0`; on two grasping hands of the sample it called
 //!   706 of 22 700 points outside the hand inside, 351 of them more than 1 cm from its
 //!   surface and up to 3.5 cm (beyond the open wrist, whose rim normals point sideways),
 //!   so the loss uses the metric's solid instead (`tests/stage2.rs` checks it against the
 //!   winding number).
 
+use crate::data::objects::{Object, SurfaceSample};
 use crate::data::{Values, Window};
 use crate::learn::mano::{HAND, JOINTS, Mano, Shaped};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
@@ -39,7 +44,7 @@ use schemas::{BPS_POINTS, HAND_BETAS, HAND_VERTICES};
 use serde::{Deserialize, Serialize};
 
 /// The columns stage 2 reads from the shards.
-pub const COLUMNS: [&str; 12] = [
+pub const COLUMNS: [&str; 13] = [
     frames::BPS,
     frames::ANGULAR_VELOCITY,
     frames::LINEAR_VELOCITY,
@@ -52,6 +57,7 @@ pub const COLUMNS: [&str; 12] = [
     frames::CORRESPONDENCE,
     frames::CORRESPONDENCE_WEIGHT,
     frames::HAND_PRESENT,
+    frames::ARTICULATION,
 ];
 
 /// The loss terms, in `metrics.parquet` order (`loss_<term>`).
@@ -105,6 +111,9 @@ pub struct Stage2Config {
     /// 250k of 300k), else a step. Resolved to a step when a run starts
     /// (`run.json`'s `pen_start_step`).
     pub pen_start: f64,
+    /// Points on each object's surface the penetration term tests (area-weighted, seeded
+    /// by the object's id, parts posed per frame; METHOD.md §6: 2 048).
+    pub surface_points: usize,
     pub loss: Stage2Weights,
     /// The resolved first step, set by the training loop from `run.json` (never read from
     /// or written to a config file, not part of the config's hash).
@@ -121,6 +130,7 @@ impl Default for Stage2Config {
             mask_sample: 0.2,
             mask_frame: 0.3,
             pen_start: 250.0 / 300.0,
+            surface_points: 2048,
             loss: Stage2Weights::default(),
             pen_start_at: None,
         }
@@ -215,6 +225,9 @@ pub struct Stage2Batch {
     pub shaped: [Shaped; 2],
     /// `[B, L]`, false on padded frames.
     pub valid: Tensor<2, Bool>,
+    /// Per frame (N): the object's surface sample (its index in the stage) and the frame's
+    /// articulation angle; None without one.
+    pub surface: Vec<Option<(usize, f64)>>,
 }
 
 /// The loss terms of one batch, in [`TERMS`] order, and their weighted total.
@@ -235,6 +248,10 @@ pub struct Stage2 {
     v_template: [Vec<f32>; 2],
     /// Per side: the fan that closes the mesh's wrist (the penetration term's solid).
     closures: [Closure; 2],
+    /// The objects and their surface samples (the penetration term's points), by
+    /// (dataset, object id), and their index in `surfaces`.
+    surfaces: Vec<(Object, SurfaceSample)>,
+    surface_index: std::collections::BTreeMap<(String, String), usize>,
     sigma: f64,
 }
 
@@ -256,6 +273,9 @@ fn u16s<'a>(w: &'a Window, name: &str) -> &'a [u16] {
 pub struct WindowContext<'a> {
     pub basis: &'a [f32],
     pub templates: [Option<&'a [f32]>; 2],
+    /// The object's (dataset, id), for the penetration term's surface points (None: no
+    /// penetration term for the window, as in sampling).
+    pub object: Option<(&'a str, &'a str)>,
 }
 
 /// Stage 2's correspondences from maps that come from elsewhere (stage 1's samples), by
@@ -377,6 +397,7 @@ pub fn contexts<'a>(data: &'a crate::data::PrepData, windows: &[Window]) -> Vec<
             WindowContext {
                 basis: &data.bases[&entry.dataset],
                 templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].as_slice())),
+                object: Some((entry.dataset.as_str(), entry.object.as_str())),
             }
         })
         .collect()
@@ -425,6 +446,8 @@ impl Stage2 {
         Ok(Stage2 {
             config,
             closures,
+            surfaces: Vec::new(),
+            surface_index: Default::default(),
             embedding: Tensor::from_data(TensorData::new(embedding.to_vec(), [vertices, dim]), device),
             dim,
             mano,
@@ -435,6 +458,29 @@ impl Stage2 {
 
     pub fn condition_width(&self) -> usize {
         self.config.condition_width(self.dim)
+    }
+
+    /// The objects the penetration term tests hands against: each one's
+    /// `surface_points` surface sample, seeded by its (dataset, id).
+    pub fn with_objects(mut self, objects: std::collections::BTreeMap<(String, String), Object>) -> Stage2 {
+        for ((dataset, id), object) in objects {
+            // FNV-1a of "dataset/id": the same points in every run
+            let seed = format!("{dataset}/{id}")
+                .bytes()
+                .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+            let sample = object.surface_sample(self.config.surface_points, seed);
+            self.surface_index.insert((dataset, id), self.surfaces.len());
+            self.surfaces.push((object, sample));
+        }
+        self
+    }
+
+    /// The penetration term's points of object (`dataset`, `id`) at articulation `angle`,
+    /// in the object frame; None for an object the stage was not given.
+    pub fn surface(&self, dataset: &str, id: &str, angle: f64) -> Option<Vec<[f64; 3]>> {
+        let &i = self.surface_index.get(&(dataset.to_owned(), id.to_owned()))?;
+        let (object, sample) = &self.surfaces[i];
+        Some(sample.posed(&object.parts(angle)))
     }
 
     pub fn mano(&self) -> &[Mano; 2] {
@@ -459,8 +505,14 @@ impl Stage2 {
         let mut hand_mask: [Vec<f32>; 2] = [Vec::with_capacity(n), Vec::with_capacity(n)];
         let mut templates: [Vec<f32>; 2] = [Vec::with_capacity(n * V * 3), Vec::with_capacity(n * V * 3)];
         let mut betas: [Vec<f32>; 2] = [Vec::with_capacity(n * HAND_BETAS), Vec::with_capacity(n * HAND_BETAS)];
+        let mut surface = Vec::with_capacity(n);
         for (w, context) in windows.iter().zip(contexts) {
             let (bps, center) = (floats(w, frames::BPS), floats(w, frames::BPS_CENTER));
+            let sample = context.object.and_then(|(d, o)| self.surface_index.get(&(d.to_owned(), o.to_owned())));
+            let angles = match w.columns.get(frames::ARTICULATION) {
+                Some((_, Values::F32(a))) => Some(a),
+                _ => None,
+            };
             let (c, hand, beta) = (floats(w, frames::CONTACT), floats(w, frames::HAND), floats(w, frames::BETAS));
             let weight = floats(w, frames::CORRESPONDENCE_WEIGHT);
             let (near, cor) = (u16s(w, frames::NEAREST_VERTEX), u16s(w, frames::CORRESPONDENCE));
@@ -469,6 +521,7 @@ impl Stage2 {
                 let frame = objects.len() / (BPS_POINTS * 3); // this frame's index in the batch
                 crate::learn::stage1::push_condition(w, f, &mut psi);
                 valid.push(w.valid[f]);
+                surface.push(sample.zip(angles).filter(|_| w.valid[f]).map(|(&i, a)| (i, f64::from(a[f]))));
                 for q in 0..BPS_POINTS {
                     for k in 0..3 {
                         let at = q * 3 + k;
@@ -575,6 +628,7 @@ impl Stage2 {
             pairs,
             shaped,
             valid: Tensor::from_data(TensorData::new(valid, [b, l]), device),
+            surface,
         }
     }
 
@@ -634,8 +688,7 @@ impl Stage2 {
         let mut weight_sum = 0.0f64;
         let mut consistency_sum = zero();
         let mut contact_sum = zero();
-        let mut inside_sum = zero();
-        let mut inside_count = zero();
+        let mut depth = zero();
         for s in 0..2 {
             let mask = batch.hand_mask[s].clone();
             let predicted = Self::side(&z_hat, s);
@@ -673,9 +726,14 @@ impl Stage2 {
                 contact_sum = contact_sum + c.sum();
             }
             if penetration && weights[5] > 0.0 {
-                let (sum, count) = self.penetration(&posed.vertices, &batch.objects, &mask, s);
-                inside_sum = inside_sum + sum;
-                inside_count = inside_count + count;
+                let points = |k: usize| match batch.surface[k] {
+                    Some((i, angle)) => {
+                        let (object, sample) = &self.surfaces[i];
+                        sample.posed(&object.parts(angle))
+                    }
+                    None => Vec::new(),
+                };
+                depth = depth + self.penetration(&posed.vertices, &points, &mask, s).0;
             }
         }
         let data = data / (hands * HAND as f64);
@@ -683,64 +741,67 @@ impl Stage2 {
         let velocity = velocity / (batch.pairs.max(1.0) * (JOINTS * 3) as f64);
         let attraction = if weight_sum > 0.0 { attraction_sum / weight_sum } else { zero() };
         let consistency = consistency_sum / contact_sum.clamp_min(1e-12);
-        let penetration = inside_sum / inside_count.clamp_min(1.0);
+        let penetration = depth / hands;
         let terms = vec![data, joints, velocity, attraction, consistency, penetration];
         let total = terms.iter().zip(weights).fold(zero(), |t, (term, w)| t + term.clone() * w);
         Stage2Loss { total, terms }
     }
 
-    /// The penetration of one side: Σ over object points inside the hand of ‖o_j − h_nn‖,
-    /// and their count. The inside test and the nearest vertex ([`inside_points`]) are computed
-    /// on the CPU without gradient,
-    /// per hand in parallel and in a fixed order (deterministic); the sum has a gradient
-    /// through the chosen vertices, gathered again on the device. Hands with `mask` 0 are
-    /// skipped.
+    /// The penetration of one side's hands `vertices` `[N, 778, 3]` with the object points
+    /// `points(k)` of hand k: Σ over the hands of the mean over their inside points
+    /// ([`inside_points`]) of `‖o_j − h_nn‖`, and the number of hands with points inside.
+    /// The inside tests run on the CPU without gradient, per hand in parallel and in a
+    /// fixed order (deterministic); the sum has a gradient through the chosen vertices,
+    /// gathered again on the device. Hands with `mask` 0 are skipped.
     pub fn penetration(
         &self,
         vertices: &Tensor<3>,
-        objects: &Tensor<2>,
+        points: &(dyn Fn(usize) -> Vec<[f64; 3]> + Sync),
         mask: &Tensor<1>,
         s: usize,
-    ) -> (Tensor<1>, Tensor<1>) {
+    ) -> (Tensor<1>, usize) {
         use rayon::prelude::*;
         let [n, v, _] = vertices.dims();
         let device = vertices.device();
-        let cpu = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().expect("f32");
-        let fixed = cpu(vertices.clone().detach().reshape([n * v, 3]));
-        let points = cpu(objects.clone());
+        let fixed = vertices.clone().detach().reshape([n * v, 3]).into_data().try_to_vec::<f32>().expect("f32");
         let used = mask.clone().into_data().try_to_vec::<f32>().expect("f32");
         let closure = &self.closures[s];
-        let found: Vec<(Vec<i64>, Vec<i64>)> = (0..n)
+        // per hand: (vertex rows, the inside points, 1/their count)
+        let found: Vec<(Vec<i64>, Vec<f32>, f32)> = (0..n)
             .into_par_iter()
             .map(|k| {
                 if used[k] == 0.0 {
-                    return (Vec::new(), Vec::new());
+                    return (Vec::new(), Vec::new(), 0.0);
                 }
                 let hand: Vec<[f64; 3]> =
                     (0..v).map(|i| [0, 1, 2].map(|c| f64::from(fixed[(k * v + i) * 3 + c]))).collect();
-                let frame: Vec<[f64; 3]> = (0..BPS_POINTS)
-                    .map(|q| [0, 1, 2].map(|c| f64::from(points[(k * BPS_POINTS + q) * 3 + c])))
-                    .collect();
-                let (mut vertex_rows, mut point_rows) = (Vec::new(), Vec::new());
-                for (q, nearest) in inside_points(&hand, closure, &frame).into_iter().enumerate() {
+                let frame = points(k);
+                let (mut rows, mut inside) = (Vec::new(), Vec::new());
+                for (o, nearest) in frame.iter().zip(inside_points(&hand, closure, &frame)) {
                     if let Some(i) = nearest {
-                        vertex_rows.push((k * v + i) as i64);
-                        point_rows.push((k * BPS_POINTS + q) as i64);
+                        rows.push((k * v + i) as i64);
+                        inside.extend(o.map(|x| x as f32));
                     }
                 }
-                (vertex_rows, point_rows)
+                let share = if rows.is_empty() { 0.0 } else { 1.0 / rows.len() as f32 };
+                (rows, inside, share)
             })
             .collect();
-        let vertex_rows: Vec<i64> = found.iter().flat_map(|f| f.0.iter().copied()).collect();
-        let point_rows: Vec<i64> = found.iter().flat_map(|f| f.1.iter().copied()).collect();
-        let count = vertex_rows.len();
+        let rows: Vec<i64> = found.iter().flat_map(|f| f.0.iter().copied()).collect();
+        let count = rows.len();
+        let hands = found.iter().filter(|f| !f.0.is_empty()).count();
         if count == 0 {
-            return (Tensor::zeros([1], &device), Tensor::zeros([1], &device));
+            return (Tensor::zeros([1], &device), 0);
         }
-        let int = |r: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(r, [count]), &device);
-        let h_nn = vertices.clone().reshape([n * v, 3]).select(0, int(vertex_rows));
-        let o = objects.clone().select(0, int(point_rows));
-        let distance = ((o - h_nn).powi_scalar(2).sum_dim(1) + 1e-12).sqrt();
-        (distance.sum(), Tensor::from_data(TensorData::new(vec![count as f32], [1]), &device))
+        let o: Vec<f32> = found.iter().flat_map(|f| f.1.iter().copied()).collect();
+        let shares: Vec<f32> = found.iter().flat_map(|f| std::iter::repeat_n(f.2, f.0.len())).collect();
+        let h_nn = vertices
+            .clone()
+            .reshape([n * v, 3])
+            .select(0, Tensor::<1, Int>::from_data(TensorData::new(rows, [count]), &device));
+        let o = Tensor::<2>::from_data(TensorData::new(o, [count, 3]), &device);
+        let share = Tensor::<1>::from_data(TensorData::new(shares, [count]), &device);
+        let distance = ((o - h_nn).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([count]);
+        ((distance * share).sum(), hands)
     }
 }

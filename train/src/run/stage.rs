@@ -128,6 +128,7 @@ impl Stage for Stage2 {
             device,
         )
         .map_err(RunError::Config)
+        .and_then(|stage| Ok(stage.with_objects(crate::data::objects::read_objects(&data.dir)?)))
     }
 
     fn widths(&self) -> (usize, usize) {

@@ -61,7 +61,11 @@ pub struct SampleOptions {
 /// The columns an input sequence carries (every frame): stage 2's, and the object's pose.
 pub fn input_columns() -> Vec<&'static str> {
     let mut columns = stage2::COLUMNS.to_vec();
-    columns.extend([frames::ARTICULATION, frames::OBJECT_ROTATION, frames::OBJECT_TRANSLATION]);
+    for c in [frames::ARTICULATION, frames::OBJECT_ROTATION, frames::OBJECT_TRANSLATION] {
+        if !columns.contains(&c) {
+            columns.push(c);
+        }
+    }
     columns
 }
 

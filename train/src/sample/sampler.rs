@@ -370,11 +370,16 @@ impl Sampler {
         let clock = std::time::Instant::now();
         let (n, length, width) = (input.frames, self.stage2.record.config.window, stage2::TARGET);
         let s = self.options.samples;
-        let context = WindowContext { basis: &input.basis, templates: [0, 1].map(|h| input.templates[h].as_deref()) };
+        let context = WindowContext {
+            basis: &input.basis,
+            templates: [0, 1].map(|h| input.templates[h].as_deref()),
+            object: None, // no penetration term in sampling
+        };
         let hands = over_windows(n, length, self.overlaps[1], s, width, &self.device, &mut |k, start, known| {
             let windows: Vec<Window> = replaced.iter().map(|r| input.window(start, length, r)).collect();
-            let contexts: Vec<WindowContext<'_>> =
-                (0..s).map(|_| WindowContext { basis: context.basis, templates: context.templates }).collect();
+            let contexts: Vec<WindowContext<'_>> = (0..s)
+                .map(|_| WindowContext { basis: context.basis, templates: context.templates, object: None })
+                .collect();
             let batch = self.second.batch(&windows, &contexts, &self.device);
             let keep = Tensor::<2>::ones([s, length], &self.device);
             to_vec(denoise(
