@@ -287,8 +287,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         let done = step - first_step;
         let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
         if step.is_multiple_of(config.validate_every) || step == total {
-            let v =
-                validate(&model, &stage_valid, &schedule, &config, &data, &validation_batches, &inner, &columns, step)?;
+            let v = validate(&model, &stage_valid, &schedule, &config, &data, &validation_batches, &inner, &columns)?;
             validation_loss = Some(v);
             progress(Progress::Validation { step, loss: v });
         }
@@ -324,7 +323,8 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
 }
 
 /// The validation loss: the fixed windows at the fixed steps, fixed noise, no dropout and
-/// no augmentation (stage 2's penetration term counts from its start step, as in training).
+/// no augmentation, with the terms of step 0 (stage 2: without the penetration term unless
+/// it counts from step 0), so that the best checkpoint is chosen among like values.
 #[allow(clippy::too_many_arguments)]
 fn validate<S: Stage>(
     model: &Denoiser,
@@ -335,7 +335,6 @@ fn validate<S: Stage>(
     batches: &[Vec<WindowRef>],
     device: &Device,
     columns: &[String],
-    step: u64,
 ) -> Result<f64> {
     let model = model.valid();
     let options = LoaderOptions { length: config.window, workers: 1, prefetch: 1, cache_bytes: 0 };
@@ -348,7 +347,10 @@ fn validate<S: Stage>(
         let t: Vec<usize> =
             (0..batch.windows.len()).map(|i| config.validation_t[(position + i) % config.validation_t.len()]).collect();
         position += batch.windows.len();
-        let (total, _) = stage.loss(&model, &batch.windows, data, schedule, &t, None, step, config, device);
+        // taken as at step 0, so that every validation has the same terms: stage 2's
+        // penetration term only when it counts from the start, and the best checkpoint
+        // compares like with like before and after pen_start
+        let (total, _) = stage.loss(&model, &batch.windows, data, schedule, &t, None, 0, config, device);
         sum += scalar(total) * batch.windows.len() as f64;
         count += batch.windows.len();
     }
