@@ -188,7 +188,8 @@ fn pen_start_is_resolved_once_and_a_resume_with_more_steps_keeps_it() {
     let dir = temp("s2-pen-start");
     let mut config = TrainConfig { steps: 4, ..tiny2() };
     config.stage2.pen_start = 0.75; // of 4 steps: step 3
-    train_stage(2, config.clone(), &dir, false).unwrap();
+    let first = train_stage(2, config.clone(), &dir, false).unwrap();
+    assert_eq!(first.pen_start_step, Some(3));
     let recorded = |dir: &std::path::Path| -> serde_json::Value {
         serde_json::from_slice::<serde_json::Value>(&std::fs::read(dir.join("run.json")).unwrap()).unwrap()
             ["pen_start_step"]
@@ -198,6 +199,7 @@ fn pen_start_is_resolved_once_and_a_resume_with_more_steps_keeps_it() {
     // resumed with three times the steps: 0.75 of 12 would be step 9; it stays at 3
     let resumed = train_stage(2, TrainConfig { steps: 12, ..config }, &dir, true).unwrap();
     assert_eq!((resumed.first_step, resumed.last_step), (4, 12));
+    assert_eq!(resumed.pen_start_step, Some(3), "the resumed run's stage counts penetration from step 3");
     assert_eq!(recorded(&dir), serde_json::json!(3));
     let rows = losses(&dir);
     assert!(rows[..3].iter().all(|r| r.2[5].1 == 0.0), "no penetration before step 3");

@@ -49,6 +49,8 @@ pub struct RunSummary {
     pub last_step: u64,
     pub interrupted: bool,
     pub last_checkpoint: Option<PathBuf>,
+    /// Stage 2: the step its penetration term counted from (`run.json`'s `pen_start_step`).
+    pub pen_start_step: Option<u64>,
 }
 
 /// The batches of `epoch` (full batches only): global step s is batch s % per_epoch of
@@ -203,6 +205,9 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
     let validation = data.split(&config.validation_split)?;
     let schedule = Schedule::cosine(config.diffusion_steps);
     config.stage2.pen_start_at = record.pen_start_step;
+    if let Some(step) = record.pen_start_step {
+        progress(Progress::Note(&format!("the penetration term counts from step {step}")));
+    }
     let stage = S::open(&data, &config, &device)?;
     let inner = device.clone().inner();
     let stage_valid = S::open(&data, &config, &inner)?;
@@ -319,7 +324,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         progress(Progress::Checkpoint { step, path: &dir });
         last_checkpoint = Some(dir);
     }
-    Ok(RunSummary { first_step, last_step: step, interrupted, last_checkpoint })
+    Ok(RunSummary { first_step, last_step: step, interrupted, last_checkpoint, pen_start_step: record.pen_start_step })
 }
 
 /// The validation loss: the fixed windows at the fixed steps, fixed noise, no dropout and
