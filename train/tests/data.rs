@@ -189,3 +189,39 @@ fn a_damaged_nearest_vertex_is_refused_with_its_sequence_and_frame() {
     assert!(data::decode_sequence(&entry, &["nearest_vertex"]).is_ok());
     let _ = std::fs::remove_file(damaged);
 }
+
+#[test]
+fn surface_points_are_area_weighted_and_follow_the_parts_as_they_move() {
+    use pipeline::datasets::Articulation;
+    use pipeline::stages::object::ObjectModel;
+    use train::data::objects::Object;
+    // two triangles of areas 1 : 3 in part 0 and a third in part 1, on a hinge along x
+    let v = vec![
+        [0.0, 0.0, 0.0],
+        [0.1, 0.0, 0.0],
+        [0.0, 0.1, 0.0],
+        [0.2, 0.0, 0.0],
+        [0.2, 0.3, 0.0],
+        [0.5, 0.0, 0.0],
+        [0.0, 0.2, 0.1],
+        [0.1, 0.2, 0.1],
+        [0.0, 0.3, 0.1],
+    ];
+    let faces = vec![[0, 1, 2], [3, 5, 4], [6, 7, 8]];
+    let model = ObjectModel::new("hinged", v, faces, vec![0, 0, 0, 0, 0, 0, 1, 1, 1], Some([1.0, 0.0, 0.0]));
+    let object = Object { model, articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0; 3] } };
+    let sample = object.surface_sample(20_000, 7);
+    assert_eq!(object.surface_sample(20_000, 7), sample, "seeded");
+    // areas 0.005, 0.045 and 0.005: shares 1/11, 9/11, 1/11
+    let share = |f: [u32; 3]| sample.samples.iter().filter(|s| s.0 == f).count() as f64 / 20_000.0;
+    for (f, want) in [([0, 1, 2], 1.0 / 11.0), ([3, 5, 4], 9.0 / 11.0), ([6, 7, 8], 1.0 / 11.0)] {
+        assert!((share(f) - want).abs() < 0.01, "{f:?}: {} vs {want}", share(f));
+    }
+    // at 0.7 rad every point lies on the posed mesh (its own face posed)
+    let posed = object.posed(0.7);
+    for (p, (f, _)) in sample.posed(&posed).iter().zip(&sample.samples) {
+        let d2 = train::eval::solid::point_triangle_distance2(p, f.map(|i| posed[i as usize]));
+        assert!(d2 < 1e-18, "{p:?} off its face {f:?}");
+    }
+    assert_ne!(sample.posed(&posed), sample.posed(&object.posed(0.0)), "the part-1 points move");
+}

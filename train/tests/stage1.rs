@@ -235,16 +235,18 @@ fn e_map_is_gated_by_contact_in_the_target_and_in_the_sampled_x0() {
     }
     assert!(touching > 0 && gated > 0);
     // the sampler's x̂0: C = σ(ℓ), E kept where σ(ℓ) > 0.5 (ℓ > 0) and zeroed elsewhere
-    let raw: Vec<f32> = (0..width).map(|i| if i < 1024 { if i % 2 == 0 { 1.5 } else { -1.5 } } else { 0.25 }).collect();
+    // logits 1.5, −1.5 and 0 (σ = ½ exactly: gated, as C ≤ 0.5 is)
+    let logit = |q: usize| [1.5f32, -1.5, 0.0][q % 3];
+    let raw: Vec<f32> = (0..width).map(|i| if i < 1024 { logit(i) } else { 0.25 }).collect();
     let sampled: Vec<f32> = stage
         .to_sample(Tensor::<3>::from_data(TensorData::new(raw, [1, 1, width]), &device))
         .into_data()
         .try_to_vec()
         .unwrap();
     for q in 0..1024 {
-        let sigma = 1.0 / (1.0 + (-(if q % 2 == 0 { 1.5f64 } else { -1.5 })).exp());
+        let sigma = 1.0 / (1.0 + (-f64::from(logit(q))).exp());
         assert!((f64::from(sampled[q]) - sigma).abs() < 1e-6);
-        let want = if q % 2 == 0 { 0.25 } else { 0.0 };
+        let want = if q % 3 == 0 { 0.25 } else { 0.0 };
         assert!(sampled[1024 + q * dim..1024 + (q + 1) * dim].iter().all(|x| *x == want), "point {q}");
     }
 }

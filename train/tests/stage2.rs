@@ -668,7 +668,18 @@ fn the_stage_counts_penetration_from_its_start_step() {
     let stage = <Stage2 as train::run::Stage>::open(&data, &config, &device).unwrap();
     let w = windows(&data, &[("arctic/s01/box_use", 0)]);
     // the rest hand (identity rotations) moved so that its vertices' centroid, which lies in
-    // the palm, is the object point 0 of frame 0 (the object barely moves in its own frame)
+    // the palm, is a point of the object's surface more than 1.5 cm from every BPS point of
+    // frame 0 (the object barely moves in its own frame)
+    let entry = &data.sequences[w[0].at.sequence];
+    let angle0 = f64::from(f32s(&w[0], "articulation")[0]);
+    let bps0: Vec<Vector3<f64>> = (0..512).map(|q| object_point(&data, &w[0], 0, q)).collect();
+    let o = stage
+        .surface(&entry.dataset, &entry.object, angle0)
+        .unwrap()
+        .into_iter()
+        .map(Vector3::from)
+        .find(|p| bps0.iter().all(|b| (b - p).norm() > 0.015))
+        .unwrap();
     let mano = &stage.mano()[1];
     let shaped = mano.shape(None, Tensor::zeros([1, 10], &device));
     let mut rest = vec![0f32; HAND];
@@ -678,11 +689,14 @@ fn the_stage_counts_penetration_from_its_start_step() {
     }
     let at_rest =
         values(mano.forward(Tensor::from_data(TensorData::new(rest.clone(), [1, HAND]), &device), &shaped).vertices);
-    let o = object_point(&data, &w[0], 0, 0);
     for k in 0..3 {
         rest[k] = (o[k] - (0..778).map(|i| at_rest[i * 3 + k]).sum::<f64>() / 778.0) as f32;
     }
-    let z: Vec<f32> = [rest.clone(), rest].concat(); // both hands there
+    // the right hand there, the left one a metre away (it holds nothing, and still counts
+    // in the mean over hands)
+    let mut away = rest.clone();
+    away[0] += 1.0;
+    let z: Vec<f32> = [away.clone(), rest.clone()].concat();
     let mut mapper = ConstantOutput { path: Vec::new(), z, mapped: Vec::new() };
     let model = DenoiserConfig::new(TARGET, stage.condition_width())
         .with_latent(32)
@@ -714,6 +728,45 @@ fn the_stage_counts_penetration_from_its_start_step() {
     let from = penetration(10);
     assert!(from > 0.0, "from pen_start on, object points inside the hands count: {from}");
     assert_eq!(penetration(1000), from);
+    // its value, computed here: per frame and present hand, the mean over the surface
+    // points inside the hand of their distance to the nearest hand vertex (brute force),
+    // then the sum over hands over the number of present hands
+    use train::eval::solid::Closure;
+    let models = hand_model_of(&data, &TrainConfig::default()).unwrap();
+    let batch = stage.batch(&w, &stage2::contexts(&data, &w), &device);
+    let Values::Bool(present) = &w[0].columns["hand_present"].1 else { panic!() };
+    let (mut sum, mut hands, mut holding) = (0.0f64, 0usize, 0usize);
+    for s in 0..2 {
+        let closure = Closure::new(778, if s == 0 { &models.left.faces } else { &models.right.faces }).unwrap();
+        let side = if s == 0 { &away } else { &rest };
+        let z = Tensor::<2>::from_data(TensorData::new(side.repeat(120), [120, HAND]), &device);
+        let posed = values(stage.mano()[s].forward(z, &batch.shaped[s]).vertices);
+        for f in (0..120).filter(|&f| w[0].valid[f] && present[2 * f + s]) {
+            hands += 1;
+            let hand: Vec<[f64; 3]> = (0..778).map(|i| std::array::from_fn(|k| posed[(f * 778 + i) * 3 + k])).collect();
+            let angle = f64::from(f32s(&w[0], "articulation")[f]);
+            let points = stage.surface(&entry.dataset, &entry.object, angle).unwrap();
+            let depths: Vec<f64> = stage2::inside_points(&hand, &closure, &points)
+                .iter()
+                .zip(&points)
+                .filter(|(i, _)| i.is_some())
+                .map(|(_, p)| {
+                    hand.iter()
+                        .map(|v| (Vector3::from(*v) - Vector3::from(*p)).norm_squared())
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .map(|d2| (d2 + 1e-12).sqrt())
+                .collect();
+            if !depths.is_empty() {
+                holding += 1;
+                sum += depths.iter().sum::<f64>() / depths.len() as f64;
+            }
+        }
+    }
+    let want = sum / hands as f64;
+    println!("{holding} of {hands} hands hold surface points; the term {from} vs {want} computed here");
+    assert!(holding > 0 && holding < hands, "some hands and not all");
+    assert!((from - want).abs() <= 1e-5 * want, "{from} vs {want}");
 }
 
 #[test]

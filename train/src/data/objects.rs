@@ -31,8 +31,9 @@ impl Object {
     }
 
     /// `count` points on the surface, area-weighted (a face by its share of the area, a
-    /// point uniform in it: `a + √r₁(1 − r₂)(b − a) + √r₁ r₂ (c − a)`), from `seed`, in the
-    /// rest pose, each with its face's part (the part of the face's first vertex).
+    /// point uniform in it: barycentric `(1 − √r₁, √r₁(1 − r₂), √r₁ r₂)`), from `seed`: each
+    /// a face and its barycentric weights, so that it follows the face's vertices (each
+    /// posed by its own part) at every angle.
     pub fn surface_sample(&self, count: usize, seed: u64) -> SurfaceSample {
         let (v, faces) = (&self.model.vertices, &self.model.faces);
         let area = |f: &[u32; 3]| {
@@ -49,38 +50,35 @@ impl Object {
         }
         let mut rng = pipeline::geometry::rng::SplitMix64::new(seed);
         let mut u = move || rng.next_53() / (1u64 << 53) as f64;
-        let mut points = Vec::with_capacity(count);
-        let mut parts = Vec::with_capacity(count);
+        let mut samples = Vec::with_capacity(count);
         if total > 0.0 {
             for _ in 0..count {
                 let pick = u() * total;
                 let k = cumulative.partition_point(|&c| c <= pick).min(faces.len() - 1);
-                let [a, b, c] = faces[k].map(|i| v[i as usize]);
                 let (r1, r2) = (u().sqrt(), u());
-                points.push(std::array::from_fn(|d| a[d] + r1 * (1.0 - r2) * (b[d] - a[d]) + r1 * r2 * (c[d] - a[d])));
-                parts.push(self.model.part_of_vertex[faces[k][0] as usize]);
+                samples.push((faces[k], [1.0 - r1, r1 * (1.0 - r2), r1 * r2]));
             }
         }
-        SurfaceSample { points, parts }
+        SurfaceSample { samples }
     }
 }
 
-/// Points on an object's surface in the rest pose with their parts ([`Object::surface_sample`]).
+/// Points on an object's surface ([`Object::surface_sample`]): per point, a face and its
+/// barycentric weights.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SurfaceSample {
-    pub points: Vec<[f64; 3]>,
-    pub parts: Vec<u8>,
+    pub samples: Vec<([u32; 3], [f64; 3])>,
 }
 
 impl SurfaceSample {
-    /// The points in the object frame for part transforms `parts` (`Object::parts(angle)`).
-    pub fn posed(&self, parts: &[Rigid]) -> Vec<[f64; 3]> {
-        self.points
+    /// The points in the object frame for the object's `posed` vertices
+    /// ([`Object::posed`] at the frame's angle).
+    pub fn posed(&self, posed: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        self.samples
             .iter()
-            .zip(&self.parts)
-            .map(|(p, &part)| {
-                let t = &parts[usize::from(part).min(parts.len() - 1)];
-                (t.rotation * nalgebra::Vector3::from(*p) + t.translation).into()
+            .map(|(f, w)| {
+                let [a, b, c] = f.map(|i| posed[i as usize]);
+                std::array::from_fn(|d| w[0] * a[d] + w[1] * b[d] + w[2] * c[d])
             })
             .collect()
     }

@@ -150,6 +150,9 @@ impl Stage2Config {
         if let Some((i, w)) = self.loss.as_array().iter().enumerate().find(|(_, w)| !(w.is_finite() && **w >= 0.0)) {
             return Err(format!("stage2.loss.{} = {w} must be a non-negative number", TERMS[i]));
         }
+        if self.surface_points == 0 {
+            return Err("stage2.surface_points must be at least 1: the penetration term tests them".into());
+        }
         if self.residual && !self.embedding {
             return Err("stage2.residual needs stage2.embedding: the residual's weights come from the maps".into());
         }
@@ -237,6 +240,9 @@ pub struct Stage2Loss {
     pub terms: Vec<Tensor<1>>,
 }
 
+/// An object, its surface sample and, for a rigid one, the sample posed once.
+type Surface = (Object, SurfaceSample, Option<Vec<[f64; 3]>>);
+
 /// Stage 2's constants on one device.
 #[derive(Clone, Debug)]
 pub struct Stage2 {
@@ -250,7 +256,7 @@ pub struct Stage2 {
     closures: [Closure; 2],
     /// The objects and their surface samples (the penetration term's points), by
     /// (dataset, object id), and their index in `surfaces`.
-    surfaces: Vec<(Object, SurfaceSample)>,
+    surfaces: Vec<Surface>,
     surface_index: std::collections::BTreeMap<(String, String), usize>,
     sigma: f64,
 }
@@ -469,8 +475,11 @@ impl Stage2 {
                 .bytes()
                 .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
             let sample = object.surface_sample(self.config.surface_points, seed);
+            // a rigid object's points are the same in every frame: posed once
+            let rigid = matches!(object.articulation, pipeline::datasets::Articulation::Rigid)
+                .then(|| sample.posed(&object.posed(0.0)));
             self.surface_index.insert((dataset, id), self.surfaces.len());
-            self.surfaces.push((object, sample));
+            self.surfaces.push((object, sample, rigid));
         }
         self
     }
@@ -479,8 +488,16 @@ impl Stage2 {
     /// in the object frame; None for an object the stage was not given.
     pub fn surface(&self, dataset: &str, id: &str, angle: f64) -> Option<Vec<[f64; 3]>> {
         let &i = self.surface_index.get(&(dataset.to_owned(), id.to_owned()))?;
-        let (object, sample) = &self.surfaces[i];
-        Some(sample.posed(&object.parts(angle)))
+        Some(self.surface_at(i, angle))
+    }
+
+    /// Surface sample `i` at articulation `angle`.
+    fn surface_at(&self, i: usize, angle: f64) -> Vec<[f64; 3]> {
+        let (object, sample, rigid) = &self.surfaces[i];
+        match rigid {
+            Some(points) => points.clone(),
+            None => sample.posed(&object.posed(angle)),
+        }
     }
 
     pub fn mano(&self) -> &[Mano; 2] {
@@ -726,13 +743,7 @@ impl Stage2 {
                 contact_sum = contact_sum + c.sum();
             }
             if penetration && weights[5] > 0.0 {
-                let points = |k: usize| match batch.surface[k] {
-                    Some((i, angle)) => {
-                        let (object, sample) = &self.surfaces[i];
-                        sample.posed(&object.parts(angle))
-                    }
-                    None => Vec::new(),
-                };
+                let points = |k: usize| batch.surface[k].map_or_else(Vec::new, |(i, angle)| self.surface_at(i, angle));
                 depth = depth + self.penetration(&posed.vertices, &points, &mask, s).0;
             }
         }

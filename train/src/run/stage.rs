@@ -31,6 +31,10 @@ pub trait Stage: Sized {
     fn open(data: &PrepData, config: &TrainConfig, device: &Device) -> Result<Self>;
     /// Values per frame of the diffused target and of the condition.
     fn widths(&self) -> (usize, usize);
+    /// The step from which a run of `steps` counts its penetration term (stage 2).
+    fn penetration_from(&self, _steps: u64) -> Option<u64> {
+        None
+    }
     /// The total and the terms on `windows` at steps `t`, the noise drawn from the (seeded)
     /// device. `augment`: the step's counter generator for augmentation, None in validation.
     #[allow(clippy::too_many_arguments)]
@@ -128,7 +132,22 @@ impl Stage for Stage2 {
             device,
         )
         .map_err(RunError::Config)
-        .and_then(|stage| Ok(stage.with_objects(crate::data::objects::read_objects(&data.dir)?)))
+        .and_then(|stage| {
+            let stage = stage.with_objects(crate::data::objects::read_objects(&data.dir)?);
+            // every sequence's object has its surface points, or the penetration term
+            // would skip its hands in silence
+            if let Some(s) = data.sequences.iter().find(|s| stage.surface(&s.dataset, &s.object, 0.0).is_none()) {
+                return Err(bad(
+                    &data.dir.join("objects.parquet"),
+                    format!("no object {}/{} (of {}): the penetration term needs its mesh", s.dataset, s.object, s.id),
+                ));
+            }
+            Ok(stage)
+        })
+    }
+
+    fn penetration_from(&self, steps: u64) -> Option<u64> {
+        Some(self.config.pen_start_step(steps))
     }
 
     fn widths(&self) -> (usize, usize) {

@@ -174,6 +174,8 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         }
         data.check_identity(&old.data)?;
         // the penetration term starts where the first start put it, whatever --steps is now
+        // (a run.json without the field was made with another config hash and is refused
+        // above; the fallback only keeps the rule in one place)
         record.pen_start_step = old
             .pen_start_step
             .or_else(|| (S::NAME == "stage2").then(|| old.config.stage2.pen_start_step(old.config.steps)));
@@ -205,10 +207,12 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
     let validation = data.split(&config.validation_split)?;
     let schedule = Schedule::cosine(config.diffusion_steps);
     config.stage2.pen_start_at = record.pen_start_step;
-    if let Some(step) = record.pen_start_step {
+    let stage = S::open(&data, &config, &device)?;
+    // what the stage itself will use
+    let pen_start_step = stage.penetration_from(config.steps);
+    if let Some(step) = pen_start_step {
         progress(Progress::Note(&format!("the penetration term counts from step {step}")));
     }
-    let stage = S::open(&data, &config, &device)?;
     let inner = device.clone().inner();
     let stage_valid = S::open(&data, &config, &inner)?;
     let (input, condition) = stage.widths();
@@ -324,7 +328,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         progress(Progress::Checkpoint { step, path: &dir });
         last_checkpoint = Some(dir);
     }
-    Ok(RunSummary { first_step, last_step: step, interrupted, last_checkpoint, pen_start_step: record.pen_start_step })
+    Ok(RunSummary { first_step, last_step: step, interrupted, last_checkpoint, pen_start_step })
 }
 
 /// The validation loss: the fixed windows at the fixed steps, fixed noise, no dropout and

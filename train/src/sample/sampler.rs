@@ -340,10 +340,16 @@ impl Sampler {
                 &|step, purpose| self.noise(sequence, 1, k as u64, [length, width], step, purpose),
             ))
         });
+        // C clamped to [0, 1], and E_map gated again by it: the crossfade blends gated maps
+        let d = self.dim;
         for out in &mut stitched {
             for f in 0..n {
-                for c in &mut out[f * width..f * width + POINTS] {
-                    *c = c.clamp(0.0, 1.0);
+                let row = &mut out[f * width..(f + 1) * width];
+                for q in 0..POINTS {
+                    row[q] = row[q].clamp(0.0, 1.0);
+                    if row[q] <= 0.5 {
+                        row[POINTS + q * d..POINTS + (q + 1) * d].fill(0.0);
+                    }
                 }
             }
         }
