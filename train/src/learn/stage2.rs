@@ -26,12 +26,12 @@
 //!   search; gathered again with gradient): the mean over a hand's inside points, then over
 //!   the batch's hands (0 for a hand with none), so that one deep hand does not outweigh
 //!   the batch. The 512 BPS points lie 4–6 cm apart on ARCTIC objects: a finger sunk
-//!   between two of them was free. METHOD.md and TRAINING.md name GraspTTA's test, the sign of the nearest
-//!   vertex's normal `(h_nn − o_j)·n_nn > 0`; on two grasping hands of the sample it called
-//!   706 of 22 700 points outside the hand inside, 351 of them more than 1 cm from its
-//!   surface and up to 3.5 cm (beyond the open wrist, whose rim normals point sideways),
-//!   so the loss uses the metric's solid instead (`tests/stage2.rs` checks it against the
-//!   winding number).
+//!   between two of them was free. METHOD.md and TRAINING.md name GraspTTA's test, the
+//!   sign of the nearest vertex's normal `(h_nn − o_j)·n_nn > 0`; on two grasping hands of
+//!   the sample it called 706 of 22 700 points outside the hand inside, 351 of them more
+//!   than 1 cm from its surface and up to 3.5 cm (beyond the open wrist, whose rim normals
+//!   point sideways), so the loss uses the metric's solid instead (`tests/stage2.rs` checks
+//!   it against the winding number).
 
 use crate::data::objects::{Object, SurfaceSample};
 use crate::data::{Values, Window};
