@@ -40,24 +40,28 @@ fn nnls_solves_hand_made_problems_and_meets_its_optimality_conditions() {
     }
 }
 
+/// The 12 outward triangles of a box whose vertex i is corner (i & 1, i >> 1 & 1, i >> 2 & 1),
+/// the bottom face's two first.
+const BOX_FACES: [[u32; 3]; 12] = [
+    [0, 2, 1],
+    [1, 2, 3],
+    [4, 5, 6],
+    [5, 7, 6],
+    [0, 1, 4],
+    [1, 5, 4],
+    [2, 6, 3],
+    [3, 6, 7],
+    [0, 4, 2],
+    [2, 4, 6],
+    [1, 3, 5],
+    [3, 7, 5],
+];
+
 /// A 4 cm cube on [0, 0.04]³ with a 5 × 5 vertex grid on its bottom face.
 fn cube() -> Object {
     let mut v: Vec<[f64; 3]> =
         (0..8).map(|i| [0.04 * (i & 1) as f64, 0.04 * ((i >> 1) & 1) as f64, 0.04 * ((i >> 2) & 1) as f64]).collect();
-    let f: Vec<[u32; 3]> = vec![
-        [0, 2, 1],
-        [1, 2, 3],
-        [4, 5, 6],
-        [5, 7, 6],
-        [0, 1, 4],
-        [1, 5, 4],
-        [2, 6, 3],
-        [3, 6, 7],
-        [0, 4, 2],
-        [2, 4, 6],
-        [1, 3, 5],
-        [3, 7, 5],
-    ];
+    let f: Vec<[u32; 3]> = BOX_FACES.to_vec();
     // interior bottom vertices lie on the bottom face (normal 0 from no face: use the faces'
     // own bottom triangles by splitting them is not needed for the support test)
     let mut bottom_faces = Vec::new();
@@ -141,20 +145,7 @@ fn push_box(v: &mut Vec<[f64; 3]>, f: &mut Vec<[u32; 3]>, lo: [f64; 3], size: [f
     for i in 0..8usize {
         v.push(std::array::from_fn(|k| lo[k] + size[k] * ((i >> k) & 1) as f64));
     }
-    for t in [
-        [0, 2, 1],
-        [1, 2, 3],
-        [4, 5, 6],
-        [5, 7, 6],
-        [0, 1, 4],
-        [1, 5, 4],
-        [2, 6, 3],
-        [3, 6, 7],
-        [0, 4, 2],
-        [2, 4, 6],
-        [1, 3, 5],
-        [3, 7, 5],
-    ] {
+    for t in BOX_FACES {
         f.push(t.map(|i| base + i));
     }
 }

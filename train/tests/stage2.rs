@@ -244,6 +244,16 @@ fn attraction_is_zero_without_weights_and_no_contact_gives_finite_terms() {
     assert!(values(stage.residual(&batch.z, &batch, &keep)).iter().all(|r| *r == 0.0), "no weight, no residual");
 }
 
+/// The 99-vector of the hand at rest: no translation, identity rotations (6D `[1,0,0,0,1,0]`).
+fn rest_hand() -> Vec<f32> {
+    let mut rest = vec![0f32; HAND];
+    for j in 0..16 {
+        rest[3 + 6 * j] = 1.0;
+        rest[3 + 6 * j + 4] = 1.0;
+    }
+    rest
+}
+
 /// 512 points on a 8×8×8 grid in the box `center ± half`.
 fn grid(center: [f64; 3], half: f64) -> Vec<f32> {
     let mut points = Vec::new();
@@ -267,11 +277,7 @@ fn penetration_is_zero_away_from_a_box_positive_inside_it_and_a_step_pushes_the_
     let mano: &Mano = &stage.mano()[1];
     let shaped = mano.shape(None, Tensor::zeros([1, 10], &device));
     // the rest hand (identity rotations): the palm's centroid
-    let mut rest = vec![0f32; HAND];
-    for j in 0..16 {
-        rest[3 + 6 * j] = 1.0;
-        rest[3 + 6 * j + 4] = 1.0;
-    }
+    let rest = rest_hand();
     let rest_vertices =
         values(mano.forward(Tensor::from_data(TensorData::new(rest.clone(), [1, HAND]), &device), &shaped).vertices);
     let centroid: [f64; 3] = std::array::from_fn(|k| (0..778).map(|i| rest_vertices[i * 3 + k]).sum::<f64>() / 778.0);
@@ -682,11 +688,7 @@ fn the_stage_counts_penetration_from_its_start_step() {
         .unwrap();
     let mano = &stage.mano()[1];
     let shaped = mano.shape(None, Tensor::zeros([1, 10], &device));
-    let mut rest = vec![0f32; HAND];
-    for j in 0..16 {
-        rest[3 + 6 * j] = 1.0;
-        rest[3 + 6 * j + 4] = 1.0;
-    }
+    let mut rest = rest_hand();
     let at_rest =
         values(mano.forward(Tensor::from_data(TensorData::new(rest.clone(), [1, HAND]), &device), &shaped).vertices);
     for k in 0..3 {

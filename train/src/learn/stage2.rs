@@ -484,6 +484,11 @@ impl Stage2 {
         self
     }
 
+    /// Whether the stage has object (`dataset`, `id`)'s surface points.
+    pub fn has_object(&self, dataset: &str, id: &str) -> bool {
+        self.surface_index.contains_key(&(dataset.to_owned(), id.to_owned()))
+    }
+
     /// The penetration term's points of object (`dataset`, `id`) at articulation `angle`,
     /// in the object frame; None for an object the stage was not given.
     pub fn surface(&self, dataset: &str, id: &str, angle: f64) -> Option<Vec<[f64; 3]>> {

@@ -136,7 +136,7 @@ impl Stage for Stage2 {
             let stage = stage.with_objects(crate::data::objects::read_objects(&data.dir)?);
             // every sequence's object has its surface points, or the penetration term
             // would skip its hands in silence
-            if let Some(s) = data.sequences.iter().find(|s| stage.surface(&s.dataset, &s.object, 0.0).is_none()) {
+            if let Some(s) = data.sequences.iter().find(|s| !stage.has_object(&s.dataset, &s.object)) {
                 return Err(bad(
                     &data.dir.join("objects.parquet"),
                     format!("no object {}/{} (of {}): the penetration term needs its mesh", s.dataset, s.object, s.id),
