@@ -9,6 +9,7 @@
 //! - [`stage1`]: the contact and embedding maps on the object (paper §5.2).
 //! - [`stage2`]: both hands with residual guidance (paper §5.3), and the Tab. 2 baselines
 //!   as switches of its condition.
+//! - [`normalise`]: the train split's statistics and the standardisation they give.
 //! - [`mano`]: MANO on tensors, for stage 2's losses and residual.
 //! - [`device`]: `--device flex|vulkan|cuda`.
 
@@ -16,5 +17,6 @@ pub mod device;
 pub mod diffusion;
 pub mod mano;
 pub mod model;
+pub mod normalise;
 pub mod stage1;
 pub mod stage2;

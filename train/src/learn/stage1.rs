@@ -12,8 +12,15 @@
 //! and present hands, the E term over those of them with C > 0.5. In the sampler x̂0 is
 //! gated the same way by its own prediction at every step ([`Stage1::to_sample`]): the C
 //! part is σ(ℓ), the E part is kept where σ(ℓ) > 0.5 and zeroed elsewhere.
+//!
+//! Normalisation ([`crate::learn::normalise`]; [`Stage1::statistic_specs`]): x0 is diffused
+//! standardised, C with one μ, σ over every point and hand, E_map with one per embedding
+//! coordinate (gated zeros included: the values the network sees); ψ per feature. The
+//! network's C output stays a logit; its E output is standardised and is denormalised
+//! before the loss, which is in natural units.
 
 use crate::data::{Values, Window};
+use crate::learn::normalise::{Accumulator, Normalisers, Part, SegmentSpec, Statistics};
 use burn::config::Config;
 use burn::tensor::activation::{sigmoid, softplus};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
@@ -84,6 +91,8 @@ pub struct Stage1Loss {
 pub struct Stage1 {
     embedding: Tensor<2>,
     dim: usize,
+    /// The standardisation of x0 and ψ (the identity until [`Stage1::set_statistics`]).
+    norm: Normalisers,
 }
 
 fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
@@ -112,7 +121,75 @@ impl Stage1 {
     /// `embedding`: 778 × `dim` values, row-major (`PrepData::embedding`).
     pub fn new(embedding: &[f32], dim: usize, device: &Device) -> Stage1 {
         let vertices = embedding.len() / dim;
-        Stage1 { embedding: Tensor::from_data(TensorData::new(embedding.to_vec(), [vertices, dim]), device), dim }
+        Stage1 {
+            embedding: Tensor::from_data(TensorData::new(embedding.to_vec(), [vertices, dim]), device),
+            dim,
+            norm: Normalisers::identity(target_width(dim), CONDITION, device),
+        }
+    }
+
+    /// How x0 and ψ are standardised: x0 as C (one group) and E_map (a group per embedding
+    /// coordinate), ψ per feature.
+    pub fn statistic_specs(&self) -> (Vec<SegmentSpec>, Vec<SegmentSpec>) {
+        (
+            vec![
+                SegmentSpec::grouped("contact", POINTS, 1),
+                SegmentSpec::grouped("embedding_map", POINTS * self.dim, self.dim),
+            ],
+            vec![SegmentSpec::per_feature("psi", CONDITION)],
+        )
+    }
+
+    /// Adds a batch's x0 and ψ on its valid frames to `acc`.
+    pub fn accumulate(&self, acc: &mut Accumulator, windows: &[Window], device: &Device) {
+        let batch = self.batch(windows, device);
+        let [b, l, width] = batch.x0.dims();
+        let x0 = batch.x0.into_data().try_to_vec::<f32>().expect("f32");
+        let condition = batch.condition.into_data().try_to_vec::<f32>().expect("f32");
+        let valid = batch.valid.into_data().try_to_vec::<bool>().expect("bool");
+        for k in 0..b * l {
+            if valid[k] {
+                acc.frames += 1;
+                acc.add_row(Part::Target, &x0[k * width..(k + 1) * width]);
+                acc.add_row(Part::Condition, &condition[k * CONDITION..(k + 1) * CONDITION]);
+            }
+        }
+    }
+
+    /// Standardises with `stats` from now on.
+    pub fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> Result<(), String> {
+        self.norm = Normalisers::new(stats, self.target_width(), CONDITION, device)?;
+        Ok(())
+    }
+
+    pub fn normalisers(&self) -> &Normalisers {
+        &self.norm
+    }
+
+    /// x0 in natural units as the diffusion sees it (standardised).
+    pub fn diffused(&self, x0: Tensor<3>) -> Tensor<3> {
+        self.norm.target.normalise(x0)
+    }
+
+    /// A diffused x0 in natural units.
+    pub fn natural(&self, x: Tensor<3>) -> Tensor<3> {
+        self.norm.target.denormalise(x)
+    }
+
+    /// ψ as the network takes it (standardised).
+    pub fn network_condition(&self, condition: Tensor<3>) -> Tensor<3> {
+        self.norm.condition.normalise(condition)
+    }
+
+    /// The network's output with its E part in natural units (the C part stays a logit).
+    pub fn from_network(&self, output: Tensor<3>) -> Tensor<3> {
+        let [b, l, width] = output.dims();
+        let e = self.norm.target.narrow(POINTS, width - POINTS).denormalise(output.clone().slice([
+            0..b,
+            0..l,
+            POINTS..width,
+        ]));
+        Tensor::cat(vec![output.slice([0..b, 0..l, 0..POINTS]), e], 2)
     }
 
     pub fn target_width(&self) -> usize {
@@ -193,9 +270,15 @@ impl Stage1 {
         points.reshape([b, l, POINTS, 1]).repeat_dim(3, self.dim).reshape([b, l, POINTS * self.dim])
     }
 
-    /// x̂0 as the sampler uses it, gated as the target is: the C part as probabilities
-    /// σ(ℓ), the E part where σ(ℓ) > 0.5 and 0 elsewhere.
-    pub fn to_sample(&self, x0_hat: Tensor<3>) -> Tensor<3> {
+    /// The network's output as the sampler's x̂0, in natural units and gated as the target
+    /// is (the C part as probabilities σ(ℓ), the E part where σ(ℓ) > 0.5 and 0 elsewhere),
+    /// then standardised as the diffusion sees x0 ([`Stage1::diffused`]).
+    pub fn to_sample(&self, output: Tensor<3>) -> Tensor<3> {
+        self.diffused(self.gate(self.from_network(output)))
+    }
+
+    /// [C logits | E] in natural units → [σ(ℓ) | E gated by σ(ℓ) > 0.5].
+    pub fn gate(&self, x0_hat: Tensor<3>) -> Tensor<3> {
         let [b, l, width] = x0_hat.dims();
         let c = sigmoid(x0_hat.clone().slice([0..b, 0..l, 0..POINTS]));
         let off = self.per_coordinate(c.clone().lower_equal_elem(0.5).float()).greater_elem(0.5);
@@ -203,8 +286,9 @@ impl Stage1 {
     }
 }
 
-/// The training loss at steps `t`: x_t = q_sample(x0, t, noise) (zero on padded frames),
-/// x̂0 from the denoiser, then [`Stage1::loss`].
+/// The training loss at steps `t`: x_t = q_sample(x̃0, t, noise) of the standardised x0
+/// (zero on padded frames), the denoiser's output on the standardised ψ, its E part in
+/// natural units, then [`Stage1::loss`].
 pub fn training_loss(
     model: &crate::learn::model::Denoiser,
     stage: &Stage1,
@@ -216,7 +300,8 @@ pub fn training_loss(
 ) -> Stage1Loss {
     let [b, l, width] = batch.x0.dims();
     let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, width);
-    let x_t = schedule.q_sample(batch.x0.clone(), t, noise) * frame_mask;
-    let x0_hat = model.forward(x_t, &schedule.timesteps_of(t), batch.condition.clone(), batch.valid.clone());
-    stage.loss(x0_hat, batch, weights)
+    let x_t = schedule.q_sample(stage.diffused(batch.x0.clone()), t, noise) * frame_mask;
+    let condition = stage.network_condition(batch.condition.clone());
+    let output = model.forward(x_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
+    stage.loss(stage.from_network(output), batch, weights)
 }

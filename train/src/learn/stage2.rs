@@ -36,6 +36,7 @@
 use crate::data::objects::{Object, SurfaceSample};
 use crate::data::{Values, Window};
 use crate::learn::mano::{HAND, JOINTS, Mano, Shaped};
+use crate::learn::normalise::{Accumulator, Normalisers, Part, SegmentSpec, Statistics};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use pipeline::geometry::rng::SplitMix64;
 use pipeline::geometry::solid::{Closure, Solid};
@@ -65,6 +66,10 @@ pub const TERMS: [&str; 6] = ["data", "joints", "velocity", "attraction", "consi
 
 /// Values per frame of the target: both hands.
 pub const TARGET: usize = 2 * HAND;
+
+/// Windows of the train split (the first, in the statistics' order) whose residuals give
+/// its σ: each costs two MANO passes.
+pub const RESIDUAL_STATISTICS_WINDOWS: usize = 256;
 
 const POINTS: usize = 2 * BPS_POINTS;
 const V: usize = HAND_VERTICES;
@@ -259,6 +264,9 @@ pub struct Stage2 {
     surfaces: Vec<Surface>,
     surface_index: std::collections::BTreeMap<(String, String), usize>,
     sigma: f64,
+    /// The standardisation of z and of the condition (the identity until
+    /// [`Stage2::set_statistics`]).
+    norm: Normalisers,
 }
 
 fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
@@ -449,7 +457,9 @@ impl Stage2 {
                 .map_err(|e| format!("the {:?} hand model's mesh cannot be closed at the wrist: {e}", m.side))
         };
         let closures = [closure(&mano[0])?, closure(&mano[1])?];
+        let norm = Normalisers::identity(TARGET, config.condition_width(dim), device);
         Ok(Stage2 {
+            norm,
             config,
             closures,
             surfaces: Vec::new(),
@@ -464,6 +474,122 @@ impl Stage2 {
 
     pub fn condition_width(&self) -> usize {
         self.config.condition_width(self.dim)
+    }
+
+    /// How z and the condition are standardised: each hand's 99 values per feature (over
+    /// present hands); ψ per feature; C as one group and E_map as a group per embedding
+    /// coordinate (as stage 1's x0); the residual per axis, not centred (its 0 means "no
+    /// weight"), σ its root mean square over the vertices with a weight, at uniform random
+    /// steps t of the noisy hands it is computed from ([`RESIDUAL_STATISTICS_WINDOWS`]).
+    pub fn statistic_specs(&self) -> (Vec<SegmentSpec>, Vec<SegmentSpec>) {
+        let target = vec![SegmentSpec::per_feature("left_hand", HAND), SegmentSpec::per_feature("right_hand", HAND)];
+        let mut condition = vec![SegmentSpec::per_feature("psi", crate::learn::stage1::CONDITION)];
+        if self.config.contact {
+            condition.push(SegmentSpec::grouped("contact", POINTS, 1));
+        }
+        if self.config.embedding {
+            condition.push(SegmentSpec::grouped("embedding_map", POINTS * self.dim, self.dim));
+        }
+        if self.config.residual {
+            condition.push(SegmentSpec { name: "residual", width: 2 * V * 3, period: 3, centred: false });
+        }
+        (target, condition)
+    }
+
+    /// Adds a batch to `acc`: in pass 0 z, ψ and the maps; in pass 1 (after the target's
+    /// statistics are set, so that the noisy hands are drawn as training draws them) the
+    /// residual, at steps t and noise drawn on the CPU from `key` (the batch's first window's
+    /// index in the statistics' order).
+    pub fn accumulate(
+        &self,
+        pass: usize,
+        acc: &mut Accumulator,
+        batch: &Stage2Batch,
+        schedule: &crate::learn::diffusion::Schedule,
+        key: u64,
+    ) {
+        let [b, l, _] = batch.z.dims();
+        let n = b * l;
+        let vec = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().expect("f32");
+        let valid = batch.valid.clone().into_data().try_to_vec::<bool>().expect("bool");
+        let present: Vec<Vec<f32>> =
+            batch.hand_mask.iter().map(|m| m.clone().into_data().try_to_vec::<f32>().expect("f32")).collect();
+        if pass == 0 {
+            let z = vec(batch.z.clone());
+            let psi = vec(batch.psi.clone());
+            let width = crate::learn::stage1::CONDITION;
+            let (contact, embedding_map) = (vec(batch.contact.clone()), vec(batch.embedding_map.clone()));
+            for k in 0..n {
+                if !valid[k] {
+                    continue;
+                }
+                acc.frames += 1;
+                for (h, side) in present.iter().enumerate() {
+                    if side[k] > 0.0 {
+                        acc.add(Part::Target, h, 0, &z[k * TARGET + h * HAND..k * TARGET + (h + 1) * HAND]);
+                    }
+                }
+                acc.add(Part::Condition, 0, 0, &psi[k * width..(k + 1) * width]);
+                if let Some(c) = acc.segment(Part::Condition, "contact") {
+                    acc.add(Part::Condition, c, 0, &contact[k * POINTS..(k + 1) * POINTS]);
+                }
+                if let Some(e) = acc.segment(Part::Condition, "embedding_map") {
+                    let w = POINTS * self.dim;
+                    acc.add(Part::Condition, e, 0, &embedding_map[k * w..(k + 1) * w]);
+                }
+            }
+            return;
+        }
+        let Some(r) = acc.segment(Part::Condition, "residual") else { return };
+        let mut rng = crate::data::counter_rng(&[key, 0x7265_7369_6475_616c]); // "residual"
+        let t: Vec<usize> = (0..b).map(|_| crate::data::uniform(&mut rng, schedule.len() - 1)).collect();
+        let noise: Vec<f32> = (0..n * TARGET).map(|_| crate::learn::normalise::standard_normal(&mut rng)).collect();
+        let noise = Tensor::<3>::from_data(TensorData::new(noise, [b, l, TARGET]), &batch.z.device());
+        let z_t = schedule.q_sample(self.diffused(batch), &t, noise);
+        let keep = Tensor::<2>::ones([b, l], &batch.z.device());
+        let residual = vec(self.residual(&self.natural(z_t), batch, &keep));
+        for (h, side) in present.iter().enumerate() {
+            let w = batch.weights[h].clone().into_data().try_to_vec::<f32>().expect("f32");
+            for k in 0..n {
+                if !valid[k] || side[k] == 0.0 {
+                    continue;
+                }
+                for i in 0..V {
+                    if w[k * V + i] > 0.0 {
+                        let at = k * 2 * V * 3 + (h * V + i) * 3;
+                        acc.add(Part::Condition, r, (h * V + i) * 3, &residual[at..at + 3]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Standardises with `stats` from now on.
+    pub fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> Result<(), String> {
+        self.norm = Normalisers::new(stats, TARGET, self.condition_width(), device)?;
+        Ok(())
+    }
+
+    pub fn normalisers(&self) -> &Normalisers {
+        &self.norm
+    }
+
+    /// z as the diffusion sees it: standardised, 0 for absent hands and padded frames.
+    pub fn diffused(&self, batch: &Stage2Batch) -> Tensor<3> {
+        let [b, l, _] = batch.z.dims();
+        let present: Vec<Tensor<3>> =
+            batch.hand_mask.iter().map(|m| m.clone().reshape([b, l, 1]).repeat_dim(2, HAND)).collect();
+        self.norm.target.normalise(batch.z.clone()) * Tensor::cat(present, 2)
+    }
+
+    /// Diffused hands (standardised) in natural units.
+    pub fn natural(&self, z: Tensor<3>) -> Tensor<3> {
+        self.norm.target.denormalise(z)
+    }
+
+    /// Natural hands standardised as the diffusion sees them (all hands, present or not).
+    pub fn standardised(&self, z: Tensor<3>) -> Tensor<3> {
+        self.norm.target.normalise(z)
     }
 
     /// The objects the penetration term tests hands against: each one's
@@ -677,8 +803,15 @@ impl Stage2 {
         Tensor::cat(sides, 2).detach()
     }
 
-    /// The condition `[B, L, condition_width]` for noisy hands `z_t`.
+    /// The condition `[B, L, condition_width]` as the network takes it (standardised) for
+    /// noisy hands `z_t` as the diffusion sees them (standardised: the residual is taken
+    /// of their natural values). Masked contact information is 0 in natural units.
     pub fn condition(&self, z_t: &Tensor<3>, batch: &Stage2Batch, keep: &Tensor<2>) -> Tensor<3> {
+        self.norm.condition.normalise(self.natural_condition(&self.natural(z_t.clone()), batch, keep))
+    }
+
+    /// The condition in natural units for noisy hands `z_t` in natural units.
+    pub fn natural_condition(&self, z_t: &Tensor<3>, batch: &Stage2Batch, keep: &Tensor<2>) -> Tensor<3> {
         let [b, l, _] = z_t.dims();
         let mut parts = vec![batch.psi.clone()];
         let frame_keep = keep.clone().reshape([b, l, 1]);

@@ -27,6 +27,10 @@ pub struct RunRecord {
     /// it (absent in stage-1 runs and in runs recorded before it was written down).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pen_start_step: Option<u64>,
+    /// The normalisation statistics of the train split: the file in the run folder and its
+    /// sha256 (absent in runs recorded before they were kept, which are refused).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub statistics: Option<super::statistics::StatisticsRef>,
 }
 
 /// `state.json` of a checkpoint.
@@ -233,7 +237,9 @@ pub fn open_trained<S: Stage>(dir: &Path, data: &PrepData, device: &Device) -> R
     let checkpoint =
         newest_checkpoint(dir)?.ok_or_else(|| bad(dir, "the run has no complete checkpoint yet (train it first)"))?;
     let inner = device.clone().inner();
-    let stage = S::open(data, &record.config, &inner)?;
+    let mut stage = S::open(data, &record.config, &inner)?;
+    let stats = super::statistics::read(dir, record.statistics.as_ref())?;
+    stage.set_statistics(&stats, &inner).map_err(|e| bad(&dir.join(super::statistics::STATISTICS_FILE), e))?;
     let (input, condition) = stage.widths();
     let model = record.config.denoiser(input, condition).init(device).map_err(RunError::Config)?;
     let (state, model, _) = load_checkpoint(&checkpoint, &record, model)?;

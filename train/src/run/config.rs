@@ -73,6 +73,9 @@ pub struct TrainConfig {
     pub loader_workers: usize,
     pub prefetch: usize,
     pub cache_mb: usize,
+    /// Standardise the diffused variables and the conditions by the train split's
+    /// statistics (METHOD.md §6; false: μ = 0, σ = 1, for comparison).
+    pub normalise: bool,
     pub model: ModelSizes,
     /// Stage 1's λ.
     pub loss: Stage1LossConfig,
@@ -106,6 +109,7 @@ impl Default for TrainConfig {
             loader_workers: 2,
             prefetch: 4,
             cache_mb: 2048,
+            normalise: true,
             model: ModelSizes::default(),
             loss: Stage1LossConfig::default(),
             stage2: Stage2Config::default(),

@@ -2,7 +2,8 @@
 //! [`crate::learn`], [`crate::data`], `pipeline` and `schemas`. [`config`] is the TOML
 //! config, [`stage`] what the loop needs of a stage (and its two implementations),
 //! [`train_loop`] the loop and one optimiser step, [`checkpoint`] the run folder's
-//! checkpoints and `run.json`, [`metrics`] `metrics.parquet`.
+//! checkpoints and `run.json`, [`metrics`] `metrics.parquet`, [`statistics`] the
+//! normalisation statistics (`norm_stats.json`).
 //!
 //! The training loop (TRAINING.md, Decisions): a hand-written loop on burn primitives with
 //! Adam, checkpoints written to a temporary folder and renamed (the last K and the best by
@@ -18,6 +19,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod metrics;
 pub mod stage;
+pub mod statistics;
 pub mod train_loop;
 
 pub use checkpoint::{CheckpointState, RunRecord, TrainedRun, open_trained, read_record};

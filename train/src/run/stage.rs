@@ -7,6 +7,7 @@ use crate::data::PrepData;
 use crate::data::Window;
 use crate::learn::diffusion::Schedule;
 use crate::learn::model::Denoiser;
+use crate::learn::normalise::{Accumulator, SegmentSpec, Statistics};
 use crate::learn::stage1::{self, Stage1, Stage1Weights};
 use crate::learn::stage2::{self, Stage2};
 use burn::tensor::{Device, Distribution, Tensor};
@@ -35,6 +36,28 @@ pub trait Stage: Sized {
     fn penetration_from(&self, _steps: u64) -> Option<u64> {
         None
     }
+    /// λ of each of [`Stage::TERMS`].
+    fn weights(config: &TrainConfig) -> Vec<f64>;
+    /// The passes of the normalisation statistics over the train split's windows, each
+    /// over at most so many windows (None: all).
+    const STATISTICS_PASSES: &'static [Option<usize>];
+    /// How the target and the condition are standardised.
+    fn statistic_specs(&self) -> (Vec<SegmentSpec>, Vec<SegmentSpec>);
+    /// Adds a batch of windows to the statistics in pass `pass`; `key`: the index of its
+    /// first window in the statistics' order (for what the pass draws).
+    #[allow(clippy::too_many_arguments)]
+    fn accumulate(
+        &self,
+        pass: usize,
+        acc: &mut Accumulator,
+        windows: &[Window],
+        data: &PrepData,
+        schedule: &Schedule,
+        key: u64,
+        device: &Device,
+    );
+    /// Standardises with `stats` from now on.
+    fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> std::result::Result<(), String>;
     /// The total and the terms on `windows` at steps `t`, the noise drawn from the (seeded)
     /// device. `augment`: the step's counter generator for augmentation, None in validation.
     #[allow(clippy::too_many_arguments)]
@@ -63,6 +86,33 @@ impl Stage for Stage1 {
 
     fn widths(&self) -> (usize, usize) {
         (self.target_width(), stage1::CONDITION)
+    }
+
+    fn weights(config: &TrainConfig) -> Vec<f64> {
+        vec![config.loss.contact, config.loss.embedding]
+    }
+
+    const STATISTICS_PASSES: &'static [Option<usize>] = &[None];
+
+    fn statistic_specs(&self) -> (Vec<SegmentSpec>, Vec<SegmentSpec>) {
+        Stage1::statistic_specs(self)
+    }
+
+    fn accumulate(
+        &self,
+        _pass: usize,
+        acc: &mut Accumulator,
+        windows: &[Window],
+        _data: &PrepData,
+        _schedule: &Schedule,
+        _key: u64,
+        device: &Device,
+    ) {
+        Stage1::accumulate(self, acc, windows, device)
+    }
+
+    fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> std::result::Result<(), String> {
+        Stage1::set_statistics(self, stats, device)
     }
 
     fn loss(
@@ -154,6 +204,35 @@ impl Stage for Stage2 {
         (stage2::TARGET, self.condition_width())
     }
 
+    fn weights(config: &TrainConfig) -> Vec<f64> {
+        config.stage2.loss.as_array().to_vec()
+    }
+
+    const STATISTICS_PASSES: &'static [Option<usize>] = &[None, Some(stage2::RESIDUAL_STATISTICS_WINDOWS)];
+
+    fn statistic_specs(&self) -> (Vec<SegmentSpec>, Vec<SegmentSpec>) {
+        Stage2::statistic_specs(self)
+    }
+
+    fn accumulate(
+        &self,
+        pass: usize,
+        acc: &mut Accumulator,
+        windows: &[Window],
+        data: &PrepData,
+        schedule: &Schedule,
+        key: u64,
+        device: &Device,
+    ) {
+        let contexts = stage2::contexts(data, windows);
+        let batch = self.batch(windows, &contexts, device);
+        Stage2::accumulate(self, pass, acc, &batch, schedule, key)
+    }
+
+    fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> std::result::Result<(), String> {
+        Stage2::set_statistics(self, stats, device)
+    }
+
     fn loss(
         &self,
         model: &Denoiser,
@@ -176,11 +255,12 @@ impl Stage for Stage2 {
         let keep = Tensor::<2>::from_data(burn::tensor::TensorData::new(keep, [b, l]), device);
         let noise = Tensor::<3>::random(batch.z.dims(), Distribution::Normal(0.0, 1.0), device);
         let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, stage2::TARGET);
-        let z_t = schedule.q_sample(batch.z.clone(), t, noise) * frame_mask;
+        let z_t = schedule.q_sample(self.diffused(&batch), t, noise) * frame_mask;
         let condition = self.condition(&z_t, &batch, &keep);
-        let z_hat = model.forward(z_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
+        let output = model.forward(z_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
         let penetration = step >= self.config.pen_start_step(config.steps);
-        let loss = self.loss(z_hat, &batch, penetration);
+        // the losses in natural units
+        let loss = self.loss(self.natural(output), &batch, penetration);
         (loss.total, loss.terms)
     }
 }

@@ -7,7 +7,7 @@ use super::checkpoint::{
 use super::config::TrainConfig;
 use super::metrics::{MetricRow, read_metrics};
 use super::stage::{Stage, StepOutcome};
-use super::{CHECKPOINTS, METRICS, RUN_JSON, Result, RunError, bad, io, write_atomic};
+use super::{CHECKPOINTS, METRICS, RUN_JSON, Result, RunError, bad, io, statistics, write_atomic};
 use crate::data::Window;
 use crate::data::{self, Loader, LoaderOptions, PrepData, WindowRef};
 use crate::learn::diffusion::Schedule;
@@ -154,6 +154,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         data: data.identity.clone(),
         seed: config.seed,
         pen_start_step: (S::NAME == "stage2").then(|| config.stage2.pen_start_step(config.steps)),
+        statistics: None,
     };
     // the run folder: a fresh one, or the same run resumed; nothing is overwritten otherwise
     let run_json = run.join(RUN_JSON);
@@ -179,17 +180,20 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         record.pen_start_step = old
             .pen_start_step
             .or_else(|| (S::NAME == "stage2").then(|| old.config.stage2.pen_start_step(old.config.steps)));
-        newest_checkpoint(&run)?
+        record.statistics = old.statistics.clone();
+        Some(newest_checkpoint(&run)?)
     } else {
         if run_json.exists() || run.join(CHECKPOINTS).exists() {
             return Err(bad(&run, "already holds a run: give --resume to continue it, or another --run"));
         }
         None
     };
-    std::fs::create_dir_all(run.join(CHECKPOINTS)).map_err(io(&run))?;
-    if resume_from.is_none() {
-        write_atomic(&run_json, &serde_json::to_vec_pretty(&record).expect("record serialises"))?;
-    }
+    // a resume whose statistics file is not the one run.json names stops before any work
+    let stored = match &resume_from {
+        Some(_) => Some(statistics::read(&run, record.statistics.as_ref())?),
+        None => None,
+    };
+    let resume_from = resume_from.flatten();
 
     // the data order, the model, the optimiser
     let chosen = data.split(&config.train_split)?;
@@ -207,14 +211,34 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
     let validation = data.split(&config.validation_split)?;
     let schedule = Schedule::cosine(config.diffusion_steps);
     config.stage2.pen_start_at = record.pen_start_step;
-    let stage = S::open(&data, &config, &device)?;
+    let mut stage = S::open(&data, &config, &device)?;
+    // the normalisation statistics of the train split: written before run.json names them;
+    // on resume the stored ones, if the data still gives them
+    progress(Progress::Note("taking the normalisation statistics of the train split"));
+    let computed = statistics::compute(&mut stage, &data, &config, &schedule, &device)?;
+    let stats = match stored {
+        Some(stored) => {
+            statistics::check_same(&run, &stored, &computed)?;
+            stage.set_statistics(&stored, &device).map_err(RunError::Config)?;
+            stored
+        }
+        None => {
+            std::fs::create_dir_all(&run).map_err(io(&run))?;
+            record.statistics = Some(statistics::write(&run, &computed)?);
+            write_atomic(&run_json, &serde_json::to_vec_pretty(&record).expect("record serialises"))?;
+            computed
+        }
+    };
+    std::fs::create_dir_all(run.join(CHECKPOINTS)).map_err(io(&run))?;
     // what the stage itself will use
     let pen_start_step = stage.penetration_from(config.steps);
     if let Some(step) = pen_start_step {
         progress(Progress::Note(&format!("the penetration term counts from step {step}")));
     }
     let inner = device.clone().inner();
-    let stage_valid = S::open(&data, &config, &inner)?;
+    let mut stage_valid = S::open(&data, &config, &inner)?;
+    stage_valid.set_statistics(&stats, &inner).map_err(RunError::Config)?;
+    let weights = S::weights(&config);
     let (input, condition) = stage.widths();
     // the initial weights come from the device generator: seeded first
     device.seed(mix(config.seed, u64::MAX - 1));
@@ -303,7 +327,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         metrics.push(MetricRow {
             step: step - 1,
             loss: total_loss as f32,
-            terms: S::TERMS.iter().zip(&terms).map(|(n, v)| (n.to_string(), *v as f32)).collect(),
+            terms: logged_terms(S::TERMS, &terms, &weights),
             validation_loss: validation_loss.take().map(|v| v as f32),
             learning_rate: config.learning_rate as f32,
             gradient_norm: norm as f32,
@@ -329,6 +353,14 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         last_checkpoint = Some(dir);
     }
     Ok(RunSummary { first_step, last_step: step, interrupted, last_checkpoint, pen_start_step })
+}
+
+/// The terms as `metrics.parquet` logs them: each unweighted (`loss_<term>`), then each
+/// times its λ (`loss_<term>_weighted`).
+pub fn logged_terms(names: &[&str], terms: &[f64], weights: &[f64]) -> Vec<(String, f32)> {
+    let plain = names.iter().zip(terms).map(|(n, v)| (n.to_string(), *v as f32));
+    let weighted = names.iter().zip(terms).zip(weights).map(|((n, v), w)| (format!("{n}_weighted"), (v * w) as f32));
+    plain.chain(weighted).collect()
 }
 
 /// The validation loss: the fixed windows at the fixed steps, fixed noise, no dropout and

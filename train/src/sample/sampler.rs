@@ -328,8 +328,10 @@ impl Sampler {
         let mut stitched = over_windows(n, length, self.overlaps[0], s, width, &self.device, &mut |k, start, known| {
             let window = input.window(start, length, &BTreeMap::new());
             let batch = self.first.batch(&vec![window; s], &self.device);
-            let condition = batch.condition.clone();
-            to_vec(denoise(
+            let condition = self.first.network_condition(batch.condition.clone());
+            // diffused standardised; the stitched frames and the output in natural units
+            let known = known.map(|(x0, mask)| (self.first.diffused(x0), mask));
+            to_vec(self.first.natural(denoise(
                 &|x, t, c| self.stage1.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[0],
                 [s, length, width],
@@ -338,7 +340,7 @@ impl Sampler {
                 &mut |_| condition.clone(),
                 &|x0| self.first.to_sample(x0),
                 &|step, purpose| self.noise(sequence, 1, k as u64, [length, width], step, purpose),
-            ))
+            )))
         });
         // C clamped to [0, 1], and E_map gated again by it: the crossfade blends gated maps
         let d = self.dim;
@@ -388,7 +390,8 @@ impl Sampler {
                 .collect();
             let batch = self.second.batch(&windows, &contexts, &self.device);
             let keep = Tensor::<2>::ones([s, length], &self.device);
-            to_vec(denoise(
+            let known = known.map(|(x0, mask)| (self.second.standardised(x0), mask));
+            to_vec(self.second.natural(denoise(
                 &|x, t, c| self.stage2.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[1],
                 [s, length, width],
@@ -397,7 +400,7 @@ impl Sampler {
                 &mut |x_t| self.second.condition(x_t, &batch, &keep),
                 &|x0| x0,
                 &|step, purpose| self.noise(sequence, 2, k as u64, [length, width], step, purpose),
-            ))
+            )))
         });
         let stage2_seconds = clock.elapsed().as_secs_f64();
         let present = input.present();

@@ -1,0 +1,317 @@
+//! Standardisation of the diffused variables and of the conditions (METHOD.md §6,
+//! Normalisation): `x̃ = (x − μ) / σ` per feature, or per documented group of features, with
+//! μ and σ from the train split, stored with the run (`norm_stats.json`, named with its
+//! sha256 in `run.json`) and inverted where natural units are needed (the losses, the
+//! residual's MANO pass, the sampler's output).
+//!
+//! A vector of a stage is cut into [`Segment`]s of consecutive values; value `i` of a
+//! segment uses `mean[i % period]` and `std[i % period]`, so a segment is standardised per
+//! feature (`period = width`) or per group (e.g. `period = d` for E_map: one μ, σ per
+//! embedding coordinate over every point and hand). A segment that is not `centred` keeps
+//! μ = 0 and takes σ as the root mean square (the residual, whose 0 means "no weight").
+//! A feature that is constant on the train split (σ < [`MIN_STD`]) is only centred (σ = 1).
+
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+/// Below this a feature's σ counts as 0 and is taken as 1.
+pub const MIN_STD: f64 = 1e-6;
+
+/// How one segment of a vector is standardised.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SegmentSpec {
+    pub name: &'static str,
+    pub width: usize,
+    /// Values sharing one μ, σ are `period` apart (`width`: per feature).
+    pub period: usize,
+    /// false: μ = 0 and σ is the root mean square.
+    pub centred: bool,
+}
+
+impl SegmentSpec {
+    pub const fn per_feature(name: &'static str, width: usize) -> SegmentSpec {
+        SegmentSpec { name, width, period: width, centred: true }
+    }
+    pub const fn grouped(name: &'static str, width: usize, period: usize) -> SegmentSpec {
+        SegmentSpec { name, width, period, centred: true }
+    }
+}
+
+/// One segment's statistics as stored: `mean` and `std` have `period` values each, and
+/// `count` says how many values each was taken over.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Segment {
+    pub name: String,
+    pub width: usize,
+    pub centred: bool,
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    pub count: Vec<u64>,
+}
+
+/// A stage's statistics: of the diffused target and of the condition (`norm_stats.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Statistics {
+    pub stage: String,
+    /// The split they were taken over, its sequences and valid frames.
+    pub split: String,
+    pub sequences: usize,
+    pub frames: u64,
+    /// false: every μ is 0 and every σ 1 (the config's `normalise = false`).
+    pub normalised: bool,
+    pub target: Vec<Segment>,
+    pub condition: Vec<Segment>,
+}
+
+/// Which vector of a stage a value belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Part {
+    Target,
+    Condition,
+}
+
+/// Sums of values, their squares and counts per (segment, position in its period), in
+/// f64 and in the order the values come (deterministic).
+#[derive(Clone, Debug)]
+pub struct Accumulator {
+    specs: [Vec<SegmentSpec>; 2],
+    sums: [Vec<Vec<(f64, f64, u64)>>; 2],
+    pub frames: u64,
+}
+
+impl Accumulator {
+    pub fn new(target: Vec<SegmentSpec>, condition: Vec<SegmentSpec>) -> Accumulator {
+        let zeros = |specs: &[SegmentSpec]| specs.iter().map(|s| vec![(0.0, 0.0, 0); s.period]).collect();
+        Accumulator { sums: [zeros(&target), zeros(&condition)], specs: [target, condition], frames: 0 }
+    }
+
+    fn index(part: Part) -> usize {
+        match part {
+            Part::Target => 0,
+            Part::Condition => 1,
+        }
+    }
+
+    /// The segment of `part` called `name`.
+    pub fn segment(&self, part: Part, name: &str) -> Option<usize> {
+        self.specs[Self::index(part)].iter().position(|s| s.name == name)
+    }
+
+    /// Adds `values` at positions `offset..` of segment `segment` of `part`.
+    pub fn add(&mut self, part: Part, segment: usize, offset: usize, values: &[f32]) {
+        let p = Self::index(part);
+        let period = self.specs[p][segment].period;
+        debug_assert!(offset + values.len() <= self.specs[p][segment].width, "values past the segment");
+        let sums = &mut self.sums[p][segment];
+        for (i, &v) in values.iter().enumerate() {
+            let slot = &mut sums[(offset + i) % period];
+            let v = f64::from(v);
+            slot.0 += v;
+            slot.1 += v * v;
+            slot.2 += 1;
+        }
+    }
+
+    /// Adds one whole vector of `part` (every segment's values, in order).
+    pub fn add_row(&mut self, part: Part, row: &[f32]) {
+        let p = Self::index(part);
+        let mut at = 0;
+        for k in 0..self.specs[p].len() {
+            let width = self.specs[p][k].width;
+            self.add(part, k, 0, &row[at..at + width]);
+            at += width;
+        }
+        debug_assert_eq!(at, row.len(), "a row of another width");
+    }
+
+    /// The statistics so far (a segment with no values yet has μ = 0, σ = 1).
+    pub fn finish(&self, stage: &str, split: &str, sequences: usize, normalised: bool) -> Statistics {
+        let segments = |p: usize| -> Vec<Segment> {
+            self.specs[p]
+                .iter()
+                .zip(&self.sums[p])
+                .map(|(spec, sums)| {
+                    let (mut mean, mut std) = (Vec::new(), Vec::new());
+                    for &(sum, squares, n) in sums {
+                        let (m, s) = if n == 0 || !normalised {
+                            (0.0, 1.0)
+                        } else {
+                            let n = n as f64;
+                            let m = if spec.centred { sum / n } else { 0.0 };
+                            let var = (squares / n - m * m).max(0.0);
+                            let s = var.sqrt();
+                            (m, if s < MIN_STD { 1.0 } else { s })
+                        };
+                        mean.push(m as f32);
+                        std.push(s as f32);
+                    }
+                    Segment {
+                        name: spec.name.to_owned(),
+                        width: spec.width,
+                        centred: spec.centred,
+                        mean,
+                        std,
+                        count: sums.iter().map(|s| s.2).collect(),
+                    }
+                })
+                .collect()
+        };
+        Statistics {
+            stage: stage.to_owned(),
+            split: split.to_owned(),
+            sequences,
+            frames: self.frames,
+            normalised,
+            target: segments(0),
+            condition: segments(1),
+        }
+    }
+}
+
+impl Statistics {
+    /// The first difference from `other` beyond a relative `tolerance` of each σ (names,
+    /// widths and counts exactly), as a sentence; None when they agree.
+    pub fn difference(&self, other: &Statistics, tolerance: f64) -> Option<String> {
+        let head = |s: &Statistics| (s.stage.clone(), s.split.clone(), s.sequences, s.frames, s.normalised);
+        if head(self) != head(other) {
+            return Some(format!(
+                "taken over {} sequences, {} frames of split {:?} (normalised: {}), not {} sequences, {} frames of {:?} \
+                 (normalised: {})",
+                self.sequences,
+                self.frames,
+                self.split,
+                self.normalised,
+                other.sequences,
+                other.frames,
+                other.split,
+                other.normalised
+            ));
+        }
+        for (what, a, b) in [("target", &self.target, &other.target), ("condition", &self.condition, &other.condition)]
+        {
+            if a.len() != b.len() {
+                return Some(format!("the {what} has {} segments, not {}", a.len(), b.len()));
+            }
+            for (x, y) in a.iter().zip(b) {
+                if (&x.name, x.width, x.centred, &x.count) != (&y.name, y.width, y.centred, &y.count) {
+                    return Some(format!("the {what} segment {} differs in its shape or counts", x.name));
+                }
+                for k in 0..x.mean.len() {
+                    let scale = f64::from(x.std[k].max(y.std[k]));
+                    let (dm, ds) = (f64::from(x.mean[k] - y.mean[k]).abs(), f64::from(x.std[k] - y.std[k]).abs());
+                    if dm > tolerance * scale || ds > tolerance * scale {
+                        return Some(format!(
+                            "the {what} segment {} value {k}: mean {} std {} against mean {} std {}",
+                            x.name, x.mean[k], x.std[k], y.mean[k], y.std[k]
+                        ));
+                    }
+                }
+            }
+        }
+        None
+    }
+}
+
+/// μ and σ of a whole vector on a device, `[1, 1, W]`: `normalise` and `denormalise` a
+/// `[B, L, W]` tensor. The identity (μ = 0, σ = 1) changes no bit.
+#[derive(Clone, Debug)]
+pub struct Normaliser {
+    mean: Tensor<3>,
+    std: Tensor<3>,
+    width: usize,
+}
+
+impl Normaliser {
+    pub fn identity(width: usize, device: &Device) -> Normaliser {
+        Normaliser { mean: Tensor::zeros([1, 1, width], device), std: Tensor::ones([1, 1, width], device), width }
+    }
+
+    /// The vector of `segments`, refused when their widths do not add up to `width`.
+    pub fn new(segments: &[Segment], width: usize, device: &Device) -> Result<Normaliser, String> {
+        let total: usize = segments.iter().map(|s| s.width).sum();
+        if total != width {
+            return Err(format!(
+                "the statistics' segments ({}) hold {total} values per frame, the stage {width}",
+                segments.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join(", ")
+            ));
+        }
+        let (mut mean, mut std) = (Vec::with_capacity(width), Vec::with_capacity(width));
+        for s in segments {
+            let p = s.mean.len();
+            if p == 0 || s.std.len() != p || !s.width.is_multiple_of(p) {
+                return Err(format!("segment {}: {} means and {} stds for {} values", s.name, p, s.std.len(), s.width));
+            }
+            if let Some(bad) = s.std.iter().chain(&s.mean).find(|v| !v.is_finite()) {
+                return Err(format!("segment {}: a value {bad}", s.name));
+            }
+            if let Some(bad) = s.std.iter().find(|&&v| v <= 0.0) {
+                return Err(format!("segment {}: σ = {bad} is not positive", s.name));
+            }
+            for i in 0..s.width {
+                mean.push(s.mean[i % p]);
+                std.push(s.std[i % p]);
+            }
+        }
+        let t = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [1, 1, width]), device);
+        Ok(Normaliser { mean: t(mean), std: t(std), width })
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// `(x − μ) / σ`.
+    pub fn normalise(&self, x: Tensor<3>) -> Tensor<3> {
+        (x - self.mean.clone()) / self.std.clone()
+    }
+
+    /// `x σ + μ`.
+    pub fn denormalise(&self, x: Tensor<3>) -> Tensor<3> {
+        x * self.std.clone() + self.mean.clone()
+    }
+
+    /// The values `start..start + width` of the vector.
+    pub fn narrow(&self, start: usize, width: usize) -> Normaliser {
+        Normaliser {
+            mean: self.mean.clone().narrow(2, start, width),
+            std: self.std.clone().narrow(2, start, width),
+            width,
+        }
+    }
+
+    /// μ and σ as vectors (for tests and reports).
+    pub fn values(&self) -> (Vec<f32>, Vec<f32>) {
+        let v = |t: &Tensor<3>| t.clone().into_data().try_to_vec::<f32>().expect("f32");
+        (v(&self.mean), v(&self.std))
+    }
+}
+
+/// The normalisers of a stage: of its target and of its condition.
+#[derive(Clone, Debug)]
+pub struct Normalisers {
+    pub target: Normaliser,
+    pub condition: Normaliser,
+}
+
+impl Normalisers {
+    pub fn identity(target: usize, condition: usize, device: &Device) -> Normalisers {
+        Normalisers { target: Normaliser::identity(target, device), condition: Normaliser::identity(condition, device) }
+    }
+
+    pub fn new(stats: &Statistics, target: usize, condition: usize, device: &Device) -> Result<Normalisers, String> {
+        Ok(Normalisers {
+            target: Normaliser::new(&stats.target, target, device).map_err(|e| format!("target: {e}"))?,
+            condition: Normaliser::new(&stats.condition, condition, device).map_err(|e| format!("condition: {e}"))?,
+        })
+    }
+}
+
+/// A standard normal value from two uniform draws (Box–Muller), for noise that must not
+/// depend on the device (the residual's statistics).
+pub fn standard_normal(rng: &mut pipeline::geometry::rng::SplitMix64) -> f32 {
+    let u1 = (rng.next_53() + 1.0) / ((1u64 << 53) as f64 + 1.0);
+    let u2 = rng.next_53() / (1u64 << 53) as f64;
+    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+}
