@@ -1,32 +1,39 @@
 #!/usr/bin/env bash
-# Does it learn? The learning benchmark of issue 14 on a synthetic set with known ground
-# truth (data/make_synthetic.py: the stand-in hand grasping a cube, a cylinder and a flat
-# box along random trajectories, GRAB layout, 240 sequences, the test subject's 48 unseen).
+# Does it learn? The learning benchmark on a synthetic set with known ground truth
+# (data/make_synthetic.py: the stand-in hand grasping a cube, a cylinder and a flat box along
+# random trajectories, GRAB layout, 240 sequences, the test subject's 48 unseen): the paper's
+# Tab. 2, all five rows.
 #
-#   scripts/synthetic_benchmark.sh            # about 15 minutes on a 2-core CPU
+#   scripts/synthetic_benchmark.sh            # about 35 minutes on a 2-core CPU
 #
-# It preps the set, trains a small stage 1, stage 2 as ManiDext and as MDM† (ψ only) for a
-# bounded number of steps on the CPU (flex), samples the test split with each (and once
-# more from the ground truth's maps, for V-MPVPE), evaluates, and prints the paper's table
-# for both side by side, with stage 1's contact AUC on the held-out trajectories next to
-# the trivial predictor's (the train split's mean C per object point).
+# It preps the set, trains a small stage 1, then stage 2 five times from it at equal step
+# budgets — MDM† (ψ only), C-Map (ψ + C), C&E-Map (ψ + C + E_map), C&E-Map* (the same with
+# the attraction and consistency losses) and ManiDext (with the residual), the configs
+# scripts/synthetic/stage2_*.toml, scaled-down copies of data/configs/stage2_*.toml — on the
+# CPU (flex), samples the test split with each (and once more from the ground truth's maps,
+# for V-MPVPE), evaluates, and prints Tab. 2 (Pen, V-Contact, V-MPVPE, penetration rate)
+# with a ground-truth row, stage 1's contact AUC on the held-out trajectories next to the
+# trivial predictor's (the train split's mean C per object point), and whether the paper's
+# ordering holds. Each run's loss curves (weighted terms and validation loss against step)
+# go to target/synthetic/plots/<run>.png.
 #
 # Environment: STEPS1 (stage 1 steps, default 500), STEPS2 (each stage 2, default 240),
 # SEQUENCES (240), SAMPLE_STEPS (20), BUDGET_S (a hard stop per training run: Ctrl-C, so
-# the run writes its checkpoint and sampling uses it; default 420), PYTHON (an interpreter
-# with numpy, scipy and trimesh; default: a venv of its own in target/synth-venv).
+# the run writes its checkpoint and sampling uses it; default 300), PYTHON (an interpreter
+# with numpy, scipy, trimesh, pyarrow and matplotlib; default: a venv of its own in
+# target/synth-venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS1=${STEPS1:-500}
 STEPS2=${STEPS2:-240}
 SEQUENCES=${SEQUENCES:-240}
 SAMPLE_STEPS=${SAMPLE_STEPS:-20}
-BUDGET_S=${BUDGET_S:-420}
+BUDGET_S=${BUDGET_S:-300}
 W=target/synthetic
 if [ -z "${PYTHON:-}" ]; then
     if [ ! -x target/synth-venv/bin/python ]; then
         python3 -m venv target/synth-venv
-        target/synth-venv/bin/pip install -q numpy scipy trimesh
+        target/synth-venv/bin/pip install -q numpy scipy trimesh pyarrow matplotlib
     fi
     PYTHON=target/synth-venv/bin/python
 fi
@@ -50,9 +57,13 @@ train() { # stage config run steps
     stamp "trained $3"
 }
 train stage1 stage1 stage1 "$STEPS1"
-train stage2 stage2_manidext manidext "$STEPS2"
-train stage2 stage2_mdm mdm "$STEPS2"
-for m in manidext mdm; do
+METHODS="mdm cmap cemap cemap_star manidext"
+for m in $METHODS; do
+    train stage2 "stage2_$m" "$m" "$STEPS2"
+done
+"$PYTHON" scripts/synthetic/plot_losses.py "$W/runs" "$W/plots"
+stamp "loss curves in $W/plots"
+for m in $METHODS; do
     for gt in "" "--gt-contact"; do
         out="$W/gen/$m${gt:+-gt}"
         "$BIN" sample --stage1 "$W/runs/stage1" --stage2 "$W/runs/$m" --data "$W/prep" --split test \
@@ -61,25 +72,45 @@ for m in manidext mdm; do
         stamp "sampled and evaluated $out"
     done
 done
-python3 - "$W/gen" <<'PY'
+python3 - "$W/gen" "$W/runs" <<'PY'
 import json, sys
-gen = sys.argv[1]
+gen, runs = sys.argv[1], sys.argv[2]
 def rows(name):
     return {(r["dataset"], r["method"]): r for r in json.load(open(f"{gen}/{name}.json"))["summary"]}
+def steps(name):
+    import glob, os
+    done = sorted(glob.glob(f"{runs}/{name}/checkpoints/step-*"))
+    return int(os.path.basename(done[-1])[5:]) if done else 0
 fmt = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"
+methods = [("MDM†", "mdm"), ("C-Map", "cmap"), ("C&E-Map", "cemap"), ("C&E-Map*", "cemap_star"), ("ManiDext", "manidext")]
 print()
-print("synthetic benchmark (test split: unseen trajectories), flex CPU")
-print(f"{'method':<22} {'Pen cm3 ↓':>10} {'V-Contact ↑':>12} {'V-MPVPE cm ↓':>13} {'PenRate ↓':>10} {'C AUC ↑':>8} {'prior AUC':>10}")
-for label, m in (("ground truth", "manidext"), ("MDM† (ψ only)", "mdm"), ("ManiDext", "manidext")):
-    r, g = rows(m), rows(m + "-gt")
-    for dataset in sorted({k[0] for k in r}):
-        if label == "ground truth":
-            a, b = r[(dataset, "ground truth")], g[(dataset, "ground truth")]
-        else:
-            a, b = r[(dataset, "generated")], g[(dataset, "generated")]
-        print(f"{label:<22} {fmt(a['pen_cm3']):>10} {fmt(a['v_contact']):>12} {fmt(b['v_mpvpe_cm']):>13} "
+print("synthetic benchmark, the paper's Tab. 2 (test split: unseen trajectories), flex CPU")
+print(f"{'method':<14} {'steps':>6} {'Pen cm3 ↓':>10} {'V-Contact ↑':>12} {'V-MPVPE cm ↓':>13} {'PenRate ↓':>10} {'C AUC ↑':>8} {'prior AUC':>10}")
+table = {}
+datasets = sorted({k[0] for k in rows("manidext")})
+for dataset in datasets:
+    for label, m in [("ground truth", "manidext")] + methods:
+        r, g = rows(m), rows(m + "-gt")
+        which = "ground truth" if label == "ground truth" else "generated"
+        a, b = r[(dataset, which)], g[(dataset, which)]
+        if label != "ground truth":
+            table[label] = (a["pen_cm3"], a["v_contact"], b["v_mpvpe_cm"])
+        n = "-" if label == "ground truth" else steps(m)
+        print(f"{label:<14} {n:>6} {fmt(a['pen_cm3']):>10} {fmt(a['v_contact']):>12} {fmt(b['v_mpvpe_cm']):>13} "
               f"{fmt(a['penetration_rate'], 4):>10} {fmt(a['contact_auc']):>8} {fmt(a['prior_auc']):>10}")
 print("Pen, V-Contact, PenRate and C AUC: hands from stage 1's sampled maps; V-MPVPE: from the ground truth's maps.")
-print("C AUC is stage 1's (the same run for both methods); prior AUC: the train split's mean C per point.")
+print("C AUC is stage 1's (the same run for every method); prior AUC: the train split's mean C per point.")
+print()
+print("the paper's ordering (each row better than the one before it; ManiDext best):")
+for k, (metric, lower) in enumerate((("Pen", True), ("V-Contact", False), ("V-MPVPE", True))):
+    vals = [(label, table[label][k]) for label, _ in methods]
+    if any(v is None for _, v in vals):
+        print(f"  {metric}: not measured")
+        continue
+    better = lambda x, y: x < y if lower else x > y
+    best = min(vals, key=lambda p: p[1] if lower else -p[1])[0]
+    broken = [f"{vals[i][0]} → {vals[i + 1][0]}" for i in range(len(vals) - 1) if not better(vals[i + 1][1], vals[i][1])]
+    order = " > ".join(f"{l} {v:.3f}" for l, v in vals)
+    print(f"  {metric}: best {best}; " + ("each step better" if not broken else "not better at " + ", ".join(broken)) + f"  ({order})")
 PY
 stamp "done"

@@ -160,7 +160,9 @@ fn stage2_runs_are_reproducible_and_resumable() {
     let reference = losses(&whole);
     assert_eq!(reference.len(), 6);
     let names: Vec<&str> = reference[0].2.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(names, train::learn::stage2::TERMS);
+    let terms = train::learn::stage2::TERMS;
+    assert_eq!(names[..6], terms, "the terms, then each times its λ");
+    assert_eq!(names[6..], terms.map(|t| format!("{t}_weighted")));
     let penetration = |r: &Row| r.2[5].1;
     assert!(reference[..3].iter().all(|r| penetration(r) == 0.0), "no penetration term before pen_start");
     // (that it counts from pen_start on, where the predicted hands hold object points, is

@@ -74,7 +74,12 @@ pub const RESIDUAL_STATISTICS_WINDOWS: usize = 256;
 const POINTS: usize = 2 * BPS_POINTS;
 const V: usize = HAND_VERTICES;
 
-/// λ of the six terms (paper eq. 9; all 1 by default).
+/// λ of the six terms (paper eq. 9, which gives no values). The defaults put each
+/// weighted term within 10× of the data term at step 0 on the sample (METHOD.md §6): the
+/// unweighted terms at step 0, over 16 batches of the tiny model and 6 of the paper's, are
+/// data 0.20 / 0.21, joints 0.017 / 0.019 (m²), velocity 0.0049 / 0.0045 (m²), attraction
+/// 0.14 / 0.10 (m), consistency 0.11 / 0.080 (m), penetration 0.0032 / 0.0041 (m), so
+/// joints 10, velocity 20, penetration 20 and the rest 1.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Stage2Weights {
@@ -88,7 +93,7 @@ pub struct Stage2Weights {
 
 impl Default for Stage2Weights {
     fn default() -> Self {
-        Stage2Weights { data: 1.0, joints: 1.0, velocity: 1.0, attraction: 1.0, consistency: 1.0, penetration: 1.0 }
+        Stage2Weights { data: 1.0, joints: 10.0, velocity: 20.0, attraction: 1.0, consistency: 1.0, penetration: 20.0 }
     }
 }
 
