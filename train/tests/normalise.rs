@@ -88,9 +88,11 @@ fn the_statistics_are_the_train_splits_and_only_its() {
     assert_eq!(stats.frames, frames as u64, "every frame of the train split once");
     // ψ = [BPS 1536 | ω 6 | v 3 | α 1]: the means of ω and v are those of the train split's
     // rows of the shards, and not those of all rows
-    let psi = &stats.condition[0];
-    assert_eq!((psi.name.as_str(), psi.width, psi.mean.len()), ("psi", stage1::CONDITION, stage1::CONDITION));
-    for (column, at, width) in [("angular_velocity", 1536, 6), ("linear_velocity", 1542, 3)] {
+    let names: Vec<&str> = stats.condition.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["bps", "angular_velocity", "linear_velocity", "articulation_velocity"]);
+    for (column, width) in [("angular_velocity", 6), ("linear_velocity", 3)] {
+        let segment = stats.condition.iter().find(|s| s.name == column).unwrap();
+        assert_eq!((segment.width, segment.mean.len(), segment.std.len()), (width, width, 1), "one σ for the vector");
         let (sums, rows) = column_sums(&dir, Some("train"), column, width);
         let (all, all_rows) = column_sums(&dir, None, column, width);
         assert_eq!(rows, stats.frames);
@@ -98,7 +100,7 @@ fn the_statistics_are_the_train_splits_and_only_its() {
         let mut leaked = false;
         for k in 0..width {
             let (mine, truth, everything) =
-                (f64::from(psi.mean[at + k]), sums[k] / rows as f64, all[k] / all_rows as f64);
+                (f64::from(segment.mean[k]), sums[k] / rows as f64, all[k] / all_rows as f64);
             assert!((mine - truth).abs() <= 1e-6 * truth.abs().max(1e-3), "{column}[{k}]: {mine} against {truth}");
             leaked |= (mine - everything).abs() > 1e-6 * everything.abs().max(1e-3);
         }
@@ -122,29 +124,48 @@ fn the_statistics_are_the_train_splits_and_only_its() {
     assert_eq!(identity.frames, stats.frames);
 }
 
+/// The values of `x` `[B, L, W]` through `(x − μ) / σ`, computed here in f64 from the
+/// normaliser's μ and σ.
+fn standardise_here(x: &[f32], normaliser: &train::learn::normalise::Normaliser) -> Vec<f64> {
+    let (mean, std) = normaliser.values();
+    let w = mean.len();
+    x.iter().enumerate().map(|(i, &v)| (f64::from(v) - f64::from(mean[i % w])) / f64::from(std[i % w])).collect()
+}
+
+fn assert_close(what: &str, got: &[f32], want: &[f64], tolerance: f64, used: &dyn Fn(usize) -> bool) {
+    let mut checked = 0;
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        if used(i) {
+            assert!((f64::from(*g) - w).abs() <= tolerance * w.abs().max(1.0), "{what} value {i}: {g} against {w}");
+            checked += 1;
+        }
+    }
+    assert!(checked > 1000, "{what}: {checked} values checked");
+}
+
+/// What an oracle denoiser saw at the last step (k = 0): its x and its condition.
+type Seen = std::cell::RefCell<Option<(Vec<f32>, Vec<f32>)>>;
+
 #[test]
-fn a_sampler_whose_prediction_is_the_target_gives_the_target_back_through_the_statistics() {
+fn the_samplers_windows_standardise_what_the_network_sees_and_give_the_target_back() {
     let dir = prepared();
     let data = Arc::new(PrepData::open(&dir).unwrap());
     let device = train::learn::device::open("flex").unwrap();
     let config = tiny();
     let base = Schedule::cosine(config.diffusion_steps);
     let schedule = base.respaced(8).unwrap();
+    let known_frames = 10;
+    let (a0, s0) = (schedule.sqrt_alphas_cumprod[0], schedule.sqrt_one_minus_alphas_cumprod[0]);
+    // the first `known_frames` frames of each window known (inpainted), the rest not
+    let known_mask = |[b, l, w]: [usize; 3]| {
+        let v: Vec<f32> = (0..b * l * w).map(|i| if (i / w) % l < known_frames { 1.0 } else { 0.0 }).collect();
+        Tensor::<3>::from_data(TensorData::new(v, [b, l, w]), &device)
+    };
+    let is_known = |i: usize, l: usize, w: usize| (i / w) % l < known_frames;
+
+    // stage 2: the oracle predicts the standardised target z̃; the sampler's window gives z
     let windows =
         common::windows_of(&data, &[("arctic/s01/box_use", 0), ("grab/s1/cylinder", 0)], 120, &stage2::COLUMNS);
-    let valid_of = |w: &[train::data::Window]| -> Vec<bool> { w.iter().flat_map(|w| w.valid.clone()).collect() };
-    let close = |what: &str, got: &[f32], want: &[f32], used: &dyn Fn(usize) -> bool| {
-        let mut checked = 0;
-        for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            if used(i) {
-                assert!((g - w).abs() <= 1e-6 * w.abs().max(1.0), "{what} value {i}: {g} against {w}");
-                checked += 1;
-            }
-        }
-        assert!(checked > 1000, "{what}: {checked} values checked");
-    };
-
-    // stage 2: the prediction is the standardised target z̃ itself
     let mut second = <Stage2 as Stage>::open(&data, &config, &device).unwrap();
     statistics::compute(&mut second, &data, &config, &base, &device).unwrap();
     let batch = second.batch(&windows, &stage2::contexts(&data, &windows), &device);
@@ -152,24 +173,46 @@ fn a_sampler_whose_prediction_is_the_target_gives_the_target_back_through_the_st
     assert!(mean.iter().any(|&m| m.abs() > 0.01) && std.iter().any(|&s| (s - 1.0).abs() > 0.01), "real statistics");
     let target = second.diffused(&batch);
     let shape = batch.z.dims();
-    let keep = Tensor::<2>::ones([shape[0], shape[1]], &device);
-    let out = train::sample::sampler::denoise(
-        &|_, _, _| target.clone(),
+    let seen: Seen = Default::default();
+    let last = schedule.timesteps[0];
+    let got = train::sample::sampler::stage2_window(
+        &second,
+        &|x, t, c| {
+            if t[0] == last {
+                *seen.borrow_mut() = Some((x.into_data().try_to_vec().unwrap(), c.into_data().try_to_vec().unwrap()));
+            }
+            target.clone()
+        },
         &schedule,
-        shape,
-        &batch.valid,
-        None,
-        &mut |x_t| second.condition(x_t, &batch, &keep),
-        &|x0| x0,
+        &batch,
+        Some((batch.z.clone(), known_mask(shape))),
         &|k, p| noise(k, p, shape, &device),
     );
-    let got: Vec<f32> = second.natural(out).into_data().try_to_vec().unwrap();
-    let want: Vec<f32> = batch.z.clone().into_data().try_to_vec().unwrap();
+    let z: Vec<f32> = batch.z.clone().into_data().try_to_vec().unwrap();
+    let z64: Vec<f64> = z.iter().map(|&v| f64::from(v)).collect();
     let present: Vec<Vec<f32>> = batch.hand_mask.iter().map(|m| m.clone().into_data().try_to_vec().unwrap()).collect();
-    close("stage 2's hands", &got, &want, &|i| present[(i % stage2::TARGET) / 99][i / stage2::TARGET] > 0.0);
+    let hand_used = |i: usize| present[(i % stage2::TARGET) / 99][i / stage2::TARGET] > 0.0;
+    assert_close("stage 2's hands", &got, &z64, 1e-6, &hand_used);
+    // the known frames reach the network standardised and noised to the step
+    let (x, c) = seen.borrow_mut().take().expect("the last step was seen");
+    let eps: Vec<f32> = noise(0, 1, shape, &device).into_data().try_to_vec().unwrap();
+    let want: Vec<f64> = standardise_here(&z, &second.normalisers().target)
+        .iter()
+        .zip(&eps)
+        .map(|(v, e)| a0 * v + s0 * f64::from(*e))
+        .collect();
+    assert_close("stage 2's inpainted frames", &x, &want, 1e-5, &|i| is_known(i, shape[1], stage2::TARGET));
+    // and the condition standardised: its ψ part is (ψ − μ) / σ
+    let width = second.condition_width();
+    let psi: Vec<f32> = batch.psi.clone().into_data().try_to_vec().unwrap();
+    let psi_norm = second.normalisers().condition.narrow(0, stage1::CONDITION);
+    let want = standardise_here(&psi, &psi_norm);
+    let c_psi: Vec<f32> =
+        (0..shape[0] * shape[1]).flat_map(|k| c[k * width..k * width + stage1::CONDITION].iter().copied()).collect();
+    assert_close("stage 2's ψ", &c_psi, &want, 1e-5, &|_| true);
 
-    // stage 1: the prediction is the target as the network gives it: C as a logit, E_map
-    // standardised
+    // stage 1: the oracle predicts the target as the network gives it (C as a logit, E_map
+    // standardised); the sampler's window gives the maps
     let windows = common::windows_of(&data, &[("arctic/s01/box_use", 0), ("hoi4d/", 0)], 120, &stage1::COLUMNS);
     let mut first = <Stage1 as Stage>::open(&data, &config, &device).unwrap();
     statistics::compute(&mut first, &data, &config, &base, &device).unwrap();
@@ -177,6 +220,7 @@ fn a_sampler_whose_prediction_is_the_target_gives_the_target_back_through_the_st
     let [b, l, width] = batch.x0.dims();
     let x0: Vec<f32> = batch.x0.clone().into_data().try_to_vec().unwrap();
     let diffused: Vec<f32> = first.diffused(batch.x0.clone()).into_data().try_to_vec().unwrap();
+    assert!(diffused.iter().zip(&x0).any(|(d, x)| (d - x).abs() > 0.1), "the diffused maps are standardised");
     let mut output = diffused.clone();
     for k in 0..b * l {
         for q in 0..1024 {
@@ -185,21 +229,89 @@ fn a_sampler_whose_prediction_is_the_target_gives_the_target_back_through_the_st
         }
     }
     let output = Tensor::<3>::from_data(TensorData::new(output, [b, l, width]), &device);
-    let condition = first.network_condition(batch.condition.clone());
-    let out = train::sample::sampler::denoise(
-        &|_, _, _| output.clone(),
+    let seen: Seen = Default::default();
+    let got = train::sample::sampler::stage1_window(
+        &first,
+        &|x, t, c| {
+            if t[0] == last {
+                *seen.borrow_mut() = Some((x.into_data().try_to_vec().unwrap(), c.into_data().try_to_vec().unwrap()));
+            }
+            output.clone()
+        },
         &schedule,
-        [b, l, width],
-        &batch.valid,
-        None,
-        &mut |_| condition.clone(),
-        &|x| first.to_sample(x),
+        &batch,
+        Some((batch.x0.clone(), known_mask([b, l, width]))),
         &|k, p| noise(k, p, [b, l, width], &device),
     );
-    let got: Vec<f32> = first.natural(out).into_data().try_to_vec().unwrap();
-    let valid = valid_of(&windows);
-    close("stage 1's maps", &got, &x0, &|i| valid[i / width]);
-    assert!(diffused.iter().zip(&x0).any(|(d, x)| (d - x).abs() > 0.1), "the diffused maps are standardised");
+    let valid: Vec<bool> = windows.iter().flat_map(|w| w.valid.clone()).collect();
+    let x064: Vec<f64> = x0.iter().map(|&v| f64::from(v)).collect();
+    assert_close("stage 1's maps", &got, &x064, 1e-6, &|i| valid[i / width]);
+    let (x, c) = seen.borrow_mut().take().expect("the last step was seen");
+    let eps: Vec<f32> = noise(0, 1, [b, l, width], &device).into_data().try_to_vec().unwrap();
+    let want: Vec<f64> = standardise_here(&x0, &first.normalisers().target)
+        .iter()
+        .zip(&eps)
+        .map(|(v, e)| a0 * v + s0 * f64::from(*e))
+        .collect();
+    assert_close("stage 1's inpainted frames", &x, &want, 1e-5, &|i| is_known(i, l, width));
+    let psi: Vec<f32> = batch.condition.clone().into_data().try_to_vec().unwrap();
+    assert_close("stage 1's ψ", &c, &standardise_here(&psi, &first.normalisers().condition), 1e-5, &|_| true);
+}
+
+#[test]
+fn the_losses_are_taken_in_natural_units() {
+    let dir = prepared();
+    let data = Arc::new(PrepData::open(&dir).unwrap());
+    let device = train::learn::device::open("flex").unwrap();
+    let config = tiny();
+    let base = Schedule::cosine(config.diffusion_steps);
+    let scalar = |t: &Tensor<1>| f64::from(t.clone().into_data().try_to_vec::<f32>().unwrap()[0]);
+    // stage 2: the network's output z̃ is the standardised target: data, joints, velocity
+    // and attraction 0, consistency the ground truth's own
+    let windows =
+        common::windows_of(&data, &[("arctic/s01/box_use", 0), ("grab/s1/cylinder", 0)], 120, &stage2::COLUMNS);
+    let mut second = <Stage2 as Stage>::open(&data, &config, &device).unwrap();
+    statistics::compute(&mut second, &data, &config, &base, &device).unwrap();
+    let batch = second.batch(&windows, &stage2::contexts(&data, &windows), &device);
+    let loss = second.output_loss(second.diffused(&batch), &batch, false);
+    let truth = second.loss(batch.z.clone(), &batch, false);
+    // (the distances carry √(d² + 1e−12): 1e−6 at d = 0)
+    for k in 0..4 {
+        assert!(scalar(&loss.terms[k]) < 2e-6, "{}: {}", stage2::TERMS[k], scalar(&loss.terms[k]));
+    }
+    assert!((scalar(&loss.terms[4]) - scalar(&truth.terms[4])).abs() < 1e-6);
+    // (taken on the standardised values the data term would not be 0)
+    let raw = second.loss(second.diffused(&batch), &batch, false);
+    assert!(scalar(&raw.terms[0]) > 1e-2, "the statistics matter here: {}", scalar(&raw.terms[0]));
+    // stage 1: the output [C logits | Ẽ]: the embedding term 0, the contact term C's entropy
+    let windows = common::windows_of(&data, &[("arctic/s01/box_use", 0), ("hoi4d/", 0)], 120, &stage1::COLUMNS);
+    let mut first = <Stage1 as Stage>::open(&data, &config, &device).unwrap();
+    statistics::compute(&mut first, &data, &config, &base, &device).unwrap();
+    let batch = first.batch(&windows, &device);
+    let [b, l, width] = batch.x0.dims();
+    let mut output: Vec<f32> = first.diffused(batch.x0.clone()).into_data().try_to_vec().unwrap();
+    let x0: Vec<f32> = batch.x0.clone().into_data().try_to_vec().unwrap();
+    let mask: Vec<f32> = batch.point_mask.clone().into_data().try_to_vec().unwrap();
+    let mut entropy = 0.0f64;
+    for k in 0..b * l {
+        for q in 0..1024 {
+            let c = f64::from(x0[k * width + q]).clamp(1e-6, 1.0 - 1e-6);
+            output[k * width + q] = (c / (1.0 - c)).ln() as f32;
+            if mask[k * 1024 + q] > 0.0 {
+                entropy += -(c * c.ln() + (1.0 - c) * (1.0 - c).ln());
+            }
+        }
+    }
+    let output = Tensor::<3>::from_data(TensorData::new(output, [b, l, width]), &device);
+    let weights = stage1::Stage1Weights::new();
+    let loss = first.output_loss(output, &batch, &weights);
+    assert!(scalar(&loss.embedding) < 1e-9, "embedding {}", scalar(&loss.embedding));
+    let entropy = entropy / batch.points;
+    assert!(
+        (scalar(&loss.contact) - entropy).abs() < 1e-4 * entropy.max(1e-3),
+        "{} against {entropy}",
+        scalar(&loss.contact)
+    );
 }
 
 /// Standard normal noise of `shape`, a function of (step, purpose).
@@ -242,7 +354,8 @@ fn the_statistics_are_part_of_the_runs_identity_and_the_weighted_terms_are_logge
     }
     // another file than run.json names: refused before any work
     let mut stats: train::learn::normalise::Statistics = serde_json::from_slice(&original).unwrap();
-    stats.condition[0].std[1540] *= 1.5;
+    let omega = stats.condition.iter_mut().find(|s| s.name == "angular_velocity").unwrap();
+    omega.mean[4] += 0.5 * omega.std[0];
     let tampered = serde_json::to_vec_pretty(&stats).unwrap();
     std::fs::write(&path, &tampered).unwrap();
     let e = train_run(TrainConfig { steps: 6, ..config.clone() }, &dir, true).unwrap_err().to_string();
@@ -252,7 +365,12 @@ fn the_statistics_are_part_of_the_runs_identity_and_the_weighted_terms_are_logge
     let changed = text.replace(&reference.sha256, &sha256_hex(&tampered));
     std::fs::write(dir.join("run.json"), changed).unwrap();
     let e = train_run(TrainConfig { steps: 6, ..config.clone() }, &dir, true).unwrap_err().to_string();
-    assert!(e.contains("other normalisation statistics") && e.contains("value 1540"), "{e}");
+    assert!(e.contains("other normalisation statistics") && e.contains("angular_velocity value 4"), "{e}");
+    // sampling refuses the checkpoint: its weights were trained with the first statistics
+    let data = PrepData::open(&prepared()).unwrap();
+    let device = train::learn::device::open("flex").unwrap();
+    let e = run::open_trained::<Stage1>(&dir, &data, &device).err().unwrap().to_string();
+    assert!(e.contains("trained with normalisation statistics"), "{e}");
     // nothing was trained by the refused resumes; with the run's own statistics it goes on
     assert_eq!(run::read_metrics(&dir.join("metrics.parquet")).unwrap().len(), 4);
     std::fs::write(&path, &original).unwrap();

@@ -5,11 +5,15 @@
 //! residual's MANO pass, the sampler's output).
 //!
 //! A vector of a stage is cut into [`Segment`]s of consecutive values; value `i` of a
-//! segment uses `mean[i % period]` and `std[i % period]`, so a segment is standardised per
-//! feature (`period = width`) or per group (e.g. `period = d` for E_map: one μ, σ per
-//! embedding coordinate over every point and hand). A segment that is not `centred` keeps
-//! μ = 0 and takes σ as the root mean square (the residual, whose 0 means "no weight").
-//! A feature that is constant on the train split (σ < [`MIN_STD`]) is only centred (σ = 1).
+//! segment uses `mean[i % period]` and `std[(i % period) / stride]`: a segment is centred
+//! per feature (`period = width`) or per group (e.g. `period = d` for E_map: one μ per
+//! embedding coordinate over every point and hand), and each σ is pooled over `stride`
+//! consecutive features around their own means (e.g. one σ per 3-vector of a hand: its
+//! translation, each column of a joint's rotation; one for all of ω's six values), so that a
+//! feature that barely moves on the train split (a cosine near 1) is not blown up by its
+//! own tiny σ. A segment that is not `centred` keeps μ = 0 and takes σ as the root mean
+//! square (the residual, whose 0 means "no weight"). A group that is constant on the
+//! train split (σ < [`MIN_STD`]) is only centred (σ = 1).
 
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -22,23 +26,32 @@ pub const MIN_STD: f64 = 1e-6;
 pub struct SegmentSpec {
     pub name: &'static str,
     pub width: usize,
-    /// Values sharing one μ, σ are `period` apart (`width`: per feature).
+    /// Values sharing one μ are `period` apart (`width`: per feature).
     pub period: usize,
+    /// Consecutive μ slots sharing one σ (divides `period`).
+    pub stride: usize,
     /// false: μ = 0 and σ is the root mean square.
     pub centred: bool,
 }
 
 impl SegmentSpec {
+    /// One μ and σ per feature.
     pub const fn per_feature(name: &'static str, width: usize) -> SegmentSpec {
-        SegmentSpec { name, width, period: width, centred: true }
+        SegmentSpec { name, width, period: width, stride: 1, centred: true }
     }
+    /// One μ per feature, one σ per `stride` consecutive features.
+    pub const fn pooled(name: &'static str, width: usize, stride: usize) -> SegmentSpec {
+        SegmentSpec { name, width, period: width, stride, centred: true }
+    }
+    /// One μ and σ per position in a period of `period` values.
     pub const fn grouped(name: &'static str, width: usize, period: usize) -> SegmentSpec {
-        SegmentSpec { name, width, period, centred: true }
+        SegmentSpec { name, width, period, stride: 1, centred: true }
     }
 }
 
-/// One segment's statistics as stored: `mean` and `std` have `period` values each, and
-/// `count` says how many values each was taken over.
+/// One segment's statistics as stored: `mean` has `period` values, `std` `period / stride`
+/// (value `i` uses `mean[i % period]`, `std[(i % period) / stride]`), and `count` says how
+/// many values each μ was taken over.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Segment {
@@ -83,6 +96,16 @@ pub struct Accumulator {
 
 impl Accumulator {
     pub fn new(target: Vec<SegmentSpec>, condition: Vec<SegmentSpec>) -> Accumulator {
+        for s in target.iter().chain(&condition) {
+            assert!(
+                s.stride > 0 && s.period.is_multiple_of(s.stride) && s.width.is_multiple_of(s.period),
+                "segment {}: period {} and stride {} for {} values",
+                s.name,
+                s.period,
+                s.stride,
+                s.width
+            );
+        }
         let zeros = |specs: &[SegmentSpec]| specs.iter().map(|s| vec![(0.0, 0.0, 0); s.period]).collect();
         Accumulator { sums: [zeros(&target), zeros(&condition)], specs: [target, condition], frames: 0 }
     }
@@ -116,14 +139,22 @@ impl Accumulator {
 
     /// Adds one whole vector of `part` (every segment's values, in order).
     pub fn add_row(&mut self, part: Part, row: &[f32]) {
+        let used = self.add_span(part, 0, row);
+        debug_assert_eq!(used, self.specs[Self::index(part)].len(), "a row of another width");
+    }
+
+    /// Adds `values` to whole consecutive segments of `part` from segment `first`; returns
+    /// the segment after the last one filled.
+    pub fn add_span(&mut self, part: Part, first: usize, values: &[f32]) -> usize {
         let p = Self::index(part);
-        let mut at = 0;
-        for k in 0..self.specs[p].len() {
+        let (mut at, mut k) = (0, first);
+        while at < values.len() {
             let width = self.specs[p][k].width;
-            self.add(part, k, 0, &row[at..at + width]);
+            self.add(part, k, 0, &values[at..at + width]);
             at += width;
+            k += 1;
         }
-        debug_assert_eq!(at, row.len(), "a row of another width");
+        k
     }
 
     /// The statistics so far (a segment with no values yet has μ = 0, σ = 1).
@@ -133,20 +164,23 @@ impl Accumulator {
                 .iter()
                 .zip(&self.sums[p])
                 .map(|(spec, sums)| {
-                    let (mut mean, mut std) = (Vec::new(), Vec::new());
-                    for &(sum, squares, n) in sums {
-                        let (m, s) = if n == 0 || !normalised {
-                            (0.0, 1.0)
-                        } else {
-                            let n = n as f64;
-                            let m = if spec.centred { sum / n } else { 0.0 };
-                            let var = (squares / n - m * m).max(0.0);
-                            let s = var.sqrt();
-                            (m, if s < MIN_STD { 1.0 } else { s })
-                        };
-                        mean.push(m as f32);
-                        std.push(s as f32);
-                    }
+                    let mean_of = |&(sum, _, n): &(f64, f64, u64)| {
+                        if n == 0 || !normalised || !spec.centred { 0.0 } else { sum / n as f64 }
+                    };
+                    let mean: Vec<f32> = sums.iter().map(|s| mean_of(s) as f32).collect();
+                    // σ pooled over each group of `stride` slots, around each slot's own μ
+                    let std: Vec<f32> = sums
+                        .chunks(spec.stride)
+                        .map(|group| {
+                            let n: u64 = group.iter().map(|s| s.2).sum();
+                            if n == 0 || !normalised {
+                                return 1.0;
+                            }
+                            let squares: f64 = group.iter().map(|s| s.1 - s.2 as f64 * mean_of(s).powi(2)).sum();
+                            let s = (squares / n as f64).max(0.0).sqrt();
+                            if s < MIN_STD { 1.0 } else { s as f32 }
+                        })
+                        .collect();
                     Segment {
                         name: spec.name.to_owned(),
                         width: spec.width,
@@ -198,13 +232,18 @@ impl Statistics {
                 if (&x.name, x.width, x.centred, &x.count) != (&y.name, y.width, y.centred, &y.count) {
                     return Some(format!("the {what} segment {} differs in its shape or counts", x.name));
                 }
+                if (x.mean.len(), x.std.len()) != (y.mean.len(), y.std.len()) {
+                    return Some(format!("the {what} segment {} is grouped otherwise", x.name));
+                }
+                let stride = x.mean.len() / x.std.len().max(1);
                 for k in 0..x.mean.len() {
-                    let scale = f64::from(x.std[k].max(y.std[k]));
-                    let (dm, ds) = (f64::from(x.mean[k] - y.mean[k]).abs(), f64::from(x.std[k] - y.std[k]).abs());
+                    let g = k / stride;
+                    let scale = f64::from(x.std[g].max(y.std[g]));
+                    let (dm, ds) = (f64::from(x.mean[k] - y.mean[k]).abs(), f64::from(x.std[g] - y.std[g]).abs());
                     if dm > tolerance * scale || ds > tolerance * scale {
                         return Some(format!(
                             "the {what} segment {} value {k}: mean {} std {} against mean {} std {}",
-                            x.name, x.mean[k], x.std[k], y.mean[k], y.std[k]
+                            x.name, x.mean[k], x.std[g], y.mean[k], y.std[g]
                         ));
                     }
                 }
@@ -215,7 +254,8 @@ impl Statistics {
 }
 
 /// μ and σ of a whole vector on a device, `[1, 1, W]`: `normalise` and `denormalise` a
-/// `[B, L, W]` tensor. The identity (μ = 0, σ = 1) changes no bit.
+/// `[B, L, W]` tensor. The identity (μ = 0, σ = 1) changes no value (`denormalise` turns
+/// −0 into +0).
 #[derive(Clone, Debug)]
 pub struct Normaliser {
     mean: Tensor<3>,
@@ -240,9 +280,10 @@ impl Normaliser {
         let (mut mean, mut std) = (Vec::with_capacity(width), Vec::with_capacity(width));
         for s in segments {
             let p = s.mean.len();
-            if p == 0 || s.std.len() != p || !s.width.is_multiple_of(p) {
+            if p == 0 || s.std.is_empty() || !p.is_multiple_of(s.std.len()) || !s.width.is_multiple_of(p) {
                 return Err(format!("segment {}: {} means and {} stds for {} values", s.name, p, s.std.len(), s.width));
             }
+            let stride = p / s.std.len();
             if let Some(bad) = s.std.iter().chain(&s.mean).find(|v| !v.is_finite()) {
                 return Err(format!("segment {}: a value {bad}", s.name));
             }
@@ -251,7 +292,7 @@ impl Normaliser {
             }
             for i in 0..s.width {
                 mean.push(s.mean[i % p]);
-                std.push(s.std[i % p]);
+                std.push(s.std[(i % p) / stride]);
             }
         }
         let t = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [1, 1, width]), device);

@@ -102,6 +102,18 @@ fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
     }
 }
 
+/// How ψ is standardised, in both stages: μ per feature; one σ for all BPS offsets (they
+/// vary with the object only, and some barely), one for ω's six values (near the identity's,
+/// its information in 1e-2 differences), one for v's three, one for α.
+pub fn psi_specs() -> Vec<SegmentSpec> {
+    vec![
+        SegmentSpec::pooled("bps", 3 * BPS_POINTS, 3 * BPS_POINTS),
+        SegmentSpec::pooled("angular_velocity", 6, 6),
+        SegmentSpec::pooled("linear_velocity", 3, 3),
+        SegmentSpec::per_feature("articulation_velocity", 1),
+    ]
+}
+
 /// Appends ψ of frame `l` of a window (BPS offsets, ω, v, α: [`CONDITION`] values), as
 /// both stages condition on it.
 pub fn push_condition(w: &Window, l: usize, out: &mut Vec<f32>) {
@@ -129,14 +141,14 @@ impl Stage1 {
     }
 
     /// How x0 and ψ are standardised: x0 as C (one group) and E_map (a group per embedding
-    /// coordinate), ψ per feature.
+    /// coordinate), ψ as [`psi_specs`].
     pub fn statistic_specs(&self) -> (Vec<SegmentSpec>, Vec<SegmentSpec>) {
         (
             vec![
                 SegmentSpec::grouped("contact", POINTS, 1),
                 SegmentSpec::grouped("embedding_map", POINTS * self.dim, self.dim),
             ],
-            vec![SegmentSpec::per_feature("psi", CONDITION)],
+            psi_specs(),
         )
     }
 
@@ -249,7 +261,14 @@ impl Stage1 {
         }
     }
 
-    /// The loss of a prediction `x0_hat` (C part as logits) against the batch's target.
+    /// The loss of the network's `output` (C logits, E standardised): [`Stage1::loss`] of
+    /// it in natural units.
+    pub fn output_loss(&self, output: Tensor<3>, batch: &Stage1Batch, weights: &Stage1Weights) -> Stage1Loss {
+        self.loss(self.from_network(output), batch, weights)
+    }
+
+    /// The loss of a prediction `x0_hat` (C part as logits) in natural units against the
+    /// batch's target.
     pub fn loss(&self, x0_hat: Tensor<3>, batch: &Stage1Batch, weights: &Stage1Weights) -> Stage1Loss {
         let [b, l, width] = x0_hat.dims();
         let logits = x0_hat.clone().slice([0..b, 0..l, 0..POINTS]);
@@ -303,5 +322,5 @@ pub fn training_loss(
     let x_t = schedule.q_sample(stage.diffused(batch.x0.clone()), t, noise) * frame_mask;
     let condition = stage.network_condition(batch.condition.clone());
     let output = model.forward(x_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
-    stage.loss(stage.from_network(output), batch, weights)
+    stage.output_loss(output, batch, weights)
 }

@@ -67,8 +67,8 @@ pub const TERMS: [&str; 6] = ["data", "joints", "velocity", "attraction", "consi
 /// Values per frame of the target: both hands.
 pub const TARGET: usize = 2 * HAND;
 
-/// Windows of the train split (the first, in the statistics' order) whose residuals give
-/// its σ: each costs two MANO passes.
+/// Windows of the train split whose residuals give its σ (every k-th in the statistics'
+/// order, across the whole split): each costs two MANO passes.
 pub const RESIDUAL_STATISTICS_WINDOWS: usize = 256;
 
 const POINTS: usize = 2 * BPS_POINTS;
@@ -481,14 +481,15 @@ impl Stage2 {
         self.config.condition_width(self.dim)
     }
 
-    /// How z and the condition are standardised: each hand's 99 values per feature (over
-    /// present hands); ψ per feature; C as one group and E_map as a group per embedding
+    /// How z and the condition are standardised: each hand's 99 values with μ per feature
+    /// and one σ per 3-vector (its translation, each column of a joint's rotation), over
+    /// present hands; ψ as stage 1's ([`crate::learn::stage1::psi_specs`]); C as one group and E_map as a group per embedding
     /// coordinate (as stage 1's x0); the residual per axis, not centred (its 0 means "no
     /// weight"), σ its root mean square over the vertices with a weight, at uniform random
     /// steps t of the noisy hands it is computed from ([`RESIDUAL_STATISTICS_WINDOWS`]).
     pub fn statistic_specs(&self) -> (Vec<SegmentSpec>, Vec<SegmentSpec>) {
-        let target = vec![SegmentSpec::per_feature("left_hand", HAND), SegmentSpec::per_feature("right_hand", HAND)];
-        let mut condition = vec![SegmentSpec::per_feature("psi", crate::learn::stage1::CONDITION)];
+        let target = vec![SegmentSpec::pooled("left_hand", HAND, 3), SegmentSpec::pooled("right_hand", HAND, 3)];
+        let mut condition = crate::learn::stage1::psi_specs();
         if self.config.contact {
             condition.push(SegmentSpec::grouped("contact", POINTS, 1));
         }
@@ -496,7 +497,7 @@ impl Stage2 {
             condition.push(SegmentSpec::grouped("embedding_map", POINTS * self.dim, self.dim));
         }
         if self.config.residual {
-            condition.push(SegmentSpec { name: "residual", width: 2 * V * 3, period: 3, centred: false });
+            condition.push(SegmentSpec { name: "residual", width: 2 * V * 3, period: 3, stride: 1, centred: false });
         }
         (target, condition)
     }
@@ -534,7 +535,7 @@ impl Stage2 {
                         acc.add(Part::Target, h, 0, &z[k * TARGET + h * HAND..k * TARGET + (h + 1) * HAND]);
                     }
                 }
-                acc.add(Part::Condition, 0, 0, &psi[k * width..(k + 1) * width]);
+                acc.add_span(Part::Condition, 0, &psi[k * width..(k + 1) * width]);
                 if let Some(c) = acc.segment(Part::Condition, "contact") {
                     acc.add(Part::Condition, c, 0, &contact[k * POINTS..(k + 1) * POINTS]);
                 }
@@ -832,7 +833,13 @@ impl Stage2 {
         Tensor::cat(parts, 2)
     }
 
-    /// The six terms for a prediction `z_hat` against the batch, and their total; the
+    /// The loss of the network's standardised `output`: [`Stage2::loss`] of it in natural
+    /// units.
+    pub fn output_loss(&self, output: Tensor<3>, batch: &Stage2Batch, penetration: bool) -> Stage2Loss {
+        self.loss(self.natural(output), batch, penetration)
+    }
+
+    /// The six terms for a prediction `z_hat` in natural units against the batch, and their total; the
     /// penetration term is computed only when `penetration` is true (else 0).
     pub fn loss(&self, z_hat: Tensor<3>, batch: &Stage2Batch, penetration: bool) -> Stage2Loss {
         let [b, l, _] = z_hat.dims();

@@ -43,6 +43,10 @@ pub struct CheckpointState {
     pub config_hash: String,
     pub manifest_sha256: String,
     pub validation_loss: Option<f64>,
+    /// sha256 of the normalisation statistics the weights were trained with (`run.json`'s
+    /// `statistics`): a checkpoint is loaded only beside those.
+    #[serde(default)]
+    pub statistics_sha256: Option<String>,
     /// File name → sha256: a checkpoint whose files do not match is refused.
     pub files: Vec<(String, String)>,
 }
@@ -92,6 +96,7 @@ pub(super) fn save_checkpoint(
         config_hash: record.config_hash.clone(),
         manifest_sha256: record.data.manifest_sha256.clone(),
         validation_loss,
+        statistics_sha256: record.statistics.as_ref().map(|s| s.sha256.clone()),
         files,
     };
     write_atomic(&tmp.join("state.json"), &serde_json::to_vec_pretty(&state).expect("state serialises"))?;
@@ -186,6 +191,17 @@ pub(super) fn load_checkpoint(
     let state: CheckpointState = serde_json::from_slice(&text).map_err(|e| bad(&state_path, e.to_string()))?;
     if state.config_hash != record.config_hash || state.manifest_sha256 != record.data.manifest_sha256 {
         return Err(bad(&state_path, "the checkpoint belongs to another config or data"));
+    }
+    let statistics = record.statistics.as_ref().map(|s| &s.sha256);
+    if state.statistics_sha256.as_ref() != statistics {
+        return Err(bad(
+            &state_path,
+            format!(
+                "the checkpoint was trained with normalisation statistics of sha256 {}, but run.json names {}",
+                state.statistics_sha256.as_deref().unwrap_or("(none)"),
+                statistics.map_or("(none)", |s| s.as_str())
+            ),
+        ));
     }
     let mut contents = std::collections::BTreeMap::new();
     for (name, hash) in &state.files {

@@ -260,7 +260,7 @@ impl Stage for Stage2 {
         let output = model.forward(z_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
         let penetration = step >= self.config.pen_start_step(config.steps);
         // the losses in natural units
-        let loss = self.loss(self.natural(output), &batch, penetration);
+        let loss = self.output_loss(output, &batch, penetration);
         (loss.total, loss.terms)
     }
 }

@@ -59,11 +59,13 @@ pub fn compute<S: Stage>(
         length: config.window,
         workers: config.loader_workers,
         prefetch: config.prefetch,
-        cache_bytes: 0,
+        cache_bytes: config.cache_mb << 20,
     };
     let finish = |acc: &Accumulator| acc.finish(S::NAME, &config.train_split, chosen.len(), config.normalise);
     for (pass, &limit) in S::STATISTICS_PASSES.iter().enumerate() {
-        let windows: Vec<WindowRef> = refs.iter().copied().take(limit.unwrap_or(usize::MAX)).collect();
+        // a pass over at most `limit` windows takes every k-th, across the whole split
+        let every = limit.map_or(1, |n| refs.len().div_ceil(n.max(1)).max(1));
+        let windows: Vec<WindowRef> = refs.iter().copied().step_by(every).collect();
         let batches: Vec<Vec<WindowRef>> = windows.chunks(config.batch_size).map(|c| c.to_vec()).collect();
         let mut first = 0u64;
         for batch in Loader::new(data.clone(), columns.clone(), batches, &options) {

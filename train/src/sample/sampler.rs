@@ -127,6 +127,59 @@ pub fn over_windows(
     stitched
 }
 
+/// Stage 1's maps of one window of `batch` (S samples of it) in natural units: the
+/// denoising loop over standardised maps (`known`'s stitched frames standardised before
+/// they are inpainted), the network on the standardised ψ, x̂0 gated by its own C
+/// ([`Stage1::to_sample`]), the result denormalised. `S·L·W` values.
+pub fn stage1_window(
+    stage: &Stage1,
+    predict: &Predict<'_>,
+    schedule: &Schedule,
+    batch: &crate::learn::stage1::Stage1Batch,
+    known: Option<(Tensor<3>, Tensor<3>)>,
+    noise: &dyn Fn(usize, u64) -> Tensor<3>,
+) -> Vec<f32> {
+    let condition = stage.network_condition(batch.condition.clone());
+    let known = known.map(|(x0, mask)| (stage.diffused(x0), mask));
+    to_vec(stage.natural(denoise(
+        predict,
+        schedule,
+        batch.x0.dims(),
+        &batch.valid,
+        known,
+        &mut |_| condition.clone(),
+        &|x0| stage.to_sample(x0),
+        noise,
+    )))
+}
+
+/// Stage 2's hands of one window of `batch` in natural units: the denoising loop over
+/// standardised hands (`known`'s stitched frames standardised before they are inpainted),
+/// the condition standardised with the residual of the current noisy hands in natural
+/// units ([`Stage2::condition`]), the result denormalised. `S·L·198` values.
+pub fn stage2_window(
+    stage: &Stage2,
+    predict: &Predict<'_>,
+    schedule: &Schedule,
+    batch: &crate::learn::stage2::Stage2Batch,
+    known: Option<(Tensor<3>, Tensor<3>)>,
+    noise: &dyn Fn(usize, u64) -> Tensor<3>,
+) -> Vec<f32> {
+    let shape = batch.z.dims();
+    let keep = Tensor::<2>::ones([shape[0], shape[1]], &batch.z.device());
+    let known = known.map(|(x0, mask)| (stage.standardised(x0), mask));
+    to_vec(stage.natural(denoise(
+        predict,
+        schedule,
+        shape,
+        &batch.valid,
+        known,
+        &mut |x_t| stage.condition(x_t, batch, &keep),
+        &|x0| x0,
+        noise,
+    )))
+}
+
 fn to_vec(t: Tensor<3>) -> Vec<f32> {
     t.into_data().try_to_vec::<f32>().expect("f32")
 }
@@ -328,19 +381,14 @@ impl Sampler {
         let mut stitched = over_windows(n, length, self.overlaps[0], s, width, &self.device, &mut |k, start, known| {
             let window = input.window(start, length, &BTreeMap::new());
             let batch = self.first.batch(&vec![window; s], &self.device);
-            let condition = self.first.network_condition(batch.condition.clone());
-            // diffused standardised; the stitched frames and the output in natural units
-            let known = known.map(|(x0, mask)| (self.first.diffused(x0), mask));
-            to_vec(self.first.natural(denoise(
+            stage1_window(
+                &self.first,
                 &|x, t, c| self.stage1.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[0],
-                [s, length, width],
-                &batch.valid,
+                &batch,
                 known,
-                &mut |_| condition.clone(),
-                &|x0| self.first.to_sample(x0),
                 &|step, purpose| self.noise(sequence, 1, k as u64, [length, width], step, purpose),
-            )))
+            )
         });
         // C clamped to [0, 1], and E_map gated again by it: the crossfade blends gated maps
         let d = self.dim;
@@ -389,18 +437,14 @@ impl Sampler {
                 .map(|_| WindowContext { basis: context.basis, templates: context.templates, object: None })
                 .collect();
             let batch = self.second.batch(&windows, &contexts, &self.device);
-            let keep = Tensor::<2>::ones([s, length], &self.device);
-            let known = known.map(|(x0, mask)| (self.second.standardised(x0), mask));
-            to_vec(self.second.natural(denoise(
+            stage2_window(
+                &self.second,
                 &|x, t, c| self.stage2.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[1],
-                [s, length, width],
-                &batch.valid,
+                &batch,
                 known,
-                &mut |x_t| self.second.condition(x_t, &batch, &keep),
-                &|x0| x0,
                 &|step, purpose| self.noise(sequence, 2, k as u64, [length, width], step, purpose),
-            )))
+            )
         });
         let stage2_seconds = clock.elapsed().as_secs_f64();
         let present = input.present();
