@@ -106,7 +106,7 @@ pub(crate) fn run(stage: u8, args: TrainArgs) -> Result<ExitCode> {
     })?;
     bar.finish_and_clear();
     outln!(
-        "train: stage {stage} {} at step {} (from {}); run in {}: run.json, metrics.parquet, checkpoints/{}",
+        "train: stage {stage} {} at step {} (from {}); run in {}: run.json, norm_stats.json, metrics.parquet, checkpoints/{}",
         if summary.interrupted { "stopped" } else { "finished" },
         summary.last_step,
         summary.first_step,

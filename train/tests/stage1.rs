@@ -184,7 +184,9 @@ fn a_tiny_model_overfits_one_sequence() {
     let schedule = Schedule::cosine(DIFFUSION_STEPS);
     let mut model = tiny(&stage).init(&device).unwrap();
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
-    let weights = Stage1Weights::new();
+    // both terms at weight 1 (the embedding term then dominates the start, so the tenfold
+    // drop measures the fit of E_map as much as of C)
+    let weights = Stage1Weights::new().with_embedding(1.0);
     let [b, l, width] = batch.x0.dims();
     let mut losses = Vec::new();
     for step in 0..200u64 {

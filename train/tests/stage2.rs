@@ -545,20 +545,22 @@ fn each_baseline_switch_removes_exactly_its_part_of_the_condition_and_a_zero_wei
         let want: Vec<f32> = (0..120).flat_map(|f| parts.iter().flat_map(move |&p| part(f, p).to_vec())).collect();
         assert_eq!(stage.condition_width(), parts.iter().map(|&p| widths[p]).sum::<usize>(), "{name}");
         assert!(got == want, "{name}: the condition is exactly the parts {parts:?} of ManiDext's");
-        // a zero weight removes its term; the total is Σ λ·term
+        // every term is measured (and logged); a zero weight removes it from the total,
+        // which is Σ λ·term
         let z_hat = z_t.clone();
         let loss = stage.loss(z_hat, &mine, false);
         let terms: Vec<f64> = loss.terms.iter().map(|t| scalar(t.clone())).collect();
         let lambda = config.stage2.loss.as_array();
         for k in [3, 4] {
-            if lambda[k] == 0.0 {
-                assert_eq!(terms[k], 0.0, "{name}: {} has weight 0", stage2::TERMS[k]);
-            } else {
-                assert!(terms[k] > 0.0, "{name}: {} counts", stage2::TERMS[k]);
-            }
+            assert!(terms[k] > 0.0, "{name}: {} is measured", stage2::TERMS[k]);
         }
         let total: f64 = terms.iter().zip(lambda).map(|(t, l)| t * l).sum();
         assert!((scalar(loss.total) - total).abs() <= 1e-5 * total, "{name}: total");
+        let with_all: f64 =
+            terms.iter().zip(train::learn::stage2::Stage2Weights::default().as_array()).map(|(t, l)| t * l).sum();
+        if lambda[3] == 0.0 {
+            assert!(with_all > total * (1.0 + 1e-3), "{name}: the zero weights take their terms out of the total");
+        }
     }
 }
 

@@ -49,12 +49,12 @@ pub fn target_width(dim: usize) -> usize {
     POINTS * (1 + dim)
 }
 
-/// λ of the two terms (METHOD.md: 1 and 1 unless the config says otherwise).
+/// λ of the two terms (the config's `[loss]`; defaults there: contact 1, embedding 0.05).
 #[derive(Config, Debug, PartialEq)]
 pub struct Stage1Weights {
     #[config(default = 1.0)]
     pub contact: f64,
-    #[config(default = 1.0)]
+    #[config(default = 0.05)]
     pub embedding: f64,
 }
 

@@ -1,15 +1,22 @@
 //! Stage 2 (paper §5.3, eq. 9; METHOD.md §6; TRAINING.md, Stage 2): both hands' 99-vectors
 //! `z = [left | right]` (198 per frame) diffused, conditioned on ψ, the contact information
 //! I = (C, E_map) and the residual `r_i = w_i (h_i(z_t) − o_{j*(i)})` of the current noisy
-//! hands (MANO of z_t, no gradient), each part switched by the config (the baselines of the
+//! hands (MANO of z_t in natural units, no gradient), each part switched by the config (the baselines of the
 //! paper's Tab. 2 are configs of this one stage).
+//!
+//! Normalisation ([`crate::learn::normalise`]; [`Stage2::statistic_specs`]): z is diffused
+//! standardised (0 for absent hands) and the network takes the condition standardised; the
+//! residual is taken of the noisy hands in natural units (MANO of the denormalised z_t).
 //!
 //! Masking augmentation (drawn from the step's counter generator): with `mask_sample`
 //! (0.2) a sample's contact information (C, E_map and the residual's weights) is zeroed,
 //! otherwise each frame's with `mask_frame` (0.3). It masks the condition only; the losses
 //! are always supervised by the ground truth.
 //!
-//! Losses over valid frames and present hands, each weighted by its λ:
+//! Losses over valid frames and present hands, in natural units (the network's output
+//! denormalised, [`Stage2::output_loss`]), each weighted by its λ; each is computed and
+//! logged also where its λ is 0 (it then adds nothing), but penetration, which is only
+//! computed from `pen_start` and where its λ is > 0:
 //! - data: `‖ẑ − z‖²`, the mean over the hands' values (MDM's masked L2);
 //! - joints: `‖F(ẑ) − F(z)‖²` over the 21 MANO joints, mean over coordinates;
 //! - velocity: the same of `F_{l+1} − F_l`, over pairs of valid frames;
@@ -875,23 +882,18 @@ impl Stage2 {
                 let error = (step(posed.joints.clone()) - step(truth_joints)).powi_scalar(2).sum_dim(2);
                 velocity = velocity + (error.reshape([b, l - 1]) * batch.pair_mask[s].clone()).sum();
             }
-            if weights[3] > 0.0 {
-                let distance = ((posed.vertices.clone() - truth_vertices).powi_scalar(2).sum_dim(2) + 1e-12)
-                    .sqrt()
-                    .reshape([n, V]);
-                let w = batch.weights[s].clone();
-                weight_sum += f64::from(w.clone().sum().into_data().try_to_vec::<f32>().expect("f32")[0]);
-                attraction_sum = attraction_sum + (distance * w).sum();
-            }
-            if weights[4] > 0.0 {
-                let flat = posed.vertices.clone().reshape([n * V, 3]);
-                let at = flat.select(0, batch.nearest[s].clone());
-                let objects = batch.objects.clone();
-                let distance = ((at - objects).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([n, BPS_POINTS]);
-                let c = batch.side_contact[s].clone();
-                consistency_sum = consistency_sum + ((distance - batch.p2d[s].clone()).abs() * c.clone()).sum();
-                contact_sum = contact_sum + c.sum();
-            }
+            let distance =
+                ((posed.vertices.clone() - truth_vertices).powi_scalar(2).sum_dim(2) + 1e-12).sqrt().reshape([n, V]);
+            let w = batch.weights[s].clone();
+            weight_sum += f64::from(w.clone().sum().into_data().try_to_vec::<f32>().expect("f32")[0]);
+            attraction_sum = attraction_sum + (distance * w).sum();
+            let flat = posed.vertices.clone().reshape([n * V, 3]);
+            let at = flat.select(0, batch.nearest[s].clone());
+            let objects = batch.objects.clone();
+            let distance = ((at - objects).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([n, BPS_POINTS]);
+            let c = batch.side_contact[s].clone();
+            consistency_sum = consistency_sum + ((distance - batch.p2d[s].clone()).abs() * c.clone()).sum();
+            contact_sum = contact_sum + c.sum();
             if penetration && weights[5] > 0.0 {
                 let points = |k: usize| batch.surface[k].map_or_else(Vec::new, |(i, angle)| self.surface_at(i, angle));
                 depth = depth + self.penetration(&posed.vertices, &points, &mask, s).0;

@@ -25,7 +25,9 @@ impl Default for ModelSizes {
     }
 }
 
-/// λ of stage 1's terms.
+/// λ of stage 1's terms. The defaults put the two within 10× of each other at step 0 on
+/// the sample (METHOD.md §6): unweighted, contact 0.73 and embedding 79.7 (the tiny model,
+/// 12 batches; the paper's 0.73 and 79.1), so embedding 0.05.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Stage1LossConfig {
@@ -35,7 +37,7 @@ pub struct Stage1LossConfig {
 
 impl Default for Stage1LossConfig {
     fn default() -> Self {
-        Stage1LossConfig { contact: 1.0, embedding: 1.0 }
+        Stage1LossConfig { contact: 1.0, embedding: 0.05 }
     }
 }
 

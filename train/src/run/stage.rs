@@ -1,5 +1,5 @@
-//! What the loop needs of a stage ([`Stage`]: its model widths and its loss on a batch of
-//! windows), for stage 1 and stage 2.
+//! What the loop needs of a stage ([`Stage`]: its model widths, its loss on a batch of
+//! windows, its λ and its normalisation statistics), for stage 1 and stage 2.
 
 use super::config::TrainConfig;
 use super::{Result, RunError, bad};
@@ -22,8 +22,9 @@ pub struct StepOutcome {
     pub gradient_norm: f64,
 }
 
-/// What the loop needs of a stage: its columns, its loss terms, its denoiser's widths and
-/// its loss on a batch of windows.
+/// What the loop needs of a stage: its columns, its loss terms and their λ, its denoiser's
+/// widths, its loss on a batch of windows and how it takes and uses its normalisation
+/// statistics.
 pub trait Stage: Sized {
     const NAME: &'static str;
     const TERMS: &'static [&'static str];

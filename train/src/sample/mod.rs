@@ -16,7 +16,9 @@
 //! may share more). A window is sampled with the frames it shares with the previous one
 //! *inpainted*: at every denoising step k those frames of x_k are replaced by the previous
 //! window's result noised to step k (`q_sample`), so the new frames are generated seeing
-//! them. The window's own values then take over along a linear crossfade over the shared
+//! them (the diffusion runs on standardised values, as in training: the stitched frames are
+//! standardised before they are noised, and each window's result is denormalised before
+//! it is stitched). The window's own values then take over along a linear crossfade over the shared
 //! frames (weight (f+1)/(known+1) on the new window at shared frame f), so the stitched
 //! sequence moves from the previous window's values to the new one's without a jump at
 //! either end of the overlap. Both stages stitch this way (stage 1 its maps, stage 2 the
