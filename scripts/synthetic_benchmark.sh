@@ -4,7 +4,7 @@
 # random trajectories, GRAB layout, 240 sequences, the test subject's 48 unseen): the paper's
 # Tab. 2, all five rows.
 #
-#   scripts/synthetic_benchmark.sh            # about 35 minutes on a 2-core CPU
+#   scripts/synthetic_benchmark.sh            # about 25 minutes on a 2-core CPU
 #
 # It preps the set, trains a small stage 1, then stage 2 five times from it at equal step
 # budgets — MDM† (ψ only), C-Map (ψ + C), C&E-Map (ψ + C + E_map), C&E-Map* (the same with
@@ -94,23 +94,27 @@ for dataset in datasets:
         which = "ground truth" if label == "ground truth" else "generated"
         a, b = r[(dataset, which)], g[(dataset, which)]
         if label != "ground truth":
-            table[label] = (a["pen_cm3"], a["v_contact"], b["v_mpvpe_cm"])
+            table[(dataset, label)] = (a["pen_cm3"], a["v_contact"], b["v_mpvpe_cm"])
         n = "-" if label == "ground truth" else steps(m)
         print(f"{label:<14} {n:>6} {fmt(a['pen_cm3']):>10} {fmt(a['v_contact']):>12} {fmt(b['v_mpvpe_cm']):>13} "
               f"{fmt(a['penetration_rate'], 4):>10} {fmt(a['contact_auc']):>8} {fmt(a['prior_auc']):>10}")
 print("Pen, V-Contact, PenRate and C AUC: hands from stage 1's sampled maps; V-MPVPE: from the ground truth's maps.")
 print("C AUC is stage 1's (the same run for every method); prior AUC: the train split's mean C per point.")
 print()
+budgets = {steps(m) for _, m in methods}
+if len(budgets) > 1:
+    print(f"WARNING: the stage-2 runs stopped at different steps {sorted(budgets)} (BUDGET_S cut some): unequal budgets")
 print("the paper's ordering (each row better than the one before it; ManiDext best):")
-for k, (metric, lower) in enumerate((("Pen", True), ("V-Contact", False), ("V-MPVPE", True))):
-    vals = [(label, table[label][k]) for label, _ in methods]
+for dataset, (k, (metric, lower)) in ((d, e) for d in datasets for e in enumerate((("Pen", True), ("V-Contact", False), ("V-MPVPE", True)))):
+    vals = [(label, table[(dataset, label)][k]) for label, _ in methods]
+    metric = f"{dataset} {metric}" if len(datasets) > 1 else metric
     if any(v is None for _, v in vals):
         print(f"  {metric}: not measured")
         continue
     better = lambda x, y: x < y if lower else x > y
     best = min(vals, key=lambda p: p[1] if lower else -p[1])[0]
     broken = [f"{vals[i][0]} → {vals[i + 1][0]}" for i in range(len(vals) - 1) if not better(vals[i + 1][1], vals[i][1])]
-    order = " > ".join(f"{l} {v:.3f}" for l, v in vals)
+    order = ", ".join(f"{l} {v:.3f}" for l, v in vals)
     print(f"  {metric}: best {best}; " + ("each step better" if not broken else "not better at " + ", ".join(broken)) + f"  ({order})")
 PY
 stamp "done"

@@ -36,11 +36,12 @@ fn temp(name: &str) -> PathBuf {
     dir
 }
 
-/// Sum and count of each of the `width` values of a fixed-size-list column over the rows of
-/// every shard file under `frames/dataset=*/split=<split>/`.
-fn column_sums(data: &Path, split: Option<&str>, column: &str, width: usize) -> (Vec<f64>, u64) {
+/// Sum, sum of squares and count of each of the `width` values of a fixed-size-list column
+/// over the rows of every shard file under `frames/dataset=*/split=<split>/`.
+fn column_sums(data: &Path, split: Option<&str>, column: &str, width: usize) -> (Vec<f64>, Vec<f64>, u64) {
     use arrow_array::{Array, FixedSizeListArray, Float32Array};
     let mut sums = vec![0.0f64; width];
+    let mut squares = vec![0.0f64; width];
     let mut rows = 0u64;
     for dataset in std::fs::read_dir(data.join("frames")).unwrap() {
         for part in std::fs::read_dir(dataset.unwrap().path()).unwrap() {
@@ -62,7 +63,9 @@ fn column_sums(data: &Path, split: Option<&str>, column: &str, width: usize) -> 
                     let values = list.values().as_any().downcast_ref::<Float32Array>().unwrap();
                     for r in 0..list.len() {
                         for k in 0..width {
-                            sums[k] += f64::from(values.value(r * width + k));
+                            let v = f64::from(values.value(r * width + k));
+                            sums[k] += v;
+                            squares[k] += v * v;
                         }
                     }
                     rows += list.len() as u64;
@@ -70,7 +73,7 @@ fn column_sums(data: &Path, split: Option<&str>, column: &str, width: usize) -> 
             }
         }
     }
-    (sums, rows)
+    (sums, squares, rows)
 }
 
 #[test]
@@ -93,8 +96,13 @@ fn the_statistics_are_the_train_splits_and_only_its() {
     for (column, width) in [("angular_velocity", 6), ("linear_velocity", 3)] {
         let segment = stats.condition.iter().find(|s| s.name == column).unwrap();
         assert_eq!((segment.width, segment.mean.len(), segment.std.len()), (width, width, 1), "one σ for the vector");
-        let (sums, rows) = column_sums(&dir, Some("train"), column, width);
-        let (all, all_rows) = column_sums(&dir, None, column, width);
+        let (sums, squares, rows) = column_sums(&dir, Some("train"), column, width);
+        let (all, _, all_rows) = column_sums(&dir, None, column, width);
+        // one σ pooled over the vector, around each value's own mean
+        let n = rows as f64;
+        let pooled = ((0..width).map(|k| squares[k] - sums[k] * sums[k] / n).sum::<f64>() / (width as f64 * n)).sqrt();
+        let mine = f64::from(segment.std[0]);
+        assert!((mine - pooled).abs() <= 1e-5 * pooled, "{column}: σ {mine} against {pooled}");
         assert_eq!(rows, stats.frames);
         assert!(all_rows > rows, "the sample has other splits");
         let mut leaked = false;
@@ -167,7 +175,11 @@ fn the_samplers_windows_standardise_what_the_network_sees_and_give_the_target_ba
     let windows =
         common::windows_of(&data, &[("arctic/s01/box_use", 0), ("grab/s1/cylinder", 0)], 120, &stage2::COLUMNS);
     let mut second = <Stage2 as Stage>::open(&data, &config, &device).unwrap();
-    statistics::compute(&mut second, &data, &config, &base, &device).unwrap();
+    let stats = statistics::compute(&mut second, &data, &config, &base, &device).unwrap();
+    // each hand: μ per value, one σ per 3-vector (translation, each 6D column)
+    assert!(stats.target.iter().all(|s| (s.mean.len(), s.std.len()) == (99, 33)));
+    let residual = stats.condition.iter().find(|s| s.name == "residual").unwrap();
+    assert!(residual.mean == [0.0; 3] && residual.std.iter().all(|&s| s > 1e-4 && s < 1.0), "{residual:?}");
     let batch = second.batch(&windows, &stage2::contexts(&data, &windows), &device);
     let (mean, std) = second.normalisers().target.values();
     assert!(mean.iter().any(|&m| m.abs() > 0.01) && std.iter().any(|&s| (s - 1.0).abs() > 0.01), "real statistics");
@@ -383,4 +395,65 @@ fn the_statistics_are_part_of_the_runs_identity_and_the_weighted_terms_are_logge
 fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::Digest;
     sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// One window from frame 0 of each train sequence, read with `columns`.
+fn train_windows(data: &Arc<PrepData>, columns: &[&str], length: usize) -> Vec<train::data::Window> {
+    use train::data::{Loader, LoaderOptions, WindowRef};
+    let refs: Vec<WindowRef> =
+        data.split("train").unwrap().into_iter().map(|sequence| WindowRef { sequence, start: 0 }).collect();
+    let options = LoaderOptions { length, workers: 1, prefetch: 1, cache_bytes: 0 };
+    let columns = columns.iter().map(|c| c.to_string()).collect();
+    Loader::new(data.clone(), columns, vec![refs], &options).next().unwrap().unwrap().windows
+}
+
+#[test]
+fn the_default_weights_put_each_term_within_ten_times_of_the_data_term_at_step_0() {
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = train::learn::device::open("flex").unwrap();
+    let mut config = TrainConfig { diffusion_steps: 1000, ..TrainConfig::default() };
+    config.model = tiny().model;
+    config.stage2.pen_start = 0.0; // the penetration term counts at step 0
+    let schedule = Schedule::cosine(config.diffusion_steps);
+    let scalar = |t: &Tensor<1>| f64::from(t.clone().into_data().try_to_vec::<f32>().unwrap()[0]);
+    let steps = [50usize, 250, 450, 650, 850];
+    // stage 2: the weighted terms of a fresh model over the train windows at spread steps t
+    let windows = train_windows(&data, &stage2::COLUMNS, 120);
+    let mut second = <Stage2 as Stage>::open(&data, &config, &device).unwrap();
+    statistics::compute(&mut second, &data, &config, &schedule, &device).unwrap();
+    let (input, condition) = second.widths();
+    device.seed(11);
+    let model = config.denoiser(input, condition).init(&device).unwrap();
+    let lambda = <Stage2 as Stage>::weights(&config);
+    let mut sums = [0.0f64; 6];
+    for &t in &steps {
+        let t = vec![t; windows.len()];
+        let (_, terms) =
+            <Stage2 as Stage>::loss(&second, &model, &windows, &data, &schedule, &t, None, 0, &config, &device);
+        for k in 0..6 {
+            sums[k] += scalar(&terms[k]) * lambda[k];
+        }
+    }
+    for k in 1..6 {
+        let ratio = sums[k] / sums[0];
+        assert!((0.1..=10.0).contains(&ratio), "λ·{} / λ·data = {ratio} ({sums:?})", stage2::TERMS[k]);
+    }
+    // stage 1: λ_e·embedding against λ_c·contact
+    let windows = train_windows(&data, &stage1::COLUMNS, 120);
+    let mut first = <Stage1 as Stage>::open(&data, &config, &device).unwrap();
+    statistics::compute(&mut first, &data, &config, &schedule, &device).unwrap();
+    let (input, condition) = first.widths();
+    let model = config.denoiser(input, condition).init(&device).unwrap();
+    let lambda = <Stage1 as Stage>::weights(&config);
+    let mut sums = [0.0f64; 2];
+    for &t in &steps {
+        let t = vec![t; windows.len()];
+        let (_, terms) =
+            <Stage1 as Stage>::loss(&first, &model, &windows, &data, &schedule, &t, None, 0, &config, &device);
+        for k in 0..2 {
+            sums[k] += scalar(&terms[k]) * lambda[k];
+        }
+    }
+    let ratio = sums[1] / sums[0];
+    assert!((0.1..=10.0).contains(&ratio), "λ·embedding / λ·contact = {ratio} ({sums:?})");
 }

@@ -356,3 +356,48 @@ pub fn standard_normal(rng: &mut pipeline::geometry::rng::SplitMix64) -> f32 {
     let u2 = rng.next_53() / (1u64 << 53) as f64;
     ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pooled_sigmas_are_taken_around_each_features_own_mean_and_expanded_by_stride() {
+        // a segment of 6 features with one σ per 3, a non-centred one, a constant one
+        let specs = vec![
+            SegmentSpec::pooled("pooled", 6, 3),
+            SegmentSpec { name: "rms", width: 2, period: 1, stride: 1, centred: false },
+            SegmentSpec::per_feature("constant", 1),
+        ];
+        let mut acc = Accumulator::new(Vec::new(), specs);
+        acc.add_row(Part::Condition, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 3.0, -4.0, 7.0]);
+        acc.add_row(Part::Condition, &[3.0, 2.0, 1.0, 8.0, 5.0, 2.0, 3.0, -4.0, 7.0]);
+        let stats = acc.finish("test", "train", 1, true);
+        let [pooled, rms, constant] = [0, 1, 2].map(|k| &stats.condition[k]);
+        // by hand: μ = (2, 2, 2, 6, 5, 4); deviations (∓1, 0, ±1) and (∓2, 0, ±2) over 6 values
+        assert_eq!(pooled.mean, [2.0, 2.0, 2.0, 6.0, 5.0, 4.0]);
+        let expect = [(4.0f64 / 6.0).sqrt() as f32, (16.0f64 / 6.0).sqrt() as f32];
+        assert_eq!(pooled.std, expect);
+        assert_eq!(pooled.count, [2; 6]);
+        // not centred: μ = 0, σ the root mean square of 3, −4, 3, −4
+        assert_eq!((rms.mean.as_slice(), rms.std.as_slice()), ([0.0f32].as_slice(), [12.5f32.sqrt()].as_slice()));
+        // constant: centred only
+        assert_eq!((constant.mean[0], constant.std[0]), (7.0, 1.0));
+        let device = burn::tensor::Device::flex();
+        let norm = Normaliser::new(&stats.condition, 9, &device).unwrap();
+        let (mean, std) = norm.values();
+        assert_eq!(mean, [2.0, 2.0, 2.0, 6.0, 5.0, 4.0, 0.0, 0.0, 7.0]);
+        assert_eq!(
+            std,
+            [expect[0], expect[0], expect[0], expect[1], expect[1], expect[1], 12.5f32.sqrt(), 12.5f32.sqrt(), 1.0]
+        );
+        // and a vector of another width is refused
+        assert!(Normaliser::new(&stats.condition, 10, &device).is_err());
+        // a change beyond the tolerance of a σ is found, one within it is not
+        let mut other = stats.clone();
+        other.condition[0].mean[4] += 1e-6;
+        assert_eq!(stats.difference(&other, 1e-4), None);
+        other.condition[0].mean[4] += 0.01;
+        assert!(stats.difference(&other, 1e-4).unwrap().contains("pooled value 4"));
+    }
+}

@@ -15,7 +15,7 @@
 //!
 //! Normalisation ([`crate::learn::normalise`]; [`Stage1::statistic_specs`]): x0 is diffused
 //! standardised, C with one μ, σ over every point and hand, E_map with one per embedding
-//! coordinate (gated zeros included: the values the network sees); ψ per feature. The
+//! coordinate (gated zeros included: the values the network sees); ψ as [`psi_specs`]. The
 //! network's C output stays a logit; its E output is standardised and is denormalised
 //! before the loss, which is in natural units.
 
@@ -178,7 +178,7 @@ impl Stage1 {
         &self.norm
     }
 
-    /// x0 in natural units as the diffusion sees it (standardised).
+    /// x0 (natural units) standardised, as the diffusion sees it.
     pub fn diffused(&self, x0: Tensor<3>) -> Tensor<3> {
         self.norm.target.normalise(x0)
     }

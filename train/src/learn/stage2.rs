@@ -74,8 +74,8 @@ pub const TERMS: [&str; 6] = ["data", "joints", "velocity", "attraction", "consi
 /// Values per frame of the target: both hands.
 pub const TARGET: usize = 2 * HAND;
 
-/// Windows of the train split whose residuals give its σ (every k-th in the statistics'
-/// order, across the whole split): each costs two MANO passes.
+/// Windows of the train split whose residuals give its σ (window `i·n/256` of the n in the
+/// statistics' order, i < 256: spread over the whole split): each costs two MANO passes.
 pub const RESIDUAL_STATISTICS_WINDOWS: usize = 256;
 
 const POINTS: usize = 2 * BPS_POINTS;
@@ -84,9 +84,10 @@ const V: usize = HAND_VERTICES;
 /// λ of the six terms (paper eq. 9, which gives no values). The defaults put each
 /// weighted term within 10× of the data term at step 0 on the sample (METHOD.md §6): the
 /// unweighted terms at step 0, over 16 batches of the tiny model and 6 of the paper's, are
-/// data 0.20 / 0.21, joints 0.017 / 0.019 (m²), velocity 0.0049 / 0.0045 (m²), attraction
-/// 0.14 / 0.10 (m), consistency 0.11 / 0.080 (m), penetration 0.0032 / 0.0041 (m), so
-/// joints 10, velocity 20, penetration 20 and the rest 1.
+/// data 0.16 / 0.17, joints 0.019 / 0.019 (m²), velocity 0.0050 / 0.0050 (m²), attraction
+/// 0.14 / 0.10 (m), consistency 0.12 / 0.082 (m), penetration 0.0033 / 0.0041 (m), so
+/// joints 10, velocity 20, penetration 20 and the rest 1 (`tests/normalise.rs` checks the
+/// ratios on the sample).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Stage2Weights {

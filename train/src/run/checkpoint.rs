@@ -193,6 +193,13 @@ pub(super) fn load_checkpoint(
         return Err(bad(&state_path, "the checkpoint belongs to another config or data"));
     }
     let statistics = record.statistics.as_ref().map(|s| &s.sha256);
+    if state.statistics_sha256.is_none() {
+        return Err(bad(
+            &state_path,
+            "the checkpoint names no normalisation statistics (written before checkpoints were bound to them): \
+             train the run again",
+        ));
+    }
     if state.statistics_sha256.as_ref() != statistics {
         return Err(bad(
             &state_path,

@@ -63,9 +63,11 @@ pub fn compute<S: Stage>(
     };
     let finish = |acc: &Accumulator| acc.finish(S::NAME, &config.train_split, chosen.len(), config.normalise);
     for (pass, &limit) in S::STATISTICS_PASSES.iter().enumerate() {
-        // a pass over at most `limit` windows takes every k-th, across the whole split
-        let every = limit.map_or(1, |n| refs.len().div_ceil(n.max(1)).max(1));
-        let windows: Vec<WindowRef> = refs.iter().copied().step_by(every).collect();
+        // a pass over at most `limit` windows takes them evenly spread over the whole split
+        let windows: Vec<WindowRef> = match limit {
+            Some(n) if n < refs.len() => (0..n).map(|i| refs[i * refs.len() / n]).collect(),
+            _ => refs.clone(),
+        };
         let batches: Vec<Vec<WindowRef>> = windows.chunks(config.batch_size).map(|c| c.to_vec()).collect();
         let mut first = 0u64;
         for batch in Loader::new(data.clone(), columns.clone(), batches, &options) {
