@@ -24,36 +24,49 @@ if [[ -z "${PYTHON:-}" ]]; then
 fi
 cargo build --release --quiet
 [[ -f out/sample/manifest.json ]] || target/release/manidext prep
-# the benchmark binary, built once (later source edits do not change a running benchmark)
-step_bin="$(cargo bench -p train --bench step --no-run 2>&1 | sed -nE 's/.*Executable .*\((.*)\).*/\1/p')"
+# the benchmark binary, built once (later source edits do not change a running benchmark);
+# STEP_BIN= times another build of it (an older commit's, for a before/after)
+step_bin="${STEP_BIN:-$(cargo bench -p train --bench step --no-run 2>&1 | sed -nE 's/.*Executable .*\((.*)\).*/\1/p')}"
 [[ -x "$step_bin" ]] || { echo "could not build the step benchmark" >&2; exit 1; }
-declare -A flex torch
+step_bin="$(realpath "$step_bin")"
+# peak RSS (MiB) of the last measured command, from GNU time
+rss_file="$(mktemp)"
+trap 'rm -f "$rss_file"' EXIT
+timed() { /usr/bin/time -f '%M' -o "$rss_file" "$@"; }
+rss() { awk '{ printf "%.0f", $1 / 1024 }' "$rss_file"; }
+declare -A flex torch flex_rss torch_rss
 for threads in 1 2; do
   echo "== threads $threads"
-  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STEPS=$steps "../$step_bin" | tee >(cat >&2) | grep '^flex stage1 step')"
+  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STEPS=$steps timed "$step_bin" | tee >(cat >&2) | grep '^flex stage1 step')"
   flex[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
-  line="$("$PYTHON" scripts/bench_train_step.py --threads "$threads" --steps "$steps" | tee >(cat >&2) | grep '^pytorch')"
+  flex_rss[$threads]="$(rss)"
+  line="$(timed "$PYTHON" scripts/bench_train_step.py --threads "$threads" --steps "$steps" | tee >(cat >&2) | grep '^pytorch')"
   torch[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
+  torch_rss[$threads]="$(rss)"
 done
 echo
-echo "threads  flex s/step  pytorch s/step  flex/pytorch"
+echo "stage 1: threads  flex s/step  pytorch s/step  flex/pytorch  flex MiB  pytorch MiB"
 for threads in 1 2; do
-  awk -v t="$threads" -v f="${flex[$threads]}" -v p="${torch[$threads]}" \
-    'BEGIN { printf "%7d  %11.3f  %14.3f  %12.2f\n", t, f, p, f / p }'
+  awk -v t="$threads" -v f="${flex[$threads]}" -v p="${torch[$threads]}" -v fm="${flex_rss[$threads]}" -v pm="${torch_rss[$threads]}" \
+    'BEGIN { printf "%16d  %11.3f  %14.3f  %12.2f  %8d  %11d\n", t, f, p, f / p, fm, pm }'
 done
+awk -v a="${flex[1]}" -v b="${flex[2]}" 'BEGIN { printf "stage 1: flex speedup from 1 to 2 threads %.2fx\n", a / b }'
 
 [[ "$steps2" -gt 0 ]] || exit 0
-declare -A flex2 torch2
+declare -A flex2 torch2 flex2_rss torch2_rss
 for threads in 1 2; do
   echo "== stage 2, threads $threads"
-  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STAGE=2 BENCH_STEPS=$steps2 "../$step_bin" | tee >(cat >&2) | grep '^flex stage2 step')"
+  line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STAGE=2 BENCH_STEPS=$steps2 timed "$step_bin" | tee >(cat >&2) | grep '^flex stage2 step')"
   flex2[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
-  line="$(cd scripts && "$PYTHON" bench_train_step2.py --threads "$threads" --steps "$steps2" | tee >(cat >&2) | grep '^pytorch')"
+  flex2_rss[$threads]="$(rss)"
+  line="$(cd scripts && timed "$PYTHON" bench_train_step2.py --threads "$threads" --steps "$steps2" | tee >(cat >&2) | grep '^pytorch')"
   torch2[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
+  torch2_rss[$threads]="$(rss)"
 done
 echo
-echo "stage 2: threads  flex s/step  pytorch s/step  flex/pytorch"
+echo "stage 2: threads  flex s/step  pytorch s/step  flex/pytorch  flex MiB  pytorch MiB"
 for threads in 1 2; do
-  awk -v t="$threads" -v f="${flex2[$threads]}" -v p="${torch2[$threads]}" \
-    'BEGIN { printf "%16d  %11.3f  %14.3f  %12.2f\n", t, f, p, f / p }'
+  awk -v t="$threads" -v f="${flex2[$threads]}" -v p="${torch2[$threads]}" -v fm="${flex2_rss[$threads]}" -v pm="${torch2_rss[$threads]}" \
+    'BEGIN { printf "%16d  %11.3f  %14.3f  %12.2f  %8d  %11d\n", t, f, p, f / p, fm, pm }'
 done
+awk -v a="${flex2[1]}" -v b="${flex2[2]}" 'BEGIN { printf "stage 2: flex speedup from 1 to 2 threads %.2fx\n", a / b }'

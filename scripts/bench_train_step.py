@@ -1,7 +1,7 @@
 """One stage-1 training step in PyTorch, the same model and work as `train::run::train_step`
 (train/benches/step.rs), for the flex-vs-PyTorch ratio that scripts/bench_train.sh prints.
 
-The model is the MDM-style denoiser of TRAINING.md (as train/src/learn/model.rs builds it):
+The model is python/manidext_torch.py's Denoiser, burn's network (train/src/learn/model.rs):
 input Linear, condition MLP (Linear, SiLU, Linear) added to the frame tokens, the timestep
 token pe[t] -> Linear -> SiLU -> Linear prepended, sinusoidal positions, dropout, a post-norm
 nn.TransformerEncoder (GELU) with a key padding mask, output Linear on the frames. The step:
@@ -15,51 +15,19 @@ Usage: python scripts/bench_train_step.py --threads N [--steps 3] [--batch 32] [
 
 import argparse
 import math
+import os
+import sys
 import time
 
 import torch
 from torch import nn
 
+# the model is python/manidext_torch.py's, the one that loads a run's weights
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python"))
+from manidext_torch import Denoiser  # noqa: E402
+
 POINTS = 2 * 512
 CONDITION = 3 * 512 + 6 + 3 + 1
-
-
-def sinusoids(length, channels, max_timescale=10000.0):
-    # burn's generate_sinusoids: [sin(p * w_k), cos(p * w_k)] interleaved per k
-    position = torch.arange(length, dtype=torch.float64)[:, None]
-    k = torch.arange(channels // 2, dtype=torch.float64)
-    w = torch.exp(-math.log(max_timescale) * 2 * k / channels)
-    table = torch.zeros(length, channels, dtype=torch.float64)
-    table[:, 0::2] = torch.sin(position * w)
-    table[:, 1::2] = torch.cos(position * w)
-    return table.float()
-
-
-class Denoiser(nn.Module):
-    def __init__(self, width, condition, latent, layers, heads, ff, dropout, positions):
-        super().__init__()
-        self.input = nn.Linear(width, latent)
-        self.condition_in = nn.Linear(condition, latent)
-        self.condition_out = nn.Linear(latent, latent)
-        self.time_in = nn.Linear(latent, latent)
-        self.time_out = nn.Linear(latent, latent)
-        layer = nn.TransformerEncoderLayer(
-            latent, heads, ff, dropout, activation="gelu", batch_first=True, norm_first=False
-        )
-        self.encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
-        self.output = nn.Linear(latent, width)
-        self.dropout = nn.Dropout(dropout)
-        self.register_buffer("pe", sinusoids(positions, latent))
-
-    def forward(self, x_t, t, condition, valid):
-        b, frames, _ = x_t.shape
-        token = self.time_out(nn.functional.silu(self.time_in(self.pe[t])))
-        tokens = self.input(x_t) + self.condition_out(nn.functional.silu(self.condition_in(condition)))
-        sequence = torch.cat([token[:, None], tokens], 1) + self.pe[: frames + 1][None]
-        sequence = self.dropout(sequence)
-        mask = torch.cat([torch.zeros(b, 1, dtype=torch.bool), ~valid], 1)
-        encoded = self.encoder(sequence, src_key_padding_mask=mask)
-        return self.output(encoded[:, 1:])
 
 
 def cosine_schedule(steps):
@@ -77,25 +45,29 @@ def main():
     parser.add_argument("--window", type=int, default=120)
     parser.add_argument("--latent", type=int, default=512)
     parser.add_argument("--dim", type=int, default=16)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (scripts/gpu_check.sh)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     b, frames, dim = args.batch, args.window, args.dim
     width = POINTS * (1 + dim)
-    model = Denoiser(width, CONDITION, args.latent, 4, 4, 1024, 0.1, 1002)
+    model = Denoiser(width, CONDITION, args.latent, 4, 4, 1024, 0.1, 1002).to(device)
     model.train()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, eps=1e-8)
-    sqrt_a, sqrt_1ma = cosine_schedule(1000)
-    embedding = torch.randn(778, dim)
+    sqrt_a, sqrt_1ma = (s.to(device) for s in cosine_schedule(1000))
+    embedding = torch.randn(778, dim, device=device)
     times = []
     for step in range(args.steps + 1):
         # a batch as the loader gives it (the sample's windows are ~40 of 120 frames long)
-        lengths = torch.randint(20, frames + 1, (b,))
-        valid = torch.arange(frames)[None] < lengths[:, None]
-        contact = torch.rand(b, frames, POINTS) * valid[..., None]
-        ids = torch.randint(0, 778, (b * frames * POINTS,))
-        condition = torch.randn(b, frames, CONDITION)
-        t = torch.randint(0, 999, (b,))
+        lengths = torch.randint(20, frames + 1, (b,), device=device)
+        valid = torch.arange(frames, device=device)[None] < lengths[:, None]
+        contact = torch.rand(b, frames, POINTS, device=device) * valid[..., None]
+        ids = torch.randint(0, 778, (b * frames * POINTS,), device=device)
+        condition = torch.randn(b, frames, CONDITION, device=device)
+        t = torch.randint(0, 999, (b,), device=device)
+        sync()
         started = time.perf_counter()
         point_mask = valid[..., None].float().expand(b, frames, POINTS)
         touch_mask = point_mask * (contact > 0.5)
@@ -117,6 +89,7 @@ def main():
         norm = torch.sqrt(sum((p.grad.float() ** 2).sum() for p in model.parameters() if p.grad is not None))
         norm = norm.item()
         optimizer.step()
+        sync()
         seconds = time.perf_counter() - started
         warm = " (warm-up)" if step == 0 else ""
         print(f"  step {step}: {seconds:.3f} s, loss {value:.4f}, grad norm {norm:.3f}{warm}", flush=True)
@@ -124,7 +97,7 @@ def main():
             times.append(seconds)
     mean = sum(times) / len(times)
     print(
-        f"pytorch {torch.__version__} step threads={args.threads}: mean {mean:.3f} s, "
+        f"pytorch {torch.__version__} step threads={args.threads} device={args.device}: mean {mean:.3f} s, "
         f"min {min(times):.3f} s over {len(times)} steps"
     )
 

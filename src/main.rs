@@ -52,8 +52,10 @@ enum Command {
     /// SQL over a prepared dataset: tables frames, sequences, objects, hand_embedding,
     /// bps_basis, skipped; list functions list_max, list_min, list_mean, list_sum,
     /// count_above, list_argmin, list_argmax, list_at, half (see the README).
+    #[cfg(feature = "sql")]
     Sql(commands::sql::SqlArgs),
     /// Dataset statistics report, built from SQL queries (--show-sql prints them).
+    #[cfg(feature = "sql")]
     Stats(commands::stats::StatsArgs),
     /// Train a diffusion stage from a prep output (stage1: maps; stage2: hands).
     Train {
@@ -78,7 +80,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Inspect(args) => commands::inspect::run(args),
         Command::Prep(args) => commands::prep::run(args),
         Command::Embed(args) => commands::embed::run(args),
+        #[cfg(feature = "sql")]
         Command::Sql(args) => commands::sql::run(args),
+        #[cfg(feature = "sql")]
         Command::Stats(args) => commands::stats::run(args),
         Command::Train { stage: TrainStage::Stage1(args) } => commands::train::run(1, args),
         Command::Train { stage: TrainStage::Stage2(args) } => commands::train::run(2, args),

@@ -8,7 +8,9 @@ pub(crate) mod eval;
 pub(crate) mod inspect;
 pub(crate) mod prep;
 pub(crate) mod sample;
+#[cfg(feature = "sql")]
 pub(crate) mod sql;
+#[cfg(feature = "sql")]
 pub(crate) mod stats;
 pub(crate) mod train;
 pub(crate) mod view;

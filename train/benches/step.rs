@@ -122,7 +122,7 @@ fn stage2_parts(config: &TrainConfig, data: &Arc<PrepData>, chosen: &[usize]) {
             plain.mano()[s].forward(hands, &batch.shaped[s]).vertices
         })
         .collect();
-    let _ = posed[1].clone().sum().into_data();
+    let _ = train::learn::reduce::sum(posed[1].clone()).into_data();
     let mano = started.elapsed().as_secs_f64();
     let started = Instant::now();
     let mask = Tensor::<1>::ones([b * l], &device);

@@ -12,6 +12,7 @@ use pipeline::hand::{
 };
 use std::path::PathBuf;
 use train::learn::mano::{HAND, JOINTS, Mano, SIXD_EPS};
+use train::learn::reduce;
 
 fn models() -> HandModels {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/hand_model");
@@ -138,8 +139,8 @@ fn the_gradient_matches_central_differences_of_the_f64_model() {
     let input = tensor2(&hand, [1, HAND], &device).require_grad();
     let shaped = mano.shape(None, tensor2(&betas, [1, 10], &device));
     let posed = mano.forward(input.clone(), &shaped);
-    let objective = (posed.vertices * tensor2(&w, [v, 3], &device).reshape([1, v, 3])).sum()
-        + (posed.joints * tensor2(&u, [JOINTS, 3], &device).reshape([1, JOINTS, 3])).sum();
+    let objective = reduce::sum(posed.vertices * tensor2(&w, [v, 3], &device).reshape([1, v, 3]))
+        + reduce::sum(posed.joints * tensor2(&u, [JOINTS, 3], &device).reshape([1, JOINTS, 3]));
     let gradient = values(input.grad(&objective.backward()).unwrap());
     let h = 1e-5;
     let mut worst = 0.0f64;
@@ -166,7 +167,7 @@ fn a_degenerate_6d_has_a_finite_gradient() {
     let posed = mano.forward(input.clone(), &shaped);
     let vertices = values(posed.vertices.clone());
     assert!(vertices.iter().all(|x| x.is_finite()));
-    let gradient = values(input.grad(&posed.vertices.sum().backward()).unwrap());
+    let gradient = values(input.grad(&reduce::sum(posed.vertices).backward()).unwrap());
     assert!(gradient.iter().all(|g| g.is_finite()), "{gradient:?}");
     // the size of the 1/ε scale the normalisation allows, not more
     assert!(gradient.iter().all(|g| g.abs() < 1e3 / SIXD_EPS));

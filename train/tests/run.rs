@@ -231,3 +231,42 @@ fn every_baseline_config_trains() {
         let _ = std::fs::remove_dir_all(dir);
     }
 }
+
+/// With flex's `rayon` on, at sizes where it goes parallel: the input projections' GEMMs
+/// (16 frames × 17 408 × 256 and 16 × 23 622 × 256 per sample, above flex's 192³ per
+/// matrix) run on gemm's threads, and the gradient norm squares and sums gradients of 4.5 M
+/// and 6.0 M elements, above the 4 Mi at which flex's own `sum()` would add its partials in
+/// rayon's scheduling order (train::learn::reduce takes them). A 1-thread and a 2-thread
+/// rayon pool give bitwise the same losses, gradient norms and weights, for both stages
+/// (stage 2 with its penetration search from step 0, which runs on rayon too).
+#[test]
+fn one_and_two_rayon_threads_give_the_same_bits_where_flex_goes_parallel() {
+    for stage in [1u8, 2] {
+        let mut config = TrainConfig { steps: 2, checkpoint_every: 2, validate_every: 2, ..tiny() };
+        config.model.latent = 256;
+        config.model.feed_forward = 64;
+        config.stage2.pen_start = 0.0;
+        let mut seen = Vec::new();
+        for threads in [1, 2] {
+            let dir = temp(&format!("rayon-{stage}-{threads}"));
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                assert_eq!(rayon::current_num_threads(), threads);
+                train_stage(stage, config.clone(), &dir, false)
+            })
+            .unwrap();
+            let metrics: Vec<(Row, f32)> = run::read_metrics(&dir.join("metrics.parquet"))
+                .unwrap()
+                .into_iter()
+                .map(|m| ((m.step, m.loss, m.terms.clone(), m.validation_loss), m.gradient_norm))
+                .collect();
+            let weights = std::fs::read(dir.join("checkpoints/step-0000002/model.safetensors")).unwrap();
+            seen.push((metrics, weights));
+            let _ = std::fs::remove_dir_all(dir);
+        }
+        assert_eq!(seen[0].0.len(), 2);
+        assert!(seen[0].0.iter().all(|(m, norm)| m.1.is_finite() && *norm > 0.0), "{:?}", seen[0].0);
+        assert_eq!(seen[0].0, seen[1].0, "stage {stage}: metrics at one and two threads");
+        assert!(seen[0].1 == seen[1].1, "stage {stage}: model.safetensors differs between one and two threads");
+    }
+}

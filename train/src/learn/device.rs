@@ -2,8 +2,10 @@
 //! backend. vulkan exists in binaries built with the `vulkan` feature; before burn gets a
 //! Vulkan device the machine's Vulkan adapters are listed, because without one cubecl-wgpu
 //! panics inside its runtime thread ("Unable to acquire wgpu device: AdapterUnavailable")
-//! instead of returning an error. cuda exists with the `cuda` feature (whose build needs the
-//! LLVM bundle cubecl-llvm downloads, so it cannot be built offline).
+//! instead of returning an error. cuda exists with the `cuda` feature (whose build needs
+//! LLVM 23: scripts/cuda_toolchain.sh); before burn gets a CUDA device the driver library is
+//! loaded and its devices counted, because without a driver burn's device thread panics
+//! ("Unable to dynamically load the \"cuda\" shared library").
 
 use burn::tensor::Device;
 
@@ -17,7 +19,7 @@ pub fn open(name: &str) -> Result<Device, String> {
         #[cfg(feature = "vulkan")]
         "vulkan" => vulkan::open(),
         #[cfg(feature = "cuda")]
-        "cuda" => Ok(Device::cuda(0)),
+        "cuda" => cuda::open(),
         #[cfg(not(feature = "vulkan"))]
         "vulkan" => Err(unbuilt(name)),
         #[cfg(not(feature = "cuda"))]
@@ -31,6 +33,29 @@ fn unbuilt(name: &str) -> String {
     format!(
         "--device {name}: this binary was built without the `{name}` feature (cargo build --release --features {name})"
     )
+}
+
+#[cfg(feature = "cuda")]
+mod cuda {
+    use burn::tensor::Device;
+    use cudarc::driver::{result, sys};
+
+    pub fn open() -> Result<Device, String> {
+        // SAFETY: only tries to load libcuda (no symbol is called)
+        if !unsafe { sys::is_culib_present() } {
+            return Err("--device cuda: this machine has no CUDA driver (libcuda.so could not be loaded). \
+                        Use --device flex"
+                .into());
+        }
+        result::init()
+            .map_err(|e| format!("--device cuda: the CUDA driver did not start: {e:?}. Use --device flex"))?;
+        let count = result::device::get_count().map_err(|e| format!("--device cuda: counting CUDA devices: {e:?}"))?;
+        if count < 1 {
+            return Err("--device cuda: the CUDA driver sees no GPU. Use --device flex".into());
+        }
+        eprintln!("device: cuda, device 0 of {count}");
+        Ok(Device::cuda(0))
+    }
 }
 
 #[cfg(feature = "vulkan")]
@@ -103,6 +128,21 @@ mod tests {
         assert!(open("vulkan").unwrap_err().contains("--features vulkan"));
     }
 
+    /// In a cuda build: a machine without a CUDA driver or GPU gets a plain error, not
+    /// burn's panic; one with a GPU gets a device that computes.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn cuda_opens_or_says_why_not() {
+        match open("cuda") {
+            Ok(device) => {
+                let x = burn::tensor::Tensor::<1>::from_data([1.0f32, 2.0, 3.0], &device);
+                let sum = crate::learn::reduce::sum(x).into_data().try_to_vec::<f32>().unwrap()[0];
+                assert_eq!(sum, 6.0);
+            }
+            Err(e) => assert!(e.starts_with("--device cuda:") && e.contains("--device flex"), "{e}"),
+        }
+    }
+
     /// In a vulkan build: a machine without a Vulkan GPU gets a plain error, not burn's
     /// panic; one with a GPU gets a device that computes.
     #[cfg(feature = "vulkan")]
@@ -111,7 +151,7 @@ mod tests {
         match open("vulkan") {
             Ok(device) => {
                 let x = burn::tensor::Tensor::<1>::from_data([1.0f32, 2.0, 3.0], &device);
-                let sum = x.sum().into_data().try_to_vec::<f32>().unwrap()[0];
+                let sum = crate::learn::reduce::sum(x).into_data().try_to_vec::<f32>().unwrap()[0];
                 assert_eq!(sum, 6.0);
             }
             Err(e) => assert!(e.contains("no Vulkan GPU") && e.contains("--device flex"), "{e}"),

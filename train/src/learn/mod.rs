@@ -11,6 +11,7 @@
 //!   as switches of its condition.
 //! - [`normalise`]: the train split's statistics and the standardisation they give.
 //! - [`mano`]: MANO on tensors, for stage 2's losses and residual.
+//! - [`reduce`]: whole-tensor sums with the same bits at any thread count.
 //! - [`device`]: `--device flex|vulkan|cuda`.
 
 pub mod device;
@@ -18,5 +19,6 @@ pub mod diffusion;
 pub mod mano;
 pub mod model;
 pub mod normalise;
+pub mod reduce;
 pub mod stage1;
 pub mod stage2;

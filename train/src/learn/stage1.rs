@@ -21,6 +21,7 @@
 
 use crate::data::{Values, Window};
 use crate::learn::normalise::{Accumulator, Normalisers, Part, SegmentSpec, Statistics};
+use crate::learn::reduce;
 use burn::config::Config;
 use burn::tensor::activation::{sigmoid, softplus};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
@@ -310,9 +311,9 @@ impl Stage1 {
         let predicted = x0_hat.slice([0..b, 0..l, POINTS..width]).reshape([b, l, POINTS, self.dim]);
         let target = batch.x0.clone().slice([0..b, 0..l, POINTS..width]).reshape([b, l, POINTS, self.dim]);
         let bce = softplus(logits.clone(), 1.0) - batch.contact.clone() * logits;
-        let contact = (bce * batch.point_mask.clone()).sum() / batch.points.max(1.0);
+        let contact = reduce::sum(bce * batch.point_mask.clone()) / batch.points.max(1.0);
         let squared: Tensor<3> = (predicted - target).powi_scalar(2).sum_dim(3).reshape([b, l, POINTS]);
-        let embedding = (squared * batch.touch_mask.clone()).sum() / batch.touches.max(1.0);
+        let embedding = reduce::sum(squared * batch.touch_mask.clone()) / batch.touches.max(1.0);
         let total = contact.clone() * weights.contact + embedding.clone() * weights.embedding;
         Stage1Loss { total, contact, embedding }
     }

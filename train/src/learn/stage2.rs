@@ -45,6 +45,7 @@ use crate::data::objects::{Object, SurfaceSample};
 use crate::data::{Values, Window};
 use crate::learn::mano::{HAND, JOINTS, Mano, Shaped};
 use crate::learn::normalise::{Accumulator, Normalisers, Part, SegmentSpec, Statistics};
+use crate::learn::reduce;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use pipeline::geometry::rng::SplitMix64;
 use pipeline::geometry::solid::{Closure, Solid};
@@ -936,32 +937,34 @@ impl Stage2 {
             let predicted = Self::side(&z_hat, s);
             let target = Self::side(&batch.z, s);
             data = data
-                + ((predicted.clone() - target.clone()).powi_scalar(2).sum_dim(1).reshape([n]) * mask.clone()).sum();
+                + reduce::sum(
+                    (predicted.clone() - target.clone()).powi_scalar(2).sum_dim(1).reshape([n]) * mask.clone(),
+                );
             let posed = self.mano[s].forward(predicted, &batch.shaped[s]);
             let truth = self.mano[s].forward(target, &batch.shaped[s]);
             let (truth_vertices, truth_joints) = (truth.vertices.detach(), truth.joints.detach());
             let joint_error = (posed.joints.clone() - truth_joints.clone()).powi_scalar(2);
-            joints = joints + (joint_error.sum_dim(2).sum_dim(1).reshape([n]) * mask.clone()).sum();
+            joints = joints + reduce::sum(joint_error.sum_dim(2).sum_dim(1).reshape([n]) * mask.clone());
             if l > 1 {
                 let step = |j: Tensor<3>| {
                     let j = j.reshape([b, l, JOINTS * 3]);
                     j.clone().narrow(1, 1, l - 1) - j.narrow(1, 0, l - 1)
                 };
                 let error = (step(posed.joints.clone()) - step(truth_joints)).powi_scalar(2).sum_dim(2);
-                velocity = velocity + (error.reshape([b, l - 1]) * batch.pair_mask[s].clone()).sum();
+                velocity = velocity + reduce::sum(error.reshape([b, l - 1]) * batch.pair_mask[s].clone());
             }
             let distance =
                 ((posed.vertices.clone() - truth_vertices).powi_scalar(2).sum_dim(2) + 1e-12).sqrt().reshape([n, V]);
             let w = batch.weights[s].clone();
-            weight_sum += f64::from(w.clone().sum().into_data().try_to_vec::<f32>().expect("f32")[0]);
-            attraction_sum = attraction_sum + (distance * w).sum();
+            weight_sum += f64::from(reduce::sum(w.clone()).into_data().try_to_vec::<f32>().expect("f32")[0]);
+            attraction_sum = attraction_sum + reduce::sum(distance * w);
             let flat = posed.vertices.clone().reshape([n * V, 3]);
             let at = flat.select(0, batch.nearest[s].clone());
             let objects = batch.objects.clone();
             let distance = ((at - objects).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([n, BPS_POINTS]);
             let c = batch.side_contact[s].clone();
-            consistency_sum = consistency_sum + ((distance - batch.p2d[s].clone()).abs() * c.clone()).sum();
-            contact_sum = contact_sum + c.sum();
+            consistency_sum = consistency_sum + reduce::sum((distance - batch.p2d[s].clone()).abs() * c.clone());
+            contact_sum = contact_sum + reduce::sum(c);
             if penetration && weights[5] > 0.0 {
                 let points = |k: usize| batch.surface[k].map_or_else(Vec::new, |at| self.surface_points(&at));
                 depth = depth + self.penetration(&posed.vertices, &points, &mask, s).0;
@@ -1033,6 +1036,6 @@ impl Stage2 {
         let o = Tensor::<2>::from_data(TensorData::new(o, [count, 3]), &device);
         let share = Tensor::<1>::from_data(TensorData::new(shares, [count]), &device);
         let distance = ((o - h_nn).powi_scalar(2).sum_dim(1) + 1e-12).sqrt().reshape([count]);
-        ((distance * share).sum(), hands)
+        (reduce::sum(distance * share), hands)
     }
 }

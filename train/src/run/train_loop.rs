@@ -12,6 +12,7 @@ use crate::data::Window;
 use crate::data::{self, Loader, LoaderOptions, PrepData, WindowRef};
 use crate::learn::diffusion::Schedule;
 use crate::learn::model::Denoiser;
+use crate::learn::reduce;
 use crate::learn::stage1::Stage1;
 use crate::learn::stage2::Stage2;
 use burn::module::Module;
@@ -76,7 +77,7 @@ fn gradient_norm(model: &Denoiser, grads: &GradientsParams) -> f64 {
     impl burn::module::ModuleVisitor for Norm<'_> {
         fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
             if let Some(g) = self.grads.get::<D>(param.id) {
-                let s = g.powi_scalar(2).sum().into_data().try_to_vec::<f32>().map(|v| v[0]).unwrap_or(f32::NAN);
+                let s = reduce::sum(g.powi_scalar(2)).into_data().try_to_vec::<f32>().map(|v| v[0]).unwrap_or(f32::NAN);
                 self.sum += f64::from(s);
             }
         }

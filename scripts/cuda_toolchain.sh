@@ -1,0 +1,108 @@
+#!/usr/bin/env bash
+# The offline build of `--features cuda`, set up idempotently (docs/gpu.md says why it
+# takes this shape):
+#
+#   scripts/cuda_toolchain.sh            # the build root: Debian sid with LLVM 23 (once, ~1 GB)
+#   scripts/cuda_toolchain.sh --build    # + builds target/gpu/manidext-cuda, and what gpu_check carries
+#   scripts/cuda_toolchain.sh --check    # says what is set up, changes nothing
+#
+# Why a Debian sid root: cubecl-cuda 0.11.3 always links cubecl-llvm, which calls LLVM's C
+# API through llvm-sys 231 (LLVM 23) and pliron-llvm. Its build dependency
+# tracel-llvm-bundler downloads a prebuilt LLVM 23 from GitHub unless
+# <data dir>/tracel/tracel-llvm-23.1.0-4/.tracel-llvm-installed exists, and then runs that
+# prefix's bin/llvm-config. This machine's Debian 12 packages stop at LLVM 19, whose C API
+# lacks functions pliron-llvm calls (the sync-scope atomics, LLVMIsAtomic,
+# LLVMGetSwitchCaseValue, LLVMParseIRInContext2, ...). Debian sid has llvm-23-dev, built
+# against sid's glibc and libstdc++, which a Debian 12 link cannot take. So the link runs in
+# a sid root (debootstrap from deb.debian.org), with this repository, ~/.cargo and ~/.rustup
+# bind-mounted at their own paths (the same rustc), the bundler's prefix holding only a
+# wrapper llvm-config and the sentinel. The binary needs sid's glibc: --build also packs the
+# libraries it loads (target/gpu/cuda-runtime/; the binary runs through that loader), so that it runs
+# on any x86-64 Linux with an NVIDIA driver. It leaves out `sql`/`stats` (DataFusion), which
+# a GPU run does not need, and builds in a target dir of its own (target/cuda-target).
+#
+# Needs root (debootstrap, chroot, bind mounts) and the registries (deb.debian.org,
+# crates.io). CUDARC_CUDA_VERSION (default 13000, the GPU machines' CUDA 13.0 driver) picks
+# the driver API cudarc binds, in place of the `nvcc --version` it would run.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+repo="$(pwd)"
+root="${CUDA_ROOT:-$repo/target/cuda-root}"
+llvm=23
+bundle="$(sed -n '/^name = "tracel-llvm-bundler"/{n;s/^version = "\(.*\)"/\1/p}' Cargo.lock)"
+[[ -n "$bundle" ]] || { echo "Cargo.lock names no tracel-llvm-bundler" >&2; exit 1; }
+prefix="/root/.local/share/tracel/tracel-llvm-$bundle"
+packages=(llvm-$llvm-dev libpolly-$llvm-dev libzstd-dev zlib1g-dev libxml2-dev gcc g++ libc6-dev)
+mode="${1:-setup}"
+
+say() { echo "cuda_toolchain: $*" >&2; }
+
+if [[ "$mode" == --check ]]; then
+  ok=0
+  for f in "$root/usr/lib/llvm-$llvm/bin/llvm-config" "$root$prefix/bin/llvm-config" "$root$prefix/.tracel-llvm-installed"; do
+    if [[ -e "$f" ]]; then say "present: $f"; else say "missing: $f"; ok=1; fi
+  done
+  if [[ -x target/gpu/manidext-cuda ]]; then say "built: target/gpu/manidext-cuda ($(du -h target/gpu/manidext-cuda | cut -f1))"; fi
+  exit $ok
+fi
+[[ "$mode" == setup || "$mode" == --build ]] || { echo "usage: $0 [--build | --check]" >&2; exit 2; }
+[[ "$(id -u)" == 0 ]] || { say "needs root (debootstrap, chroot, mount)"; exit 1; }
+
+# 1. the sid root with LLVM 23
+if [[ ! -f "$root/.manidext-root" ]]; then
+  command -v debootstrap >/dev/null || apt-get install -y --no-install-recommends debootstrap
+  say "debootstrap sid into $root (about 1 GB)"
+  mkdir -p "$root"
+  debootstrap --variant=minbase --include="$(IFS=,; echo "${packages[*]}")" sid "$root" http://deb.debian.org/debian
+  touch "$root/.manidext-root"
+fi
+missing=()
+for p in "${packages[@]}"; do chroot "$root" dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+if ((${#missing[@]})); then
+  cp /etc/resolv.conf "$root/etc/resolv.conf"
+  chroot "$root" apt-get update
+  chroot "$root" apt-get install -y --no-install-recommends "${missing[@]}"
+fi
+
+# 2. the bundler's prefix: a wrapper llvm-config and the sentinel, nothing else. Debian's
+# llvm-config prints some system libraries as full paths (/usr/lib/.../libz3.so), which
+# the bundler would pass on as `-llibz3`: the wrapper prints `-lz3`.
+mkdir -p "$root$prefix/bin"
+cat > "$root$prefix/bin/llvm-config" <<EOF
+#!/bin/sh
+/usr/lib/llvm-$llvm/bin/llvm-config "\$@" | sed -E 's#(^| )/[^ ]*/lib([A-Za-z0-9_+-]+)\\.so(\\.[0-9.]+)?#\\1-l\\2#g'
+EOF
+chmod +x "$root$prefix/bin/llvm-config"
+touch "$root$prefix/.tracel-llvm-installed"
+say "LLVM $(chroot "$root" "$prefix/bin/llvm-config" --version) in $root; bundler prefix $prefix (inside it)"
+[[ "$mode" == --build ]] || exit 0
+
+# 3. the build, inside the root
+mounted=()
+bind() { mkdir -p "$root$2"; mount --bind "$1" "$root$2"; mounted=("$root$2" "${mounted[@]}"); }
+cleanup() { for m in "${mounted[@]}"; do umount "$m" || umount -l "$m"; done; }
+trap cleanup EXIT
+bind "$repo" "$repo"
+bind "$HOME/.cargo" /root/.cargo
+bind "$HOME/.rustup" /root/.rustup
+bind /proc /proc
+bind /dev /dev
+cp /etc/resolv.conf "$root/etc/resolv.conf"
+started=$SECONDS
+chroot "$root" /usr/bin/env -i HOME=/root PATH=/root/.cargo/bin:/usr/bin:/bin \
+  CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}" \
+  /root/.cargo/bin/cargo build --release --manifest-path "$repo/Cargo.toml" \
+  --target-dir "$repo/target/cuda-target" --no-default-features --features cuda
+say "built in $((SECONDS - started)) s"
+mkdir -p target/gpu/carry
+cp target/cuda-target/release/manidext target/gpu/manidext-cuda
+chroot "$root" strip "$repo/target/gpu/manidext-cuda"
+# the libraries it loads, from the root, and their loader: run it as
+#   cuda-runtime/ld-linux-x86-64.so.2 --library-path cuda-runtime manidext-cuda ...
+rm -rf target/gpu/cuda-runtime && mkdir -p target/gpu/cuda-runtime
+chroot "$root" ldd "$repo/target/gpu/manidext-cuda" | awk '$2 == "=>" && $3 ~ /^\// {print $3} $1 ~ /^\/lib64\// {print $1}' |
+  while read -r lib; do cp -L "$root$lib" target/gpu/cuda-runtime/; done
+# what scripts/gpu_check.sh carries to a GPU machine
+xz -6 -T2 -c target/gpu/manidext-cuda > target/gpu/carry/manidext-cuda.xz
+tar -C target/gpu -cJf target/gpu/carry/cuda-runtime.tar.xz cuda-runtime
+say "target/gpu/manidext-cuda: $(du -h target/gpu/manidext-cuda | cut -f1) stripped, $(du -h target/gpu/carry/manidext-cuda.xz | cut -f1) as xz; its runtime $(du -h target/gpu/carry/cuda-runtime.tar.xz | cut -f1): $(ls target/gpu/cuda-runtime | tr '\n' ' ')"
