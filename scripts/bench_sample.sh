@@ -13,8 +13,11 @@ STEPS=("$@")
 [ ${#STEPS[@]} -gt 0 ] || STEPS=(50 100)
 DEVICE=${DEVICE:-flex}
 W=target/bench-sample
-cargo build --release
-BIN=target/release/manidext
+# BIN= times another build (an older commit's binary, for a before/after)
+if [[ -z "${BIN:-}" ]]; then
+    cargo build --release
+    BIN=target/release/manidext
+fi
 rm -rf "$W" && mkdir -p "$W/configs"
 for stage in 1 2; do
     sed -e 's/^latent = .*/latent = 512/' -e 's/^layers = .*/layers = 4/' -e 's/^feed_forward = .*/feed_forward = 1024/' \

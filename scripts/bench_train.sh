@@ -7,7 +7,7 @@
 # Then the same for a stage-2 step (ManiDext: MANO passes, residual, six losses) against
 # scripts/bench_train_step2.py, with the time spent in the MANO passes and the penetration.
 # Usage: scripts/bench_train.sh [STEPS] [STAGE2_STEPS]   (timed steps per run after one
-# warm-up: default 3 and 1; STAGE2_STEPS=0 skips stage 2)
+# warm-up: default 3 and 1; 0 skips that stage)
 # PyTorch comes from PyPI into a virtual environment of this script's own (about 6 GB of
 # CUDA wheels even for CPU use): BENCH_VENV (default target/bench-venv) or PYTHON to reuse one.
 set -euo pipefail
@@ -22,6 +22,8 @@ if [[ -z "${PYTHON:-}" ]]; then
   fi
   PYTHON="$venv/bin/python"
 fi
+# absolute (stage 2 runs from scripts/), keeping the venv's own path (realpath would leave it)
+if [[ "$PYTHON" == */* ]]; then PYTHON="$(cd "$(dirname "$PYTHON")" && pwd)/$(basename "$PYTHON")"; fi
 cargo build --release --quiet
 [[ -f out/sample/manifest.json ]] || target/release/manidext prep
 # the benchmark binary, built once (later source edits do not change a running benchmark);
@@ -36,6 +38,7 @@ timed() { /usr/bin/time -f '%M' -o "$rss_file" "$@"; }
 rss() { awk '{ printf "%.0f", $1 / 1024 }' "$rss_file"; }
 declare -A flex torch flex_rss torch_rss
 for threads in 1 2; do
+  [[ "$steps" -gt 0 ]] || break
   echo "== threads $threads"
   line="$(cd train && RAYON_NUM_THREADS=$threads BENCH_STEPS=$steps timed "$step_bin" | tee >(cat >&2) | grep '^flex stage1 step')"
   flex[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
@@ -44,6 +47,7 @@ for threads in 1 2; do
   torch[$threads]="$(sed -E 's/.*mean ([0-9.]+) s.*/\1/' <<<"$line")"
   torch_rss[$threads]="$(rss)"
 done
+if [[ "$steps" -gt 0 ]]; then
 echo
 echo "stage 1: threads  flex s/step  pytorch s/step  flex/pytorch  flex MiB  pytorch MiB"
 for threads in 1 2; do
@@ -51,6 +55,7 @@ for threads in 1 2; do
     'BEGIN { printf "%16d  %11.3f  %14.3f  %12.2f  %8d  %11d\n", t, f, p, f / p, fm, pm }'
 done
 awk -v a="${flex[1]}" -v b="${flex[2]}" 'BEGIN { printf "stage 1: flex speedup from 1 to 2 threads %.2fx\n", a / b }'
+fi
 
 [[ "$steps2" -gt 0 ]] || exit 0
 declare -A flex2 torch2 flex2_rss torch2_rss

@@ -76,6 +76,10 @@ enum Command {
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {
+    if matches!(cli.command, Command::Train { .. } | Command::Sample(_) | Command::Eval(_)) {
+        // tensors of hundreds of MB, freed and allocated again every step
+        train::run::keep_freed_memory();
+    }
     match cli.command {
         Command::Inspect(args) => commands::inspect::run(args),
         Command::Prep(args) => commands::prep::run(args),

@@ -11,7 +11,8 @@
 //! root), `BENCH_STEPS` (timed steps, default 3; one warm-up step before them),
 //! `BENCH_BATCH` (32), `BENCH_LATENT` (512), `BENCH_LOADER_EPOCHS` (20), `BENCH_STAGE` (1;
 //! 2: a stage-2 step of ManiDext's config, with the time of one MANO pass over the batch's
-//! hands and of the penetration search).
+//! hands and of the penetration search), `BENCH_KEEP_MEMORY` (1; 0: glibc's malloc defaults
+//! instead of `train::run::keep_freed_memory`).
 
 use burn::optim::AdamConfig;
 use burn::tensor::{Device, Tensor};
@@ -37,6 +38,10 @@ fn batches(config: &TrainConfig, data: &PrepData, chosen: &[usize], epochs: u64)
 }
 
 fn main() {
+    // as `manidext train` does; BENCH_KEEP_MEMORY=0 leaves glibc's defaults (for comparison)
+    if std::env::var("BENCH_KEEP_MEMORY").as_deref() != Ok("0") {
+        train::run::keep_freed_memory();
+    }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let dir = std::env::var_os("MANIDEXT_BENCH_DATA").map(PathBuf::from).unwrap_or(root.join("out/sample"));
     let data = match PrepData::open(&dir) {

@@ -11,6 +11,7 @@
 //!   as switches of its condition.
 //! - [`normalise`]: the train split's statistics and the standardisation they give.
 //! - [`mano`]: MANO on tensors, for stage 2's losses and residual.
+//! - [`noise`]: the training steps' diffusion noise, a pure function of its key.
 //! - [`reduce`]: whole-tensor sums with the same bits at any thread count.
 //! - [`device`]: `--device flex|vulkan|cuda`.
 
@@ -18,6 +19,7 @@ pub mod device;
 pub mod diffusion;
 pub mod mano;
 pub mod model;
+pub mod noise;
 pub mod normalise;
 pub mod reduce;
 pub mod stage1;

@@ -353,8 +353,9 @@ pub fn training_loss(
     noise: Tensor<3>,
     weights: &Stage1Weights,
 ) -> Stage1Loss {
-    let [b, l, width] = batch.x0.dims();
-    let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, width);
+    let [b, l, _] = batch.x0.dims();
+    // [B, L, 1], broadcast over the frame's values (a repeated mask would be a 67 M-value copy)
+    let frame_mask = batch.valid.clone().float().reshape([b, l, 1]);
     let x_t = schedule.q_sample(stage.diffused(batch.x0.clone()), t, noise) * frame_mask;
     let condition = stage.network_condition(batch.condition.clone());
     let output = model.forward(x_t, &schedule.timesteps_of(t), condition, batch.valid.clone());

@@ -15,6 +15,7 @@
 //! step))` at the start of each step). A run stopped at step k and resumed therefore gives
 //! the same steps from k on as the uninterrupted run.
 
+pub mod allocator;
 pub mod checkpoint;
 pub mod config;
 pub mod metrics;
@@ -22,6 +23,7 @@ pub mod stage;
 pub mod statistics;
 pub mod train_loop;
 
+pub use allocator::keep_freed_memory;
 pub use checkpoint::{CheckpointState, RunRecord, TrainedRun, open_trained, read_record};
 pub use config::{ModelSizes, Stage1LossConfig, TrainConfig};
 pub use metrics::{MetricRow, read_metrics};

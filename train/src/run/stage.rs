@@ -7,10 +7,11 @@ use crate::data::PrepData;
 use crate::data::Window;
 use crate::learn::diffusion::Schedule;
 use crate::learn::model::Denoiser;
+use crate::learn::noise;
 use crate::learn::normalise::{Accumulator, SegmentSpec, Statistics};
 use crate::learn::stage1::{self, Stage1, Stage1Weights};
 use crate::learn::stage2::{self, Stage2};
-use burn::tensor::{Device, Distribution, Tensor};
+use burn::tensor::{Device, Tensor};
 use pipeline::geometry::rng::SplitMix64;
 
 /// What one optimiser step measured.
@@ -59,8 +60,9 @@ pub trait Stage: Sized {
     );
     /// Standardises with `stats` from now on.
     fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> std::result::Result<(), String>;
-    /// The total and the terms on `windows` at steps `t`, the noise drawn from the (seeded)
-    /// device. `augment`: the step's counter generator for augmentation, None in validation.
+    /// The total and the terms on `windows` at steps `t`, the diffusion noise
+    /// [`noise::standard_normal`] of `noise_key` (the dropout masks come from the seeded
+    /// device). `augment`: the step's counter generator for augmentation, None in validation.
     #[allow(clippy::too_many_arguments)]
     fn loss(
         &self,
@@ -71,6 +73,7 @@ pub trait Stage: Sized {
         t: &[usize],
         augment: Option<&mut SplitMix64>,
         step: u64,
+        noise_key: &[u64],
         config: &TrainConfig,
         device: &Device,
     ) -> (Tensor<1>, Vec<Tensor<1>>);
@@ -125,12 +128,13 @@ impl Stage for Stage1 {
         t: &[usize],
         _augment: Option<&mut SplitMix64>,
         _step: u64,
+        noise_key: &[u64],
         config: &TrainConfig,
         device: &Device,
     ) -> (Tensor<1>, Vec<Tensor<1>>) {
         let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
         let tensors = self.batch(windows, device);
-        let noise = Tensor::<3>::random(tensors.x0.dims(), Distribution::Normal(0.0, 1.0), device);
+        let noise = noise::standard_normal_tensor(tensors.x0.dims(), noise_key, device);
         let loss = stage1::training_loss(model, self, &tensors, schedule, t, noise, &weights);
         (loss.total, vec![loss.contact, loss.embedding])
     }
@@ -248,6 +252,7 @@ impl Stage for Stage2 {
         t: &[usize],
         augment: Option<&mut SplitMix64>,
         step: u64,
+        noise_key: &[u64],
         config: &TrainConfig,
         device: &Device,
     ) -> (Tensor<1>, Vec<Tensor<1>>) {
@@ -259,7 +264,7 @@ impl Stage for Stage2 {
             None => vec![1.0; b * l],
         };
         let keep = Tensor::<2>::from_data(burn::tensor::TensorData::new(keep, [b, l]), device);
-        let noise = Tensor::<3>::random(batch.z.dims(), Distribution::Normal(0.0, 1.0), device);
+        let noise = noise::standard_normal_tensor(batch.z.dims(), noise_key, device);
         let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, stage2::TARGET);
         let z_t = schedule.q_sample(self.diffused(&batch), t, noise) * frame_mask;
         let condition = self.condition(&z_t, &batch, &keep);

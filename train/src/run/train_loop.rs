@@ -97,8 +97,8 @@ pub fn mix(seed: u64, step: u64) -> u64 {
 }
 
 /// One optimiser step of stage `S` at global step `step` on `windows`: the device seeded by
-/// (seed, step), t (and any augmentation) drawn on the CPU from the (seed, step) counter
-/// generator, the noise from the device, the loss, its gradient and Adam's update. A loss
+/// (seed, step) for dropout, t (and any augmentation) drawn on the CPU from the (seed, step)
+/// counter generator, the noise keyed by (seed, step) (`learn::noise`), the loss, its gradient and Adam's update. A loss
 /// that is not finite leaves the model as it was and is an error naming the term. The
 /// training loop and the step benchmark (`cargo bench -p train --bench step`) both run
 /// exactly this.
@@ -118,7 +118,7 @@ pub fn train_step<S: Stage>(
     let mut rng = data::counter_rng(&[config.seed, step, 0x7]);
     let t: Vec<usize> = (0..windows.len()).map(|_| data::uniform(&mut rng, config.diffusion_steps - 1)).collect();
     let (total_tensor, term_tensors) =
-        stage.loss(&model, windows, data, schedule, &t, Some(&mut rng), step, config, device);
+        stage.loss(&model, windows, data, schedule, &t, Some(&mut rng), step, &[config.seed, step], config, device);
     let total = scalar(total_tensor.clone());
     let terms: Vec<f64> = term_tensors.into_iter().map(scalar).collect();
     if !total.is_finite() {
@@ -392,7 +392,8 @@ fn validate<S: Stage>(
         // taken as at step 0, so that every validation has the same terms: stage 2's
         // penetration term only when it counts from the start, and the best checkpoint
         // compares like with like before and after pen_start
-        let (total, _) = stage.loss(&model, &batch.windows, data, schedule, &t, None, 0, config, device);
+        let noise_key = [config.seed, u64::MAX, position as u64];
+        let (total, _) = stage.loss(&model, &batch.windows, data, schedule, &t, None, 0, &noise_key, config, device);
         sum += scalar(total) * batch.windows.len() as f64;
         count += batch.windows.len();
     }

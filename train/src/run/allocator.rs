@@ -1,0 +1,21 @@
+//! The C allocator's settings for training and sampling.
+//!
+//! glibc's malloc serves every request above its mmap threshold (at most 32 MiB) with a
+//! fresh `mmap` and gives it back with `munmap` when it is freed. A stage-1 step at the
+//! paper's sizes allocates and frees tensors of up to 267 MB many times over, so the kernel
+//! faults in and zeroes each of them page by page, every step: the step's profile had about
+//! a tenth of its time in page faults and page clearing. [`keep_freed_memory`] turns
+//! malloc's use of mmap off (`M_MMAP_MAX = 0`: large blocks come from the heap, and a thread
+//! arena that cannot hold one falls back to the main heap) and raises the trim threshold to
+//! 2 GiB, so that freed buffers stay in the process and the next step reuses them. It
+//! changes no result, only where the memory comes from.
+
+/// Keeps freed large allocations in the process for reuse (glibc; elsewhere nothing).
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets two of malloc's parameters
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
+    }
+}
