@@ -23,7 +23,7 @@ use rayon::prelude::*;
 pub const BLOCK: usize = 1 << 16;
 
 /// Salt of the noise keys, apart from the other counter streams of a step.
-const NOISE: u64 = 0x6e6f_6973_65; // "noise"
+const NOISE: u64 = 0x6e_6f69_7365; // "noise"
 
 /// The ziggurat's layers: `x[i]` the right edges (x[0] = v / f(r), x[1] = r, ..., x[128] = 0)
 /// and `ratio[i] = x[i + 1] / x[i]`, for f(x) = exp(−x²/2).
