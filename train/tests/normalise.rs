@@ -428,8 +428,19 @@ fn the_default_weights_put_each_term_within_ten_times_of_the_data_term_at_step_0
     let mut sums = [0.0f64; 6];
     for &t in &steps {
         let t = vec![t; windows.len()];
-        let (_, terms) =
-            <Stage2 as Stage>::loss(&second, &model, &windows, &data, &schedule, &t, None, 0, &config, &device);
+        let (_, terms) = <Stage2 as Stage>::loss(
+            &second,
+            &model,
+            &windows,
+            &data,
+            &schedule,
+            &t,
+            None,
+            0,
+            &[11, t[0] as u64],
+            &config,
+            &device,
+        );
         for k in 0..6 {
             sums[k] += scalar(&terms[k]) * lambda[k];
         }
@@ -448,8 +459,19 @@ fn the_default_weights_put_each_term_within_ten_times_of_the_data_term_at_step_0
     let mut sums = [0.0f64; 2];
     for &t in &steps {
         let t = vec![t; windows.len()];
-        let (_, terms) =
-            <Stage1 as Stage>::loss(&first, &model, &windows, &data, &schedule, &t, None, 0, &config, &device);
+        let (_, terms) = <Stage1 as Stage>::loss(
+            &first,
+            &model,
+            &windows,
+            &data,
+            &schedule,
+            &t,
+            None,
+            0,
+            &[11, t[0] as u64],
+            &config,
+            &device,
+        );
         for k in 0..2 {
             sums[k] += scalar(&terms[k]) * lambda[k];
         }

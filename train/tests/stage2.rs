@@ -723,6 +723,7 @@ fn the_stage_counts_penetration_from_its_start_step() {
             &[500],
             None,
             step,
+            &[step],
             &config,
             &device,
         );
