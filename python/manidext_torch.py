@@ -74,8 +74,8 @@ class Denoiser(nn.Module):
 
     def forward(self, x_t, t, condition, valid):
         b, frames, _ = x_t.shape
-        if frames + 1 > self.pe.shape[0] or int(t.max()) >= self.pe.shape[0]:
-            raise ValueError(f"window {frames} and steps must lie below {self.pe.shape[0]} (the run's positions)")
+        if frames + 1 > self.pe.shape[0]:
+            raise ValueError(f"window {frames} must lie below {self.pe.shape[0] - 1} (the run's positions)")
         token = self.time_out(nn.functional.silu(self.time_in(self.pe[t])))
         tokens = self.input(x_t) + self.condition_out(nn.functional.silu(self.condition_in(condition)))
         sequence = torch.cat([token[:, None], tokens], 1) + self.pe[: frames + 1][None]

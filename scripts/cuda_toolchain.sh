@@ -2,7 +2,7 @@
 # The offline build of `--features cuda`, set up idempotently (docs/gpu.md says why it
 # takes this shape):
 #
-#   scripts/cuda_toolchain.sh            # the build root: Debian sid with LLVM 23 (once, ~1 GB)
+#   scripts/cuda_toolchain.sh            # the build root: Debian sid with LLVM 23 (once, ~1.6 GB)
 #   scripts/cuda_toolchain.sh --build    # + builds target/gpu/manidext-cuda, and what gpu_check carries
 #   scripts/cuda_toolchain.sh --check    # says what is set up, changes nothing
 #
@@ -21,7 +21,7 @@
 # on any x86-64 Linux with an NVIDIA driver. It leaves out `sql`/`stats` (DataFusion), which
 # a GPU run does not need, and builds in a target dir of its own (target/cuda-target).
 #
-# Needs root (debootstrap, chroot, bind mounts) and the registries (deb.debian.org,
+# Needs root (debootstrap, chroot, unshare, bind mounts) and the registries (deb.debian.org,
 # crates.io). CUDARC_CUDA_VERSION (default 13000, the GPU machines' CUDA 13.0 driver) picks
 # the driver API cudarc binds, in place of the `nvcc --version` it would run.
 set -euo pipefail
@@ -51,7 +51,7 @@ fi
 # 1. the sid root with LLVM 23
 if [[ ! -f "$root/.manidext-root" ]]; then
   command -v debootstrap >/dev/null || apt-get install -y --no-install-recommends debootstrap
-  say "debootstrap sid into $root (about 1 GB)"
+  say "debootstrap sid into $root (about 1.6 GB)"
   mkdir -p "$root"
   debootstrap --variant=minbase --include="$(IFS=,; echo "${packages[*]}")" sid "$root" http://deb.debian.org/debian
   touch "$root/.manidext-root"
@@ -67,30 +67,42 @@ fi
 # 2. the bundler's prefix: a wrapper llvm-config and the sentinel, nothing else. Debian's
 # llvm-config prints some system libraries as full paths (/usr/lib/.../libz3.so), which
 # the bundler would pass on as `-llibz3`: the wrapper prints `-lz3`.
+# Both are written only when they differ or are missing: the bundler's build script watches
+# the prefix, and a new mtime would rebuild cubecl and burn.
 mkdir -p "$root$prefix/bin"
-cat > "$root$prefix/bin/llvm-config" <<EOF
+wrapper="$(cat <<EOF
 #!/bin/sh
 /usr/lib/llvm-$llvm/bin/llvm-config "\$@" | sed -E 's#(^| )/[^ ]*/lib([A-Za-z0-9_+-]+)\\.so(\\.[0-9.]+)?#\\1-l\\2#g'
 EOF
-chmod +x "$root$prefix/bin/llvm-config"
-touch "$root$prefix/.tracel-llvm-installed"
+)"
+if [[ "$(cat "$root$prefix/bin/llvm-config" 2>/dev/null)" != "$wrapper" ]]; then
+  printf '%s\n' "$wrapper" > "$root$prefix/bin/llvm-config"
+  chmod +x "$root$prefix/bin/llvm-config"
+fi
+[[ -e "$root$prefix/.tracel-llvm-installed" ]] || touch "$root$prefix/.tracel-llvm-installed"
 say "LLVM $(chroot "$root" "$prefix/bin/llvm-config" --version) in $root; bundler prefix $prefix (inside it)"
 [[ "$mode" == --build ]] || exit 0
 
-# 3. the build, inside the root
-mounted=()
-bind() { mkdir -p "$root$2"; mount --bind "$1" "$root$2"; mounted=("$root$2" "${mounted[@]}"); }
-cleanup() { for m in "${mounted[@]}"; do umount "$m" || umount -l "$m"; done; }
-trap cleanup EXIT
-bind "$repo" "$repo"
-bind "$HOME/.cargo" /root/.cargo
-bind "$HOME/.rustup" /root/.rustup
-bind /proc /proc
-bind /dev /dev
+# 3. the build, inside the root. The bind mounts live in a mount namespace of their own
+# (unshare), so they end with the build however it ends: nothing outside the build ever
+# sees the repository or ~/.cargo mounted under target/, where a `cargo clean` or
+# `rm -rf target` would reach through them.
+ca=/etc/ssl/certs/ca-certificates.crt
 cp /etc/resolv.conf "$root/etc/resolv.conf"
+cainfo=()
+# the host's certificate authorities (a registry proxy may sign with its own)
+if [[ -f "$ca" ]] && mkdir -p "$root/etc/ssl/certs" && cp "$ca" "$root$ca"; then
+  cainfo=(CARGO_HTTP_CAINFO="$ca" SSL_CERT_FILE="$ca")
+fi
 started=$SECONDS
-chroot "$root" /usr/bin/env -i HOME=/root PATH=/root/.cargo/bin:/usr/bin:/bin \
-  CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}" \
+unshare --mount --propagation private /bin/bash -euo pipefail -c '
+  root=$1 repo=$2 home=$3; shift 3
+  for m in "$repo:$repo" "$home/.cargo:/root/.cargo" "$home/.rustup:/root/.rustup" /proc:/proc /dev:/dev; do
+    mkdir -p "$root${m#*:}" && mount --bind "${m%%:*}" "$root${m#*:}"
+  done
+  chroot "$root" /usr/bin/env -i HOME=/root PATH=/root/.cargo/bin:/usr/bin:/bin "$@"
+' _ "$root" "$repo" "$HOME" \
+  CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}" "${cainfo[@]}" \
   /root/.cargo/bin/cargo build --release --manifest-path "$repo/Cargo.toml" \
   --target-dir "$repo/target/cuda-target" --no-default-features --features cuda
 say "built in $((SECONDS - started)) s"
@@ -98,10 +110,15 @@ mkdir -p target/gpu/carry
 cp target/cuda-target/release/manidext target/gpu/manidext-cuda
 chroot "$root" strip "$repo/target/gpu/manidext-cuda"
 # the libraries it loads, from the root, and their loader: run it as
-#   cuda-runtime/ld-linux-x86-64.so.2 --library-path cuda-runtime manidext-cuda ...
+#   cuda-runtime/ld-linux-x86-64.so.2 --library-path "cuda-runtime:$LD_LIBRARY_PATH" manidext-cuda ...
 rm -rf target/gpu/cuda-runtime && mkdir -p target/gpu/cuda-runtime
 chroot "$root" ldd "$repo/target/gpu/manidext-cuda" | awk '$2 == "=>" && $3 ~ /^\// {print $3} $1 ~ /^\/lib64\// {print $1}' |
   while read -r lib; do cp -L "$root$lib" target/gpu/cuda-runtime/; done
+# and the libraries the driver's libcuda asks for (older drivers link them apart from libc),
+# so that none of them comes from the machine's own, older glibc
+for lib in libpthread.so.0 libdl.so.2 librt.so.1; do
+  cp -L "$root/usr/lib/x86_64-linux-gnu/$lib" target/gpu/cuda-runtime/
+done
 # what scripts/gpu_check.sh carries to a GPU machine
 xz -6 -T2 -c target/gpu/manidext-cuda > target/gpu/carry/manidext-cuda.xz
 tar -C target/gpu -cJf target/gpu/carry/cuda-runtime.tar.xz cuda-runtime

@@ -7,7 +7,8 @@
 #   scripts/gpu_check.sh             # there: the checks (STEPS=10 K=50 by default)
 #
 # The device call (docs/gpu.md): command `scripts/gpu_check.sh`, carry [".gl", "target/gpu/carry"],
-# timeout_s 570.
+# timeout_s 570. Every phase takes its time limit from one deadline (BUDGET_S, 480 s from
+# the unpacking on), so that the tables print even when a device is slow.
 #
 # There it unpacks the Vulkan loader debs it carries (.gl/, the device tool's README), preps
 # the embedded sample, trains stage 1 and stage 2 for STEPS steps at the paper's sizes
@@ -25,7 +26,11 @@ gl=(libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2)
 
 say() { echo "gpu_check: $*" >&2; }
 # a carried cuda binary runs through the sid loader it comes with (scripts/cuda_toolchain.sh)
-cuda_run() { "$1/cuda-runtime/ld-linux-x86-64.so.2" --library-path "$1/cuda-runtime" "$1/manidext-cuda" "${@:2}"; }
+# (--library-path replaces LD_LIBRARY_PATH, which may be where the driver's libcuda lies)
+cuda_run() {
+  "$1/cuda-runtime/ld-linux-x86-64.so.2" --library-path "$1/cuda-runtime${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" \
+    "$1/manidext-cuda" "${@:2}"
+}
 
 if [[ "$mode" == --build ]]; then
   mkdir -p "$carry"
@@ -41,6 +46,7 @@ if [[ "$mode" == --build ]]; then
     apt-get "${o[@]}" update
     (cd .gl && apt-get "${o[@]}" download "${gl[@]}")
   fi
+  rm -f "$carry/manidext-cuda.xz" "$carry/cuda-runtime.tar.xz"
   scripts/cuda_toolchain.sh --build || say "the cuda build failed: the check will run vulkan and flex only"
   exec "$0" --dry-run
 fi
@@ -57,25 +63,28 @@ if [[ "$mode" == --dry-run ]]; then
   done
   python3 -m py_compile scripts/bench_train_step.py python/manidext_torch.py || bad=1
   # what travels: tracked and untracked-not-ignored files, and the carried paths
-  tree=$(git ls-files -co --exclude-standard -z | xargs -0 stat -c %s 2>/dev/null | awk '{s += $1} END {print s + 0}')
-  carried=$(du -sb .gl "$carry" 2>/dev/null | awk '{s += $1} END {print s + 0}')
+  tree=$( (git ls-files -co --exclude-standard -z | xargs -0 stat -c %s 2>/dev/null || true) | awk '{s += $1} END {print s + 0}')
+  carried=0
+  for p in .gl "$carry"; do [[ -e "$p" ]] && carried=$((carried + $(du -sb "$p" | cut -f1))); done
   total=$((tree + carried))
   say "travels: working tree $((tree / 1024 / 1024)) MiB + carried $((carried / 1024 / 1024)) MiB = $((total / 1024 / 1024)) MiB of 64"
   ((total <= limit)) || { say "too large to carry"; bad=1; }
   # the binaries run here, and say plainly that this machine has no GPU
   t="$(mktemp -d)"
   trap 'rm -rf "$t"' EXIT
+  # the device is opened after the data: a prep output to get that far
+  [[ -f out/sample/manifest.json ]] || cargo run --release -- prep >/dev/null
   if [[ -s "$carry/manidext-vulkan.gz" ]]; then
     gunzip -c "$carry/manidext-vulkan.gz" > "$t/manidext-vulkan" && chmod +x "$t/manidext-vulkan"
     "$t/manidext-vulkan" --version >&2 || bad=1
-    if out="$("$t/manidext-vulkan" train stage1 --device vulkan --data /nonexistent --run "$t/r" 2>&1)"; then bad=1; fi
+    if out="$("$t/manidext-vulkan" train stage1 --device vulkan --data out/sample --run "$t/r" --steps 1 2>&1)"; then bad=1; fi
     say "vulkan here: $(tail -1 <<<"$out")"
   fi
   if [[ -s "$carry/manidext-cuda.xz" && -s "$carry/cuda-runtime.tar.xz" ]]; then
     xz -dc "$carry/manidext-cuda.xz" > "$t/manidext-cuda" && chmod +x "$t/manidext-cuda"
     tar -C "$t" -xJf "$carry/cuda-runtime.tar.xz"
     cuda_run "$t" --version >&2 || bad=1
-    if out="$(cuda_run "$t" train stage1 --device cuda --data /nonexistent --run "$t/r" 2>&1)"; then bad=1; fi
+    if out="$(cuda_run "$t" train stage1 --device cuda --data out/sample --run "$t/r" --steps 1 2>&1)"; then bad=1; fi
     say "cuda here: $(tail -1 <<<"$out")"
   fi
   ((bad == 0)) && say "dry run passed" || say "dry run FAILED"
@@ -90,7 +99,7 @@ rm -rf "$W" && mkdir -p "$W/configs"
 started=$SECONDS
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader 2>&1 | sed 's/^/gpu: /' >&2 || true
 ldd --version 2>&1 | head -1 | sed 's/^/glibc: /' >&2
-if ! ldconfig -p | grep -q libvulkan.so.1; then
+if ! grep -q libvulkan.so.1 <(ldconfig -p); then
   for f in .gl/*.deb; do dpkg -x "$f" /; done
   ldconfig
 fi
@@ -106,6 +115,11 @@ if [[ -s "$carry/manidext-cuda.xz" ]]; then
   devices=(cuda vulkan flex)
 fi
 bin() { if [[ "$1" == cuda ]]; then cuda_run "$W" "${@:2}"; else "$V" "${@:2}"; fi; }
+export -f bin cuda_run
+export W V
+# every phase's time limit comes from one deadline, so that the tables always print
+deadline=$((SECONDS + ${BUDGET_S:-480}))
+left() { local l=$((deadline - SECONDS)); ((l > $1)) && l=$1; ((l < 5)) && l=5; echo "$l"; }
 
 "$V" prep --out "$W/sample" > "$W/prep.log" 2>&1 || { tail -20 "$W/prep.log"; exit 1; }
 say "prep: $((SECONDS - started)) s"
@@ -121,22 +135,27 @@ declare -A s1 s2 fps
 for dev in "${devices[@]}"; do
   for stage in 1 2; do
     t0=$SECONDS
-    if ! timeout 240 bash -c "$(declare -f bin cuda_run); W='$W' V='$V' bin $dev train stage$stage --config '$W/configs/stage$stage.toml' --data '$W/sample' --run '$W/$dev-$stage' --device $dev" > "$W/$dev-$stage.log" 2>&1; then
+    if ! timeout "$(left 200)" bash -c 'bin "$@"' _ "$dev" train "stage$stage" --config "$W/configs/stage$stage.toml" \
+      --data "$W/sample" --run "$W/$dev-$stage" --device "$dev" > "$W/$dev-$stage.log" 2>&1; then
       say "$dev stage $stage failed: $(tail -3 "$W/$dev-$stage.log" | tr '\n' ' ')"
       continue
     fi
-    "$V" sql --data "$W/$dev-$stage" --format csv "SELECT step, loss, wall_seconds FROM metrics ORDER BY step" > "$W/$dev-$stage.csv"
+    "$V" sql --data "$W/$dev-$stage" --format csv "SELECT step, loss, wall_seconds FROM metrics ORDER BY step" \
+      > "$W/$dev-$stage.csv" || { say "$dev stage $stage: no metrics"; continue; }
     rate="$(awk -F, 'NR == 2 {a = $3; s = $1} NR > 2 {b = $3; e = $1} END { if (e > s) printf "%.3f", (b - a) / (e - s); else print "-" }' "$W/$dev-$stage.csv")"
     if [[ $stage == 1 ]]; then s1[$dev]=$rate; else s2[$dev]=$rate; fi
     say "$dev stage $stage: $rate s/step ($((SECONDS - t0)) s with start-up and validation)"
   done
   if [[ -d "$W/$dev-1/checkpoints" && -d "$W/$dev-2/checkpoints" ]]; then
-    line="$(timeout 120 bash -c "$(declare -f bin cuda_run); W='$W' V='$V' bin $dev sample --stage1 '$W/$dev-1' --stage2 '$W/$dev-2' --data '$W/sample' --sequence arctic/s10/box_grab_01 --steps $K --out '$W/$dev-gen' --device $dev" 2>&1 | grep -E 'frames/s' | tail -1 || true)"
+    line="$( (timeout "$(left 90)" bash -c 'bin "$@"' _ "$dev" sample --stage1 "$W/$dev-1" --stage2 "$W/$dev-2" \
+      --data "$W/sample" --sequence arctic/s10/box_grab_01 --steps "$K" --out "$W/$dev-gen" --device "$dev" 2>&1 || true) |
+      grep -E 'frames/s' | tail -1 || true)"
     fps[$dev]="${line:--}"
   fi
 done
 
-torch_line="$(timeout 150 python3 scripts/bench_train_step.py --device cuda --threads 16 --steps 5 2>&1 | grep '^pytorch' || echo 'pytorch: failed')"
+torch_line="$( (timeout "$(left 120)" python3 scripts/bench_train_step.py --device cuda --threads 16 --steps 5 2>&1 || true) |
+  grep '^pytorch' || echo 'pytorch: failed or out of time')"
 
 echo
 echo "== training step at the paper's sizes, $STEPS steps, same config and seed (s/step over steps 2..$STEPS)"

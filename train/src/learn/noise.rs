@@ -5,14 +5,15 @@
 //! burn-flex's `Tensor::random(.., Normal)` draws every value through a ChaCha generator on
 //! one thread; a stage-1 step at the paper's sizes needs 67 M of them (x0 is
 //! `[32, 120, 17 408]`), and the profile of that step put about a seventh of its time in
-//! that generator. Here the values come in blocks of [`BLOCK`]: block `b` is a SplitMix64
+//! that generator (for the noise and the dropout masks). Here the values come in blocks of
+//! [`BLOCK`]: block `b` is a SplitMix64
 //! stream seeded by `counter_rng(key ++ [b])`, turned into normals by the ziggurat method
 //! (Marsaglia and Tsang 2000, in Doornik's 2005 form with 128 layers: one 64-bit draw gives
 //! the layer and a uniform in (−1, 1); about 98.8% of draws end at one comparison, the rest
 //! in a wedge test or the tail beyond r = 3.4426), in f64, rounded to f32. Blocks are
-//! independent, so rayon fills them in any order and the result does not change; a GPU device gets the same noise as flex, which
-//! keeps loss curves comparable across devices (dropout still draws from each device's own
-//! generator).
+//! independent, so rayon fills them in any order and the result does not change; a GPU
+//! device gets the same noise as flex, which keeps loss curves comparable across devices
+//! (dropout still draws from each device's own generator).
 
 use crate::data::counter_rng;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -154,7 +155,7 @@ mod tests {
         let tail = x.iter().filter(|v| v.abs() > 3.5).count() as f64;
         assert!((tail - 4.653e-4 * n as f64).abs() < 150.0, "{tail} values beyond 3.5");
         assert!(x.iter().any(|&v| v < -3.5) && x.iter().any(|&v| v > 3.5));
-        // consecutive values (the two of a pair, and across pairs) are uncorrelated
+        // consecutive values are uncorrelated
         for lag in [1usize, 2] {
             let r = x.iter().zip(&x[lag..]).map(|(&a, &b)| f64::from(a) * f64::from(b)).sum::<f64>() / n as f64;
             assert!(r.abs() < 4e-3, "lag-{lag} correlation {r}");

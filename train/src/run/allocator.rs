@@ -5,10 +5,13 @@
 //! paper's sizes allocates and frees tensors of up to 267 MB many times over, so the kernel
 //! faults in and zeroes each of them page by page, every step: the step's profile had about
 //! a tenth of its time in page faults and page clearing. [`keep_freed_memory`] turns
-//! malloc's use of mmap off (`M_MMAP_MAX = 0`: large blocks come from the heap, and a thread
-//! arena that cannot hold one falls back to the main heap) and raises the trim threshold to
-//! 2 GiB, so that freed buffers stay in the process and the next step reuses them. It
-//! changes no result, only where the memory comes from.
+//! malloc's use of mmap off for the main heap (`M_MMAP_MAX = 0`: large blocks come from it)
+//! and raises the trim threshold to 2 GiB, so that freed buffers stay in the process and the
+//! next step reuses them. The tensors of a step are allocated on the thread that runs it;
+//! a thread arena (rayon's, the loader's) still maps a block larger than its 64 MiB heap. It
+//! changes no result, only where the memory comes from, at a price: the process keeps its
+//! peak heap until it exits (measured: peak RSS of a stage-1 step at the paper's sizes 4.2
+//! GB instead of 2.7 GB, PyTorch's 4.7 GB).
 
 /// Keeps freed large allocations in the process for reuse (glibc; elsewhere nothing).
 pub fn keep_freed_memory() {
