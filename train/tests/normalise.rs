@@ -407,6 +407,30 @@ fn train_windows(data: &Arc<PrepData>, columns: &[&str], length: usize) -> Vec<t
     Loader::new(data.clone(), columns, vec![refs], &options).next().unwrap().unwrap().windows
 }
 
+/// Stage `S`'s λ-weighted terms of `model` over `windows`, summed over the diffusion steps
+/// `steps` (each step's noise keyed by it).
+fn weighted_terms<S: Stage>(
+    stage: &S,
+    model: &train::learn::model::Denoiser,
+    windows: &[train::data::Window],
+    data: &PrepData,
+    config: &TrainConfig,
+    steps: &[usize],
+    device: &burn::tensor::Device,
+) -> Vec<f64> {
+    let schedule = Schedule::cosine(config.diffusion_steps);
+    let lambda = S::weights(config);
+    let mut sums = vec![0.0f64; lambda.len()];
+    for &step in steps {
+        let t = vec![step; windows.len()];
+        let (_, terms) = stage.loss(model, windows, data, &schedule, &t, None, 0, &[11, step as u64], config, device);
+        for (k, term) in terms.into_iter().enumerate() {
+            sums[k] += f64::from(term.into_data().try_to_vec::<f32>().unwrap()[0]) * lambda[k];
+        }
+    }
+    sums
+}
+
 #[test]
 fn the_default_weights_put_each_term_within_ten_times_of_the_data_term_at_step_0() {
     let data = Arc::new(PrepData::open(&prepared()).unwrap());
@@ -415,7 +439,6 @@ fn the_default_weights_put_each_term_within_ten_times_of_the_data_term_at_step_0
     config.model = tiny().model;
     config.stage2.pen_start = 0.0; // the penetration term counts at step 0
     let schedule = Schedule::cosine(config.diffusion_steps);
-    let scalar = |t: &Tensor<1>| f64::from(t.clone().into_data().try_to_vec::<f32>().unwrap()[0]);
     let steps = [50usize, 250, 450, 650, 850];
     // stage 2: the weighted terms of a fresh model over the train windows at spread steps t
     let windows = train_windows(&data, &stage2::COLUMNS, 120);
@@ -424,27 +447,7 @@ fn the_default_weights_put_each_term_within_ten_times_of_the_data_term_at_step_0
     let (input, condition) = second.widths();
     device.seed(11);
     let model = config.denoiser(input, condition).init(&device).unwrap();
-    let lambda = <Stage2 as Stage>::weights(&config);
-    let mut sums = [0.0f64; 6];
-    for &t in &steps {
-        let t = vec![t; windows.len()];
-        let (_, terms) = <Stage2 as Stage>::loss(
-            &second,
-            &model,
-            &windows,
-            &data,
-            &schedule,
-            &t,
-            None,
-            0,
-            &[11, t[0] as u64],
-            &config,
-            &device,
-        );
-        for k in 0..6 {
-            sums[k] += scalar(&terms[k]) * lambda[k];
-        }
-    }
+    let sums = weighted_terms(&second, &model, &windows, &data, &config, &steps, &device);
     for k in 1..6 {
         let ratio = sums[k] / sums[0];
         assert!((0.1..=10.0).contains(&ratio), "λ·{} / λ·data = {ratio} ({sums:?})", stage2::TERMS[k]);
@@ -455,27 +458,7 @@ fn the_default_weights_put_each_term_within_ten_times_of_the_data_term_at_step_0
     statistics::compute(&mut first, &data, &config, &schedule, &device).unwrap();
     let (input, condition) = first.widths();
     let model = config.denoiser(input, condition).init(&device).unwrap();
-    let lambda = <Stage1 as Stage>::weights(&config);
-    let mut sums = [0.0f64; 2];
-    for &t in &steps {
-        let t = vec![t; windows.len()];
-        let (_, terms) = <Stage1 as Stage>::loss(
-            &first,
-            &model,
-            &windows,
-            &data,
-            &schedule,
-            &t,
-            None,
-            0,
-            &[11, t[0] as u64],
-            &config,
-            &device,
-        );
-        for k in 0..2 {
-            sums[k] += scalar(&terms[k]) * lambda[k];
-        }
-    }
+    let sums = weighted_terms(&first, &model, &windows, &data, &config, &steps, &device);
     let ratio = sums[1] / sums[0];
     assert!((0.1..=10.0).contains(&ratio), "λ·embedding / λ·contact = {ratio} ({sums:?})");
 }

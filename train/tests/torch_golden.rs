@@ -53,8 +53,9 @@ fn checkpoint(run: &Path) -> PathBuf {
 fn forward(run: &Path) -> (Vec<f32>, Vec<f32>, [usize; 3]) {
     let record = run::read_record(run).unwrap();
     let bytes = std::fs::read(checkpoint(run).join("model.safetensors")).unwrap();
-    let shape = |name: &str| SafeTensors::deserialize(&bytes).unwrap().tensor(name).unwrap().shape().to_vec();
-    let (input, condition_width) = (shape("input.weight")[0], shape("condition_in.weight")[0]);
+    let tensors = SafeTensors::deserialize(&bytes).unwrap();
+    let rows = |name: &str| tensors.tensor(name).unwrap().shape()[0];
+    let (input, condition_width) = (rows("input.weight"), rows("condition_in.weight"));
     let device = Device::flex();
     let config = record.config.denoiser(input, condition_width);
     let mut model = config.init(&device).unwrap();
