@@ -3,7 +3,7 @@
 # takes this shape):
 #
 #   scripts/cuda_toolchain.sh            # the build root: Debian sid with LLVM 23 (once, ~1.6 GB)
-#   scripts/cuda_toolchain.sh --build    # + builds target/gpu/manidext-cuda, and what gpu_check carries
+#   scripts/cuda_toolchain.sh --build    # + builds target/gpu/manidext-gpu, and what gpu_check carries
 #   scripts/cuda_toolchain.sh --check    # says what is set up, changes nothing
 #
 # Why a Debian sid root: cubecl-cuda 0.11.3 always links cubecl-llvm, which calls LLVM's C
@@ -18,8 +18,9 @@
 # bind-mounted at their own paths (the same rustc), the bundler's prefix holding only a
 # wrapper llvm-config and the sentinel. The binary needs sid's glibc: --build also packs the
 # libraries it loads (target/gpu/cuda-runtime/; the binary runs through that loader), so that it runs
-# on any x86-64 Linux with an NVIDIA driver. It leaves out `sql`/`stats` (DataFusion), which
-# a GPU run does not need, and builds in a target dir of its own (target/cuda-target).
+# on any x86-64 Linux with an NVIDIA driver. One binary for both GPU backends (features
+# cuda and vulkan; GPU_FEATURES overrides), which leaves out `sql`/`stats` (DataFusion),
+# which a GPU run does not need, and builds in a target dir of its own (target/cuda-target).
 #
 # Needs root (debootstrap, chroot, unshare, bind mounts) and the registries (deb.debian.org,
 # crates.io). CUDARC_CUDA_VERSION (default 13000, the GPU machines' CUDA 13.0 driver) picks
@@ -42,7 +43,7 @@ if [[ "$mode" == --check ]]; then
   for f in "$root/usr/lib/llvm-$llvm/bin/llvm-config" "$root$prefix/bin/llvm-config" "$root$prefix/.tracel-llvm-installed"; do
     if [[ -e "$f" ]]; then say "present: $f"; else say "missing: $f"; ok=1; fi
   done
-  if [[ -x target/gpu/manidext-cuda ]]; then say "built: target/gpu/manidext-cuda ($(du -h target/gpu/manidext-cuda | cut -f1))"; fi
+  if [[ -x target/gpu/manidext-gpu ]]; then say "built: target/gpu/manidext-gpu ($(du -h target/gpu/manidext-gpu | cut -f1))"; fi
   exit $ok
 fi
 [[ "$mode" == setup || "$mode" == --build ]] || { echo "usage: $0 [--build | --check]" >&2; exit 2; }
@@ -104,22 +105,25 @@ unshare --mount --propagation private /bin/bash -euo pipefail -c '
 ' _ "$root" "$repo" "$HOME" \
   CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}" "${cainfo[@]}" \
   /root/.cargo/bin/cargo build --release --manifest-path "$repo/Cargo.toml" \
-  --target-dir "$repo/target/cuda-target" --no-default-features --features cuda
+  --target-dir "$repo/target/cuda-target" --no-default-features --features "${GPU_FEATURES:-cuda,vulkan}"
 say "built in $((SECONDS - started)) s"
 mkdir -p target/gpu/carry
-cp target/cuda-target/release/manidext target/gpu/manidext-cuda
-chroot "$root" strip "$repo/target/gpu/manidext-cuda"
+cp target/cuda-target/release/manidext target/gpu/manidext-gpu
+strip target/gpu/manidext-gpu
+# ldd runs in the root (its loader), on a copy there: the bind mounts ended with the build
+cp target/gpu/manidext-gpu "$root/tmp/manidext-gpu"
 # the libraries it loads, from the root, and their loader: run it as
-#   cuda-runtime/ld-linux-x86-64.so.2 --library-path "cuda-runtime:$LD_LIBRARY_PATH" manidext-cuda ...
+#   cuda-runtime/ld-linux-x86-64.so.2 --library-path "cuda-runtime:$LD_LIBRARY_PATH" manidext-gpu ...
 rm -rf target/gpu/cuda-runtime && mkdir -p target/gpu/cuda-runtime
-chroot "$root" ldd "$repo/target/gpu/manidext-cuda" | awk '$2 == "=>" && $3 ~ /^\// {print $3} $1 ~ /^\/lib64\// {print $1}' |
+chroot "$root" ldd /tmp/manidext-gpu | awk '$2 == "=>" && $3 ~ /^\// {print $3} $1 ~ /^\/lib64\// {print $1}' |
   while read -r lib; do cp -L "$root$lib" target/gpu/cuda-runtime/; done
+rm -f "$root/tmp/manidext-gpu"
 # and the libraries the driver's libcuda asks for (older drivers link them apart from libc),
 # so that none of them comes from the machine's own, older glibc
 for lib in libpthread.so.0 libdl.so.2 librt.so.1; do
   cp -L "$root/usr/lib/x86_64-linux-gnu/$lib" target/gpu/cuda-runtime/
 done
 # what scripts/gpu_check.sh carries to a GPU machine
-xz -6 -T2 -c target/gpu/manidext-cuda > target/gpu/carry/manidext-cuda.xz
+xz -6 -T2 -c target/gpu/manidext-gpu > target/gpu/carry/manidext-gpu.xz
 tar -C target/gpu -cJf target/gpu/carry/cuda-runtime.tar.xz cuda-runtime
-say "target/gpu/manidext-cuda: $(du -h target/gpu/manidext-cuda | cut -f1) stripped, $(du -h target/gpu/carry/manidext-cuda.xz | cut -f1) as xz; its runtime $(du -h target/gpu/carry/cuda-runtime.tar.xz | cut -f1): $(ls target/gpu/cuda-runtime | tr '\n' ' ')"
+say "target/gpu/manidext-gpu: $(du -h target/gpu/manidext-gpu | cut -f1) stripped, $(du -h target/gpu/carry/manidext-gpu.xz | cut -f1) as xz; its runtime $(du -h target/gpu/carry/cuda-runtime.tar.xz | cut -f1): $(ls target/gpu/cuda-runtime | tr '\n' ' ')"

@@ -47,6 +47,8 @@ struct Cli {
 enum Command {
     /// Raw sequences (ARCTIC, GRAB, HOI4D/CAMS) → sharded Parquet.
     Prep(commands::prep::PrepArgs),
+    /// The parts of a sharded prep (`prep --shard I/N`, N outputs) → one prep output.
+    Merge(commands::merge::MergeArgs),
     /// Geodesic correspondence embedding of the hand template → hand_embedding.parquet.
     Embed(commands::embed::EmbedArgs),
     /// SQL over a prepared dataset: tables frames, sequences, objects, hand_embedding,
@@ -84,12 +86,14 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Inspect(args) => commands::inspect::run(args),
         Command::Prep(args) => commands::prep::run(args),
         Command::Embed(args) => commands::embed::run(args),
+        Command::Merge(args) => commands::merge::run(args),
         #[cfg(feature = "sql")]
         Command::Sql(args) => commands::sql::run(args),
         #[cfg(feature = "sql")]
         Command::Stats(args) => commands::stats::run(args),
         Command::Train { stage: TrainStage::Stage1(args) } => commands::train::run(1, args),
         Command::Train { stage: TrainStage::Stage2(args) } => commands::train::run(2, args),
+        Command::Train { stage: TrainStage::Metrics(args) } => commands::train::metrics(args),
         Command::Sample(args) => commands::sample::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::View(args) => commands::view::run(args),

@@ -2,13 +2,12 @@
 //! facts the sample script recorded, byte-identical reruns, resume after a kill, and bad
 //! input with and without --keep-going.
 
+mod common;
+
+use common::{copy_dir, replicated, repo, sample_root};
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
 
 fn manidext() -> Command {
     Command::new(env!("CARGO_BIN_EXE_manidext"))
@@ -69,10 +68,6 @@ fn snapshot(out: &Path) -> Vec<(String, String)> {
     }
     files.sort();
     files
-}
-
-fn sample_root() -> PathBuf {
-    repo().join("data/sample/arctic_data/data")
 }
 
 #[test]
@@ -186,32 +181,6 @@ fn output_is_byte_identical_across_runs_and_thread_counts() {
     assert_eq!(manifest(&dir.join("a"))["shards"], manifest(&dir.join("b"))["shards"]);
 }
 
-/// The sample replicated `copies` times under new sequence names (symlinks).
-fn replicated(dir: &Path, copies: usize) -> PathBuf {
-    let root = dir.join("arctic");
-    std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta"))
-        .or_else(|_| {
-            std::fs::create_dir_all(&root)?;
-            std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta"))
-        })
-        .unwrap();
-    for subject in ["s01", "s10"] {
-        let target = root.join("raw_seqs").join(subject);
-        std::fs::create_dir_all(&target).unwrap();
-        for entry in std::fs::read_dir(sample_root().join("raw_seqs").join(subject)).unwrap() {
-            let path = entry.unwrap().path();
-            let name = path.file_name().unwrap().to_str().unwrap().to_owned();
-            let (stem, rest) = name.split_once('.').unwrap();
-            let (base, number) = stem.rsplit_once('_').unwrap();
-            for k in 0..copies {
-                let n: usize = number.parse::<usize>().unwrap() + 10 * k;
-                std::os::unix::fs::symlink(&path, target.join(format!("{base}_{n:02}.{rest}"))).unwrap();
-            }
-        }
-    }
-    root
-}
-
 #[test]
 fn resume_after_a_kill_gives_the_uninterrupted_output() {
     let dir = temp("resume");
@@ -278,24 +247,14 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
     std::fs::remove_file(&last).unwrap();
     std::os::unix::fs::symlink(&target, &last).unwrap();
     assert!(!killed.join("manifest.json").exists(), "no manifest after a kill");
+    // what a kill inside an atomic write leaves (whether this one did depends on timing)
+    std::fs::write(killed.join("..prep-journal.json.4242-7.partial"), b"{\"shards\"").unwrap();
+    std::fs::write(killed.join(".sequences.parquet.4242-8.partial"), b"PAR1").unwrap();
     let out =
         run(&["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap(), "--resume"]);
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stdout).contains("resumed with"), "resume kept the finished shards");
     assert_eq!(snapshot(&killed), snapshot(&whole));
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let target = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &target);
-        } else {
-            std::fs::copy(&p, &target).unwrap();
-        }
-    }
 }
 
 #[test]

@@ -83,6 +83,21 @@ fn stage1_trains_from_a_prep_output_with_the_same_losses_at_one_and_two_threads(
     }
     assert_eq!(tables[0].lines().filter(|l| !l.is_empty()).count(), 5, "a header and four steps: {}", tables[0]);
     assert_eq!(tables[0], tables[1]);
+    // `train metrics` (no DataFusion) prints the values DataFusion reads from metrics.parquet
+    let printed = manidext(&["train", "metrics", "--run", dir.join("run-1").to_str().unwrap()], "2");
+    assert!(printed.status.success());
+    let printed = String::from_utf8(printed.stdout).unwrap();
+    let header: Vec<&str> = printed.lines().next().unwrap().split(',').collect();
+    let columns = ["step", "loss", "loss_contact", "loss_embedding", "validation_loss", "gradient_norm"];
+    let at: Vec<usize> = columns.iter().map(|c| header.iter().position(|h| h == c).expect(c)).collect();
+    let parse = |line: &str, picks: &[usize]| -> Vec<Option<u32>> {
+        let cells: Vec<&str> = line.split(',').collect();
+        picks.iter().map(|&i| cells[i].parse::<f32>().ok().map(f32::to_bits)).collect()
+    };
+    let ours: Vec<_> = printed.lines().skip(1).map(|l| parse(l, &at)).collect();
+    let theirs: Vec<_> =
+        tables[0].lines().skip(1).filter(|l| !l.is_empty()).map(|l| parse(l, &[0, 1, 2, 3, 4, 5])).collect();
+    assert_eq!(ours, theirs, "train metrics:\n{printed}\nsql:\n{}", tables[0]);
     // the same weights are the same bytes in every process (burn's metadata map and random
     // parameter ids are kept out of model.safetensors), so its sha256 names the weights
     let weights = |threads: &str| {

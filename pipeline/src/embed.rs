@@ -474,7 +474,6 @@ pub fn write_parquet(
     use schemas::hand_embedding as table;
     use std::sync::Arc;
 
-    let io = |e: std::io::Error| crate::formats::Error::Io { path: path.to_owned(), error: e };
     let bad = |e: String| crate::formats::Error::malformed("parquet", e);
     let schema = Arc::new(table::schema(embedding.dim));
     let vertices: ArrayRef = Arc::new(UInt32Array::from_iter_values(0..embedding.vertices as u32));
@@ -502,16 +501,10 @@ pub fn write_parquet(
         .set_created_by(format!("manidext {}", env!("CARGO_PKG_VERSION")))
         .set_key_value_metadata(Some(metadata))
         .build();
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(io)?;
-    }
-    let temporary = path.with_extension("parquet.partial");
-    let file = std::fs::File::create(&temporary).map_err(io)?;
-    let mut writer = ArrowWriter::try_new(file, schema, Some(properties)).map_err(|e| bad(e.to_string()))?;
+    let mut writer = ArrowWriter::try_new(Vec::new(), schema, Some(properties)).map_err(|e| bad(e.to_string()))?;
     writer.write(&batch).map_err(|e| bad(e.to_string()))?;
-    let file = writer.into_inner().map_err(|e| bad(e.to_string()))?;
-    file.sync_all().map_err(io)?;
-    std::fs::rename(&temporary, path).map_err(io)?;
+    let bytes = writer.into_inner().map_err(|e| bad(e.to_string()))?;
+    crate::store::write_atomic(path, &bytes)?;
     Ok(hash)
 }
 
@@ -547,7 +540,7 @@ pub fn read_parquet(path: &std::path::Path) -> Result<Stored, crate::formats::Er
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     use schemas::hand_embedding as table;
     let bad = |m: String| crate::formats::Error::malformed("hand_embedding", m).in_file(path);
-    let file = std::fs::File::open(path).map_err(|error| crate::formats::Error::Io { path: path.to_owned(), error })?;
+    let file = crate::store::read(path)?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(e.to_string()))?;
     let kv: std::collections::HashMap<String, String> = builder
         .metadata()

@@ -19,3 +19,4 @@ pub mod prep;
 #[cfg(feature = "sql")]
 pub mod query;
 pub mod stages;
+pub mod store;

@@ -28,19 +28,23 @@ pub(crate) enum EvalFormat {
 
 pub(crate) fn run(args: EvalArgs) -> Result<ExitCode> {
     use train::eval::{EvalOptions, category_table, evaluate, summarise, summarise_categories, table, write_scores};
-    let manifest = train::sample::generated::GeneratedManifest::read(&args.generated)?;
-    let data_dir = args.data.clone().unwrap_or_else(|| manifest.data.dir.clone());
+    // a generated folder in a bucket: read from a local copy; eval.parquet goes back
+    let output = super::Output::open(&args.generated, false, &[])?;
+    let generated = output.local.clone();
+    let manifest = train::sample::generated::GeneratedManifest::read(&generated)?;
+    let data_dir = super::location(&args.data.clone().unwrap_or_else(|| manifest.data.dir.clone()))?;
     let data = train::data::PrepData::open(&data_dir)?;
     let device = train::learn::device::open("flex").map_err(anyhow::Error::msg)?;
     let options = EvalOptions { hand_model: args.hand_model.clone(), ..EvalOptions::default() };
     let started = Instant::now();
-    let (manifest, rows) = evaluate(&args.generated, &data, &device, &options, &mut |k, n, id| {
+    let (manifest, rows) = evaluate(&generated, &data, &device, &options, &mut |k, n, id| {
         if k < n {
             eprintln!("eval: [{}/{n}] {id}", k + 1);
         }
     })?;
-    let path = args.generated.join("eval.parquet");
+    let path = generated.join("eval.parquet");
     write_scores(&path, &rows)?;
+    output.sync()?;
     let summary = summarise(&rows);
     let categories = summarise_categories(&rows, &options.physics_datasets);
     match args.format {

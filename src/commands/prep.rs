@@ -16,10 +16,11 @@ pub(crate) struct PrepArgs {
     /// Only this dataset of the config.
     #[arg(long)]
     dataset: Option<String>,
-    /// Replace the dataset's root folder (with --dataset, or when the config has one dataset).
+    /// Replace the dataset's root folder (with --dataset, or when the config has one
+    /// dataset). An s3:// prefix is mirrored into the local cache first (MANIDEXT_CACHE).
     #[arg(long)]
     input: Option<PathBuf>,
-    /// Folder with MANO_RIGHT / MANO_LEFT.
+    /// Folder with MANO_RIGHT / MANO_LEFT (s3:// is mirrored into the local cache first).
     #[arg(long)]
     hand_model: Option<PathBuf>,
     /// Apply the left-hand shapedirs fix (negated x; config key left_shapedirs_fix). Off by
@@ -37,7 +38,7 @@ pub(crate) struct PrepArgs {
     /// or world (Tab. 3's World Coord; config key frame).
     #[arg(long)]
     frame: Option<String>,
-    /// Output folder.
+    /// Output folder, file:// or s3://bucket/prefix (default: the config's `out`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Worker threads (0: all cores).
@@ -97,6 +98,25 @@ pub(crate) fn run(args: PrepArgs) -> Result<ExitCode> {
     }
     if let Some(o) = args.out {
         config.out = o;
+    }
+    config.out = super::location(&config.out)?;
+    // raw inputs in a bucket: mirrored into the local cache, read from there (the
+    // dataset readers open files by path)
+    let mirror = |p: &std::path::Path| -> Result<PathBuf> {
+        let p = super::location(p)?;
+        if !pipeline::store::is_remote(&p) {
+            return Ok(p);
+        }
+        let (local, fetched) = pipeline::store::mirror(&p)?;
+        eprintln!("prep: {} mirrored to {} ({fetched} objects fetched)", p.display(), local.display());
+        Ok(local)
+    };
+    for d in &mut config.datasets {
+        d.root = mirror(&d.root)?;
+    }
+    config.hand_model = mirror(&config.hand_model)?;
+    if let Some(e) = &config.embedding {
+        config.embedding = Some(super::location(e)?);
     }
     if let Some(j) = args.jobs {
         config.jobs = j;

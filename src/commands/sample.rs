@@ -47,7 +47,13 @@ pub(crate) struct SampleArgs {
 
 pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
     use train::sample::{SampleOptions, SampleProgress, Sampler, SequenceInput};
-    let data = train::data::PrepData::open(&args.data)?;
+    let data = train::data::PrepData::open(&super::location(&args.data)?)?;
+    // folders in a bucket: worked on through local copies (the runs only read); the
+    // generated folder goes back into the bucket at the end, generated.json last
+    let stage1 = super::Output::open(&args.stage1, false, &[])?.local;
+    let stage2 = super::Output::open(&args.stage2, false, &[])?.local;
+    let output = super::Output::open(&args.out, false, &["generated.json"])?;
+    let out = output.local.clone();
     let device = train::learn::device::open(&args.device).map_err(anyhow::Error::msg)?.autodiff();
     let options = SampleOptions {
         steps: args.steps,
@@ -56,7 +62,7 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
         overlap: args.overlap,
         gt_contact: args.gt_contact,
     };
-    let sampler = Sampler::open(&args.stage1, &args.stage2, &data, &device, options)?;
+    let sampler = Sampler::open(&stage1, &stage2, &data, &device, options)?;
     let inputs: Vec<SequenceInput> = if args.trajectory.is_empty() {
         train::sample::choose(&data, &args.sequence, &args.split)?
             .into_iter()
@@ -92,7 +98,7 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
         r2.steps,
         if args.gt_contact { "; stage 2 from the ground truth's maps" } else { "" }
     );
-    let manifest = train::sample::generate(&sampler, &data, &inputs, &args.out, &mut |event| match event {
+    let manifest = train::sample::generate(&sampler, &data, &inputs, &out, &mut |event| match event {
         SampleProgress::Sequence { index, total, id, frames, kept, seconds } => {
             if kept {
                 eprintln!("sample: [{}/{total}] {id}: kept (already generated)", index + 1);
@@ -109,6 +115,7 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
             }
         }
     })?;
+    output.sync()?;
     let [f1, f2, all] = manifest.speed.fps();
     if manifest.speed.frames > 0 {
         outln!(

@@ -36,7 +36,7 @@ pub(crate) struct SqlArgs {
 /// The prep output to query: `--data`, else the embedded sample's default output.
 pub(crate) fn open_data(data: Option<PathBuf>, threads: usize) -> Result<pipeline::query::Dataset> {
     let dir = match data {
-        Some(d) => d,
+        Some(d) => super::location(&d)?,
         None => {
             let default = PathBuf::from("out/sample");
             if !default.join("manifest.json").is_file() {

@@ -57,15 +57,20 @@ fn parse_size(text: &str) -> std::result::Result<(u32, u32), String> {
 
 pub(crate) fn run(args: ViewArgs) -> Result<ExitCode> {
     use train::view::{Frame, ViewOptions, default_output, load_scene, write_mcap};
-    let data_dir = match (&args.data, &args.generated) {
+    // a generated folder in a bucket: read from a local copy
+    let generated = match &args.generated {
+        Some(g) => Some(super::Output::open(g, false, &[])?.local),
+        None => None,
+    };
+    let data_dir = match (&args.data, &generated) {
         (Some(d), _) => d.clone(),
         (None, Some(g)) => train::sample::generated::GeneratedManifest::read(g)?.data.dir,
         (None, None) => PathBuf::from("out/sample"),
     };
-    let data = train::data::PrepData::open(&data_dir)?;
+    let data = train::data::PrepData::open(&super::location(&data_dir)?)?;
     let options = ViewOptions {
         sequence: args.sequence.clone(),
-        generated: args.generated.clone(),
+        generated: generated.clone(),
         sample: args.sample,
         frames: args.frames,
         hand_model: args.hand_model.clone(),

@@ -324,6 +324,28 @@ fn the_losses_are_taken_in_natural_units() {
         "{} against {entropy}",
         scalar(&loss.contact)
     );
+    // the training loss (the output in column blocks, E back to natural units per
+    // coordinate on the points in contact only) is the loss of the whole output
+    let model = train::learn::model::DenoiserConfig::new(width, stage1::CONDITION)
+        .with_latent(16)
+        .with_layers(1)
+        .with_heads(2)
+        .with_feed_forward(32)
+        .init(&device)
+        .unwrap();
+    let schedule = Schedule::cosine(1000);
+    let t = [17, 400];
+    let noise = noise(0, 9, [b, l, width], &device);
+    let trained = stage1::training_loss(&model, &first, &batch, &schedule, &t, noise.clone(), &[1], &weights);
+    let frame_mask = batch.valid.clone().float().reshape([b, l, 1]);
+    let x_t = schedule.q_sample(first.diffused(batch.x0.clone()), &t, noise) * frame_mask;
+    let condition = first.network_condition(batch.condition.clone());
+    let whole = model.forward(x_t, &schedule.timesteps_of(&t), condition, batch.valid.clone());
+    let want = first.output_loss(whole, &batch, &weights);
+    for (got, want) in [(&trained.contact, &want.contact), (&trained.embedding, &want.embedding)] {
+        let (got, want) = (scalar(got), scalar(want));
+        assert!(want > 1e-3 && (got - want).abs() < 1e-5 * want, "{got} against {want}");
+    }
 }
 
 /// Standard normal noise of `shape`, a function of (step, purpose).

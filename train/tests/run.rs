@@ -83,7 +83,13 @@ fn runs_are_reproducible_and_a_resumed_run_equals_the_uninterrupted_one() {
     let parts = temp("parts");
     train(TrainConfig { steps: 8, ..tiny() }, &parts, false).unwrap();
     assert_eq!(losses(&parts), reference[..8]);
+    // what a kill inside an atomic write leaves beside run.json and the metrics
+    let leftovers = [parts.join(".metrics.parquet.4242-1.partial"), parts.join(".run.json.4242-2.partial")];
+    for leftover in &leftovers {
+        std::fs::write(leftover, b"half").unwrap();
+    }
     let resumed = train(tiny(), &parts, true).unwrap();
+    assert!(leftovers.iter().all(|l| !l.exists()), "the resume removed the temporaries");
     assert_eq!((resumed.first_step, resumed.last_step), (8, 12));
     assert_eq!(losses(&parts), reference, "resumed = uninterrupted, from step 8 on");
     // the checkpoints: the last two and the best by validation loss

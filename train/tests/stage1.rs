@@ -193,7 +193,7 @@ fn a_tiny_model_overfits_one_sequence() {
         let mut rng = data::counter_rng(&[3, step]);
         let t: Vec<usize> = (0..b).map(|_| data::uniform(&mut rng, DIFFUSION_STEPS - 1)).collect();
         let noise = Tensor::<3>::random([b, l, width], Distribution::Normal(0.0, 1.0), &device);
-        let loss = stage1::training_loss(&model, &stage, &batch, &schedule, &t, noise, &weights);
+        let loss = stage1::training_loss(&model, &stage, &batch, &schedule, &t, noise, &[3, step], &weights);
         losses.push(scalar(loss.total.clone()));
         let grads = GradientsParams::from_grads(loss.total.backward(), &model);
         model = optimizer.step(2e-3, model, grads);

@@ -147,7 +147,10 @@ impl PrepConfig {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
         let mut config: PrepConfig = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
         let base = path.parent().unwrap_or(Path::new("."));
-        let resolve = |p: &Path| if p.is_absolute() { p.to_owned() } else { base.join(p) };
+        let resolve = |p: &Path| {
+            let p = crate::store::location(p).unwrap_or_else(|_| p.to_owned());
+            if p.is_absolute() || crate::store::is_remote(&p) { p } else { base.join(p) }
+        };
         config.hand_model = resolve(&config.hand_model);
         config.embedding = config.embedding.as_deref().map(resolve);
         for d in &mut config.datasets {

@@ -15,6 +15,7 @@ use crate::hand::{HandModels, LoadOptions};
 use crate::stages::bps::Basis;
 use crate::stages::labels;
 use crate::stages::object::ObjectModel;
+use crate::store;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -85,6 +86,44 @@ pub struct Manifest {
     pub skipped: Vec<Skipped>,
     /// Findings worth a user's attention (articulation that is not one hinge, ...).
     pub notes: Vec<String>,
+    /// Every sequence the sources list (before `--shard`): a merge checks its parts
+    /// against it. None in outputs made before the key existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planned: Option<Planned>,
+    /// For the output of `manidext merge`: the parts it was merged from.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub merged_from: Vec<MergedPart>,
+}
+
+/// The sequences a prep's sources list, whatever `--shard` selects of them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Planned {
+    pub sequences: usize,
+    /// SHA-256 of the sorted ids, each followed by a newline.
+    pub ids_sha256: String,
+}
+
+impl Planned {
+    pub fn of<'a>(ids: impl Iterator<Item = &'a str>) -> Planned {
+        let mut ids: Vec<&str> = ids.collect();
+        ids.sort_unstable();
+        let mut h = Sha256::new();
+        for id in &ids {
+            h.update(id.as_bytes());
+            h.update(b"\n");
+        }
+        Planned { sequences: ids.len(), ids_sha256: crate::embed::hex(&h.finalize()) }
+    }
+}
+
+/// One part of a merged output, as its manifest records it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MergedPart {
+    /// The part's folder or `s3://` prefix when it was merged.
+    pub path: String,
+    pub shard_of: String,
+    /// sha256 of the part's `manifest.json`.
+    pub manifest_sha256: String,
 }
 
 /// What happened, for the summary.
@@ -150,7 +189,7 @@ fn embedding_for(config: &PrepConfig, hands: &HandModels, out: &Path, note: &mut
         Correspondence::Parts => embed::parts(&template.weights),
         Correspondence::Vertex => embed::vertex_coordinates(&template.v_template),
         Correspondence::Geodesic => {
-            if cached.is_file() {
+            if store::is_file(&cached)? {
                 let stored = embed::read_parquet(&cached)?;
                 if stored.template_hash == model_hash
                     && stored.embedding.vertices == template.num_vertices()
@@ -378,6 +417,7 @@ struct Plan {
     hand_model_hash: String,
     /// Config settings and hand model together (`PrepConfig::output_hash`).
     output_hash: String,
+    planned: Planned,
 }
 
 /// Loads the hand models, opens and lists every source, checks the ids are unique.
@@ -388,12 +428,14 @@ fn plan(config: &PrepConfig, options: &RunOptions) -> Result<Plan> {
     let mut sources = Vec::new();
     let mut bases = Vec::new();
     let mut work = Vec::new();
+    let mut all_ids = Vec::new();
     for (d, dataset) in config.datasets.iter().enumerate() {
         if config.datasets[..d].iter().any(|o| o.name == dataset.name) {
             return Err(Error::malformed("config", format!("dataset {:?} is listed twice", dataset.name)));
         }
         let source = Source::open(dataset)?;
         for (index, s) in source.sequences().iter().enumerate() {
+            all_ids.push(s.id.clone());
             if options.shard.is_none_or(|(i, n)| id_hash(&s.id) % n == i) {
                 work.push(Work { dataset: d, index, info: s.clone() });
             }
@@ -408,7 +450,8 @@ fn plan(config: &PrepConfig, options: &RunOptions) -> Result<Plan> {
     }
     let bps_hashes = config.datasets.iter().zip(&bases).map(|(d, b)| (d.name.clone(), b.hash())).collect();
     let output_hash = config.output_hash(&hand_model_hash);
-    Ok(Plan { hands, sources, bases, work, bps_hashes, hand_model_hash, output_hash })
+    let planned = Planned::of(all_ids.iter().map(String::as_str));
+    Ok(Plan { hands, sources, bases, work, bps_hashes, hand_model_hash, output_hash, planned })
 }
 
 /// Runs prep. Returns the summary; the error of the first bad sequence unless
@@ -417,10 +460,16 @@ pub fn run(config: &PrepConfig, options: &RunOptions, progress: &mut dyn FnMut(P
     let started = Instant::now();
     let plan = plan(config, options)?;
     let out = config.out.clone();
-    std::fs::create_dir_all(&out).map_err(io(&out))?;
+    if !store::is_remote(&out) {
+        std::fs::create_dir_all(&out).map_err(io(&out))?;
+    }
     let embedding = embedding_for(config, &plan.hands, &out, &mut |m| progress(Progress::Note(m)))?;
+    // the shards are about to change: a reader must not pair an earlier run's manifest
+    // with this run's shards (the manifest comes back last, when everything is in place)
+    store::remove(&out.join(MANIFEST))?;
+    let staging = store::Staging::for_output(&out)?;
     let mut journal = resume_journal(&plan, &out, options, &mut |m| progress(Progress::Note(m)))?;
-    let mut summary = process_sequences(config, options, &plan, &embedding, &mut journal, progress)?;
+    let mut summary = process_sequences(config, options, &plan, &embedding, &mut journal, &staging.dir, progress)?;
     // shards of an earlier run that this one did not write (another dataset selection,
     // fewer sequences) would otherwise be read as part of the output
     let written: BTreeSet<&str> = journal.shards.iter().map(|s| s.path.as_str()).collect();
@@ -450,8 +499,8 @@ fn resume_journal(plan: &Plan, out: &Path, options: &RunOptions, note: &mut dyn 
         ..Journal::default()
     };
     let journal_path = out.join(JOURNAL);
-    if options.resume && journal_path.is_file() {
-        let text = std::fs::read(&journal_path).map_err(io(&journal_path))?;
+    let text = if options.resume { store::read_if_exists(&journal_path)? } else { None };
+    if let Some(text) = text {
         let old: Journal = serde_json::from_slice(&text)
             .map_err(|e| Error::malformed("journal", e.to_string()).in_file(&journal_path))?;
         if old.hand_model_hash != plan.hand_model_hash {
@@ -467,8 +516,12 @@ fn resume_journal(plan: &Plan, out: &Path, options: &RunOptions, note: &mut dyn 
             keep_verified(old, &mut journal, out)?;
         }
     }
-    // leftovers of a crashed run are never taken for output
-    remove_partials(&out.join("frames"))?;
+    // leftovers of a crashed run are never taken for output (an object store has none:
+    // its objects are put whole)
+    if !store::is_remote(out) {
+        remove_partials(&out.join("frames"))?;
+        store::remove_temporaries(out)?;
+    }
     Ok(journal)
 }
 
@@ -480,7 +533,7 @@ fn keep_verified(old: Journal, journal: &mut Journal, out: &Path) -> Result<()> 
     for shard in old.shards {
         let stream = shard.path.rsplit_once('/').map_or(String::new(), |(dir, _)| dir.to_owned());
         let path = out.join(&shard.path);
-        if !broken.contains(&stream) && path.is_file() && sha256_file(&path)? == shard.sha256 {
+        if !broken.contains(&stream) && store::is_file(&path)? && sha256_file(&path)? == shard.sha256 {
             journal.sequences.extend(old.sequences.iter().filter(|s| s.location.shard == shard.path).cloned());
             journal.shards.push(shard);
         } else {
@@ -503,6 +556,7 @@ fn process_sequences(
     plan: &Plan,
     embedding: &Embedding,
     journal: &mut Journal,
+    staging: &Path,
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<Summary> {
     let out = &config.out;
@@ -542,7 +596,7 @@ fn process_sequences(
     ];
     let target = (config.shard_target_mb * 1024.0 * 1024.0) as u64;
     let row_group = ((config.row_group_mb * 1024.0 * 1024.0) as usize).max(1);
-    let mut sink = Sink::new(out, target.max(1), row_group, metadata, next_index);
+    let mut sink = Sink::new(out, staging, target.max(1), row_group, metadata, next_index);
     let threads =
         if config.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { config.jobs };
     let pool = rayon::ThreadPoolBuilder::new()
@@ -798,6 +852,8 @@ fn write_manifest(
         shards,
         skipped,
         notes: tables.notes,
+        planned: Some(plan.planned.clone()),
+        merged_from: Vec::new(),
     };
     write_atomic(&out.join(MANIFEST), &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))?;
     Ok(manifest)
@@ -819,31 +875,31 @@ fn input_files(files: &[PathBuf]) -> Result<Vec<InputFile>> {
 
 /// Deletes `frames/dataset=*/split=*/part-*.parquet` files that are not in `keep`
 /// (paths relative to `out`), and the folders left empty.
-fn remove_stale_shards(out: &Path, keep: &BTreeSet<&str>) -> Result<()> {
+pub(super) fn remove_stale_shards(out: &Path, keep: &BTreeSet<&str>) -> Result<()> {
     let frames = out.join("frames");
-    if !frames.is_dir() {
-        return Ok(());
-    }
-    let list = |d: &Path| -> Result<Vec<PathBuf>> {
-        let mut v = Vec::new();
-        for e in std::fs::read_dir(d).map_err(io(d))? {
-            v.push(e.map_err(io(d))?.path());
+    for rel in store::list_files(&frames)? {
+        let parts: Vec<&str> = rel.split('/').collect();
+        let &[dataset, split, name] = parts.as_slice() else { continue };
+        let full = format!("frames/{rel}");
+        if dataset.starts_with("dataset=")
+            && split.starts_with("split=")
+            && name.starts_with("part-")
+            && name.ends_with(".parquet")
+            && !keep.contains(full.as_str())
+        {
+            store::remove(&frames.join(&rel))?;
         }
-        Ok(v)
-    };
-    let name = |p: &Path| p.file_name().and_then(|n| n.to_str()).unwrap_or("").to_owned();
-    for dataset in list(&frames)?.into_iter().filter(|p| p.is_dir() && name(p).starts_with("dataset=")) {
-        for split in list(&dataset)?.into_iter().filter(|p| p.is_dir() && name(p).starts_with("split=")) {
-            for file in list(&split)? {
-                let n = name(&file);
-                let rel = format!("frames/{}/{}/{n}", name(&dataset), name(&split));
-                if n.starts_with("part-") && n.ends_with(".parquet") && !keep.contains(rel.as_str()) {
-                    std::fs::remove_file(&file).map_err(io(&file))?;
+    }
+    if !store::is_remote(out) && frames.is_dir() {
+        // folders left empty (an object store has no folders)
+        for dataset in std::fs::read_dir(&frames).map_err(io(&frames))?.flatten() {
+            if let Ok(splits) = std::fs::read_dir(dataset.path()) {
+                for split in splits.flatten() {
+                    let _ = std::fs::remove_dir(split.path()); // only when empty
                 }
             }
-            let _ = std::fs::remove_dir(&split); // only when empty
+            let _ = std::fs::remove_dir(dataset.path());
         }
-        let _ = std::fs::remove_dir(&dataset);
     }
     Ok(())
 }

@@ -44,32 +44,15 @@ fn parquet_err(e: parquet::errors::ParquetError) -> Error {
     Error::malformed("parquet", e.to_string())
 }
 
-/// SHA-256 of a file, hex.
+/// SHA-256 of a file or object, hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
-    use std::io::Read;
-    let mut file = File::open(path).map_err(io(path))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 16];
-    loop {
-        let n = file.read(&mut buf).map_err(io(path))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    crate::store::sha256(path)
 }
 
-/// Writes `bytes` to `path` atomically (temporary file, fsync, rename).
+/// Writes `bytes` to `path` atomically (a local temporary file, fsync and rename; or one
+/// object-store PUT).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(io(dir))?;
-    }
-    let temp = path.with_extension("partial");
-    let mut f = File::create(&temp).map_err(io(&temp))?;
-    f.write_all(bytes).map_err(io(&temp))?;
-    f.sync_all().map_err(io(&temp))?;
-    std::fs::rename(&temp, path).map_err(io(path))
+    crate::store::write_atomic(path, bytes)
 }
 
 /// The writer settings of every frames shard: zstd, float lists BYTE_STREAM_SPLIT without
@@ -126,15 +109,16 @@ struct OpenShard {
     group_bytes: usize,
 }
 
-/// Finishes a shard: footer, fsync, then the rename that makes it visible.
+/// Finishes a shard: footer, fsync, then the rename (or, for an object store, the upload)
+/// that makes it visible.
 fn close_shard(out: &Path, shard: OpenShard) -> Result<ShardRecord> {
     let HashingFile { file, hash } = shard.writer.into_inner().map_err(parquet_err)?;
     file.sync_all().map_err(io(&shard.temp))?;
     drop(file);
     let path = out.join(&shard.relative);
-    std::fs::rename(&shard.temp, &path).map_err(io(&path))?;
+    let bytes = crate::store::publish(&shard.temp, &path)?;
     Ok(ShardRecord {
-        bytes: std::fs::metadata(&path).map_err(io(&path))?.len(),
+        bytes,
         sha256: hash.finalize().iter().map(|b| format!("{b:02x}")).collect(),
         path: shard.relative,
         rows: shard.rows,
@@ -145,6 +129,9 @@ fn close_shard(out: &Path, shard: OpenShard) -> Result<ShardRecord> {
 /// The shard writer of one prep run.
 pub struct Sink {
     out: PathBuf,
+    /// Where the shards are written until they are complete: `out` itself for a local
+    /// output, a local folder for an object store.
+    staging: PathBuf,
     target_bytes: u64,
     row_group_bytes: usize,
     metadata: Vec<(String, String)>,
@@ -154,9 +141,11 @@ pub struct Sink {
 }
 
 impl Sink {
-    /// `next_index`: shard numbers already used per (dataset, split) (resume).
+    /// `next_index`: shard numbers already used per (dataset, split) (resume); `staging`:
+    /// the local folder of the unfinished shards (`out` when it is local).
     pub fn new(
         out: &Path,
+        staging: &Path,
         target_bytes: u64,
         row_group_bytes: usize,
         metadata: Vec<(String, String)>,
@@ -164,6 +153,7 @@ impl Sink {
     ) -> Sink {
         Sink {
             out: out.to_owned(),
+            staging: staging.to_owned(),
             target_bytes,
             row_group_bytes,
             metadata,
@@ -187,10 +177,9 @@ impl Sink {
             let index = self.next_index.entry(key.clone()).or_insert(0);
             let relative = format!("frames/dataset={dataset}/split={split}/part-{index:05}.parquet");
             *index += 1;
-            let path = self.out.join(&relative);
-            let dir = path.parent().expect("shard has a folder");
+            let temp = self.staging.join(&relative).with_extension("parquet.partial");
+            let dir = temp.parent().expect("shard has a folder");
             std::fs::create_dir_all(dir).map_err(io(dir))?;
-            let temp = path.with_extension("parquet.partial");
             let file = HashingFile { file: File::create(&temp).map_err(io(&temp))?, hash: Sha256::new() };
             let props = frames_properties(&self.metadata);
             let writer = ArrowWriter::try_new(file, Arc::new(schemas::tables::frames::schema()), Some(props))

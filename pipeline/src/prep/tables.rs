@@ -19,7 +19,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-fn write(path: &Path, batch: RecordBatch) -> Result<()> {
+/// Writes one table's batch (zstd), atomically.
+pub(crate) fn write_table(path: &Path, batch: RecordBatch) -> Result<()> {
     let props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("level")))
         .set_created_by(format!("manidext {}", env!("CARGO_PKG_VERSION")))
@@ -179,7 +180,7 @@ pub fn write_sequences(path: &Path, rows: &[SequenceRecord]) -> Result<()> {
     ];
     let batch = RecordBatch::try_new(Arc::new(schemas::tables::sequences::schema()), columns)
         .map_err(|e| Error::malformed("sequences", e.to_string()))?;
-    write(path, batch)
+    write_table(path, batch)
 }
 
 pub fn write_objects(path: &Path, objects: &BTreeMap<(String, String), Arc<ObjectModel>>) -> Result<()> {
@@ -224,7 +225,7 @@ pub fn write_objects(path: &Path, objects: &BTreeMap<(String, String), Arc<Objec
     ];
     let batch = RecordBatch::try_new(Arc::new(schemas::tables::objects::schema()), columns)
         .map_err(|e| Error::malformed("objects", e.to_string()))?;
-    write(path, batch)
+    write_table(path, batch)
 }
 
 /// A personalised hand template as `hand_templates.parquet` stores it.
@@ -288,7 +289,7 @@ pub fn write_hand_templates(path: &Path, templates: &BTreeMap<String, HandTempla
     ];
     let batch = RecordBatch::try_new(Arc::new(schemas::tables::hand_templates::schema()), columns)
         .map_err(|e| Error::malformed("hand_templates", e.to_string()))?;
-    write(path, batch)
+    write_table(path, batch)
 }
 
 pub fn write_bps(path: &Path, bases: &[(String, Basis)]) -> Result<()> {
@@ -305,5 +306,5 @@ pub fn write_bps(path: &Path, bases: &[(String, Basis)]) -> Result<()> {
     ];
     let batch = RecordBatch::try_new(Arc::new(schemas::tables::bps_basis::schema()), columns)
         .map_err(|e| Error::malformed("bps_basis", e.to_string()))?;
-    write(path, batch)
+    write_table(path, batch)
 }

@@ -71,11 +71,69 @@ impl Decoded {
     }
 }
 
-/// Reads the projected `columns` of one sequence's rows.
+/// Reads the projected `columns` of one sequence's rows: from a local shard through the
+/// file, from an object store by range requests (the footer, then the projected column
+/// chunks of the sequence's row group, coalesced).
 pub fn decode_sequence(entry: &SequenceEntry, columns: &[&str]) -> Result<Decoded> {
     let path = &entry.shard;
+    if pipeline::store::is_remote(path) {
+        let (remote, metadata) = remote_shard(path)?;
+        if let Some(group) = metadata.metadata().row_groups().get(entry.row_group) {
+            let names = wanted_columns(columns);
+            let ranges: Vec<std::ops::Range<u64>> = group
+                .columns()
+                .iter()
+                .filter(|c| names.contains(&c.column_path().parts()[0].as_str()))
+                .map(|c| {
+                    let (start, length) = c.byte_range();
+                    start..start + length
+                })
+                .collect();
+            remote.prefetch(&ranges).map_err(super::store_error(path))?;
+        }
+        return decode_from(ParquetRecordBatchReaderBuilder::new_with_metadata(remote, metadata), entry, columns);
+    }
     let file = std::fs::File::open(path).map_err(|source| DataError::Io { path: path.clone(), source })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(path, e.to_string()))?;
+    decode_from(builder, entry, columns)
+}
+
+/// A shard in an object store and its metadata: the footer is read once per shard and
+/// process (a HEAD and one tail request), after which a sequence's columns cost one
+/// coalesced range request.
+fn remote_shard(
+    path: &std::path::Path,
+) -> Result<(pipeline::store::RemoteFile, parquet::arrow::arrow_reader::ArrowReaderMetadata)> {
+    use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions};
+    use std::sync::{Mutex, OnceLock};
+    type Footers = Mutex<std::collections::HashMap<std::path::PathBuf, (u64, ArrowReaderMetadata)>>;
+    static FOOTERS: OnceLock<Footers> = OnceLock::new();
+    let footers = FOOTERS.get_or_init(Default::default);
+    let known = footers.lock().unwrap_or_else(|p| p.into_inner()).get(path).cloned();
+    if let Some((len, metadata)) = known {
+        return Ok((pipeline::store::RemoteFile::with_len(path, len).map_err(super::store_error(path))?, metadata));
+    }
+    let remote = pipeline::store::RemoteFile::open(path).map_err(super::store_error(path))?;
+    let metadata =
+        ArrowReaderMetadata::load(&remote, ArrowReaderOptions::default()).map_err(|e| bad(path, e.to_string()))?;
+    use parquet::file::reader::Length;
+    footers.lock().unwrap_or_else(|p| p.into_inner()).insert(path.to_owned(), (remote.len(), metadata.clone()));
+    Ok((remote, metadata))
+}
+
+/// The columns read for `columns`: the sequence id and frame (checked) first.
+fn wanted_columns<'a>(columns: &[&'a str]) -> Vec<&'a str> {
+    let mut wanted: Vec<&str> = vec![frames::SEQUENCE_ID, frames::FRAME];
+    wanted.extend(columns.iter().copied().filter(|c| *c != frames::SEQUENCE_ID && *c != frames::FRAME));
+    wanted
+}
+
+fn decode_from<R: parquet::file::reader::ChunkReader + 'static>(
+    builder: ParquetRecordBatchReaderBuilder<R>,
+    entry: &SequenceEntry,
+    columns: &[&str],
+) -> Result<Decoded> {
+    let path = &entry.shard;
     let metadata = builder.metadata().clone();
     if entry.row_group >= metadata.num_row_groups() {
         return Err(bad(path, format!("{}: row group {} of {}", entry.id, entry.row_group, metadata.num_row_groups())));
@@ -87,8 +145,7 @@ pub fn decode_sequence(entry: &SequenceEntry, columns: &[&str]) -> Result<Decode
             bad(path, format!("{}: rows {}.. do not lie in row group {}", entry.id, entry.first_row, entry.row_group))
         })?;
     let schema = builder.schema().clone();
-    let mut wanted: Vec<&str> = vec![frames::SEQUENCE_ID, frames::FRAME];
-    wanted.extend(columns.iter().copied().filter(|c| *c != frames::SEQUENCE_ID && *c != frames::FRAME));
+    let wanted = wanted_columns(columns);
     let mut roots = Vec::new();
     for name in &wanted {
         roots.push(schema.index_of(name).map_err(|_| bad(path, format!("no column {name}")))?);

@@ -49,6 +49,14 @@ fn bad(path: &Path, message: impl Into<String>) -> DataError {
     DataError::Bad { path: path.to_owned(), message: message.into() }
 }
 
+/// An error of `pipeline::store` (a file or an object that could not be read).
+pub(crate) fn store_error(path: &Path) -> impl Fn(pipeline::formats::Error) -> DataError + '_ {
+    move |e| match e {
+        pipeline::formats::Error::Io { path, error } => DataError::Io { path, source: error },
+        other => bad(path, other.to_string()),
+    }
+}
+
 /// What identifies the data a run trains on; stored in the run and compared on resume.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct DataIdentity {
@@ -106,8 +114,9 @@ pub struct PrepData {
     pub manifest: Manifest,
 }
 
+/// A whole small table (a local file or an object), decoded.
 fn read_batches(path: &Path) -> Result<(Vec<RecordBatch>, HashMap<String, String>)> {
-    let file = std::fs::File::open(path).map_err(|source| DataError::Io { path: path.to_owned(), source })?;
+    let file = pipeline::store::read(path).map_err(store_error(path))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(path, e.to_string()))?;
     let kv = builder
         .metadata()
@@ -132,15 +141,14 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 impl PrepData {
-    /// Opens and cross-checks a prep output directory.
+    /// Opens and cross-checks a prep output: a local folder or an `s3://` prefix
+    /// (`pipeline::store`).
     pub fn open(dir: &Path) -> Result<PrepData> {
         use sha2::{Digest, Sha256};
         let manifest_path = dir.join(MANIFEST);
-        if !manifest_path.is_file() {
+        let Some(bytes) = pipeline::store::read_if_exists(&manifest_path).map_err(store_error(&manifest_path))? else {
             return Err(bad(dir, "not a prep output (no manifest.json): run `manidext prep` first"));
-        }
-        let bytes =
-            std::fs::read(&manifest_path).map_err(|source| DataError::Io { path: manifest_path.clone(), source })?;
+        };
         let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| bad(&manifest_path, e.to_string()))?;
         if manifest.schema_version != schemas::SCHEMA_VERSION {
             return Err(bad(

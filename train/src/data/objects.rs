@@ -98,7 +98,7 @@ fn column<'a, T: 'static>(b: &'a arrow_array::RecordBatch, name: &str, path: &Pa
 /// faces name missing vertices, or whose part labels do not cover the vertices, are refused.
 pub fn read_objects(dir: &Path) -> Result<BTreeMap<(String, String), Object>> {
     let path = dir.join("objects.parquet");
-    let file = std::fs::File::open(&path).map_err(|source| DataError::Io { path: path.clone(), source })?;
+    let file = pipeline::store::read(&path).map_err(super::store_error(&path))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.build())
         .map_err(|e| bad(&path, e.to_string()))?;

@@ -12,8 +12,11 @@
 //! the layer and a uniform in (−1, 1); about 98.8% of draws end at one comparison, the rest
 //! in a wedge test or the tail beyond r = 3.4426), in f64, rounded to f32. Blocks are
 //! independent, so rayon fills them in any order and the result does not change; a GPU
-//! device gets the same noise as flex, which keeps loss curves comparable across devices
-//! (dropout still draws from each device's own generator).
+//! device gets the same noise as flex, which keeps loss curves comparable across devices.
+//!
+//! The dropout masks of a training step ([`DropoutMasks`]) come from the same kind of
+//! streams, one per dropout site of the forward pass in order: burn-nn's `Dropout` drew
+//! them through flex's ChaCha generator (about 0.5 s of a 7 s step on one thread).
 
 use crate::data::counter_rng;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -115,9 +118,100 @@ pub fn standard_normal_tensor<const D: usize>(shape: [usize; D], key: &[u64], de
     Tensor::from_data(TensorData::new(standard_normal(key, count), shape), device)
 }
 
+/// Salt of the dropout keys.
+const DROPOUT: u64 = 0x64_726f_706f_7574; // "dropout"
+
+/// The dropout masks of one forward pass: site `k` (the k-th [`DropoutMasks::apply`] of
+/// the pass) keeps each value with probability 1 − p, scaled by 1/(1 − p), from blocks of
+/// [`BLOCK`] values, block `b` drawn from `counter_rng(["dropout", key.., k, b])` (two
+/// 32-bit draws per 64-bit word, kept when at least ⌊p·2³²⌉). A pure function of the key
+/// and the order of the sites: the same masks at any thread count and on every device.
+pub struct DropoutMasks {
+    key: Vec<u64>,
+    p: f64,
+    site: std::sync::atomic::AtomicU64,
+}
+
+impl DropoutMasks {
+    /// Masks with drop probability `p` (in [0, 1)) for `key`.
+    pub fn new(key: &[u64], p: f64) -> Self {
+        assert!((0.0..1.0).contains(&p), "dropout probability {p} outside [0, 1)");
+        DropoutMasks { key: key.to_vec(), p, site: std::sync::atomic::AtomicU64::new(0) }
+    }
+
+    /// The next site's mask of `count` values: 0 (dropped) or 1/(1 − p).
+    pub fn next_mask(&self, count: usize) -> Vec<f32> {
+        let site = self.site.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let threshold = (self.p * 4_294_967_296.0).round() as u64;
+        let keep = (1.0 / (1.0 - self.p)) as f32;
+        let key = &self.key;
+        let mut out = vec![0.0f32; count];
+        out.par_chunks_mut(BLOCK).enumerate().for_each(|(b, block)| {
+            let mut words = Vec::with_capacity(key.len() + 3);
+            words.push(DROPOUT);
+            words.extend_from_slice(key);
+            words.extend([site, b as u64]);
+            let mut rng = counter_rng(&words);
+            for pair in block.chunks_mut(2) {
+                let bits = rng.next_u64();
+                for (v, half) in pair.iter_mut().zip([bits & 0xffff_ffff, bits >> 32]) {
+                    *v = if half >= threshold { keep } else { 0.0 };
+                }
+            }
+        });
+        out
+    }
+
+    /// `x` with the next site's mask of `masks` applied; `x` itself without masks.
+    pub fn apply_some<const D: usize>(masks: Option<&DropoutMasks>, x: Tensor<D>) -> Tensor<D> {
+        match masks {
+            Some(masks) => masks.apply(x),
+            None => x,
+        }
+    }
+
+    /// `x` with the next site's mask applied (`x` itself when p = 0).
+    pub fn apply<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        if self.p == 0.0 {
+            return x;
+        }
+        let shape: [usize; D] = x.dims();
+        let mask = self.next_mask(shape.iter().product());
+        let mask = Tensor::<D>::from_data(TensorData::new(mask, shape), &x.device());
+        x * mask
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dropout_masks_keep_one_minus_p_scaled_and_depend_on_key_and_site_only() {
+        let n = 2 * BLOCK + 101;
+        let masks = DropoutMasks::new(&[3, 4], 0.1);
+        let first = masks.next_mask(n);
+        let second = masks.next_mask(n);
+        assert_ne!(first, second, "each site has its own mask");
+        // another pass with the same key gives the same masks, at any thread count
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let again = DropoutMasks::new(&[3, 4], 0.1);
+        assert_eq!(one.install(|| again.next_mask(n)), first);
+        assert_eq!(one.install(|| again.next_mask(n)), second);
+        let scale = (1.0f64 / 0.9) as f32;
+        assert!(first.iter().all(|&v| v == 0.0 || v == scale));
+        // kept fraction within 5 sigma of 0.9
+        let kept = first.iter().filter(|&&v| v != 0.0).count() as f64 / n as f64;
+        let sigma = (0.9f64 * 0.1 / n as f64).sqrt();
+        assert!((kept - 0.9).abs() < 5.0 * sigma, "kept {kept}");
+        // neighbouring values are independent: P(both dropped) near p²
+        let both = first.windows(2).filter(|w| w[0] == 0.0 && w[1] == 0.0).count() as f64 / (n - 1) as f64;
+        assert!((both - 0.01).abs() < 0.002, "both dropped {both}");
+        let other = DropoutMasks::new(&[3, 5], 0.1).next_mask(n);
+        assert_ne!(other, first);
+        // p = 0 keeps everything as it is
+        assert!(DropoutMasks::new(&[1], 0.0).next_mask(10).iter().all(|&v| v == 1.0));
+    }
 
     #[test]
     fn the_noise_is_a_function_of_its_key_alone() {

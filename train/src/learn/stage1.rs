@@ -75,11 +75,13 @@ pub struct Stage1Batch {
     pub valid: Tensor<2, Bool>,
     /// C, `[B, L, 1024]`.
     pub contact: Tensor<3>,
+    /// The points in contact (used, C > 0.5) as indices into the `B·L·1024` points,
+    /// and their rows of E `[touches, d]`: the embedding term's only points.
+    pub touch_rows: Option<(Tensor<1, Int>, Tensor<2>)>,
     /// 1 on the points of valid frames and present hands, `[B, L, 1024]`, and its count.
     pub point_mask: Tensor<3>,
     pub points: f64,
-    /// `point_mask` where C > 0.5 as well, and its count.
-    pub touch_mask: Tensor<3>,
+    /// The count of the points in contact.
     pub touches: f64,
 }
 
@@ -91,7 +93,8 @@ pub struct Stage1Loss {
     pub embedding: Tensor<1>,
 }
 
-/// Stage 1's constants: the embedding E on the device.
+/// Stage 1's constants: the embedding E on the device (with a row of zeros after its 778
+/// rows: the row E_map takes where it is zero).
 #[derive(Clone, Debug)]
 pub struct Stage1 {
     embedding: Tensor<2>,
@@ -162,8 +165,10 @@ impl Stage1 {
     /// `embedding`: 778 × `dim` values, row-major (`PrepData::embedding`).
     pub fn new(embedding: &[f32], dim: usize, device: &Device) -> Stage1 {
         let vertices = embedding.len() / dim;
+        let mut padded = embedding.to_vec();
+        padded.extend(std::iter::repeat_n(0.0f32, dim));
         Stage1 {
-            embedding: Tensor::from_data(TensorData::new(embedding.to_vec(), [vertices, dim]), device),
+            embedding: Tensor::from_data(TensorData::new(padded, [vertices + 1, dim]), device),
             dim,
             frame: Frame::Object,
             norm: Normalisers::identity(target_width(dim), CONDITION, device),
@@ -206,7 +211,15 @@ impl Stage1 {
 
     /// Standardises with `stats` from now on.
     pub fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> Result<(), String> {
-        self.norm = Normalisers::new(stats, self.target_width(), CONDITION, device)?;
+        let norm = Normalisers::new(stats, self.target_width(), CONDITION, device)?;
+        // the training loss takes E back to natural units per coordinate: every point's d
+        // values must share the first point's μ and σ (the statistic specs group them so)
+        let (mean, std) = norm.target.values();
+        let periodic = |v: &[f32]| v[POINTS..].chunks(self.dim).all(|c| c == &v[POINTS..POINTS + self.dim]);
+        if !periodic(&mean) || !periodic(&std) {
+            return Err("stage 1's statistics give E_map a μ or σ per point, not per embedding coordinate".into());
+        }
+        self.norm = norm;
         Ok(())
     }
 
@@ -247,12 +260,14 @@ impl Stage1 {
     /// Tensors of a batch of loader windows (read with [`COLUMNS`]).
     pub fn batch(&self, windows: &[Window], device: &Device) -> Stage1Batch {
         let (batch, length) = (windows.len(), windows[0].valid.len());
-        let vertices = self.embedding.dims()[0] as u16;
+        let vertices = (self.embedding.dims()[0] - 1) as u16;
+        let zero_row = i64::from(vertices);
         let mut condition = Vec::with_capacity(batch * length * CONDITION);
         let mut contact = Vec::with_capacity(batch * length * POINTS);
         let mut ids = Vec::with_capacity(batch * length * POINTS);
         let mut point_mask = Vec::with_capacity(batch * length * POINTS);
-        let mut touch_mask = Vec::with_capacity(batch * length * POINTS);
+        let (mut points, mut touches) = (0usize, 0usize);
+        let (mut touch_index, mut touch_ids) = (Vec::new(), Vec::new());
         let mut valid = Vec::with_capacity(batch * length);
         for w in windows {
             let c = floats(w, frames::CONTACT);
@@ -265,35 +280,43 @@ impl Stage1 {
                     let h = q / BPS_POINTS;
                     let used = w.valid[l] && present[2 * l + h];
                     let value = c[l * POINTS + q];
+                    let touching = used && value > 0.5;
                     contact.push(if used { value } else { 0.0 });
                     point_mask.push(if used { 1.0f32 } else { 0.0 });
-                    touch_mask.push(if used && value > 0.5 { 1.0f32 } else { 0.0 });
-                    // absent hands carry 65535: any valid row, it is masked out; an id past
-                    // the embedding (a damaged shard) is clamped rather than read out of bounds
+                    points += usize::from(used);
+                    touches += usize::from(touching);
+                    if touching {
+                        touch_index.push(ids.len() as i64);
+                        touch_ids.push(i64::from(nearest[l * POINTS + q].min(vertices - 1)));
+                    }
+                    // E_map is zero where the point is not used or not in contact: the zero
+                    // row (absent hands carry 65535); an id past the embedding (a damaged
+                    // shard) is clamped rather than read out of bounds
                     let id = nearest[l * POINTS + q].min(vertices - 1);
-                    ids.push(if used { i64::from(id) } else { 0 });
+                    ids.push(if touching { i64::from(id) } else { zero_row });
                 }
             }
         }
-        let count = |m: &[f32]| m.iter().map(|&x| f64::from(x)).sum::<f64>();
-        let (points, touches) = (count(&point_mask), count(&touch_mask));
         let shape3 = |width: usize| [batch, length, width];
         let contact = Tensor::<3>::from_data(TensorData::new(contact, shape3(POINTS)), device);
         let ids = Tensor::<1, Int>::from_data(TensorData::new(ids, [batch * length * POINTS]), device);
         let point_mask = Tensor::<3>::from_data(TensorData::new(point_mask, shape3(POINTS)), device);
-        let touch_mask = Tensor::<3>::from_data(TensorData::new(touch_mask, shape3(POINTS)), device);
         let embedding_map = self.embedding.clone().select(0, ids).reshape(shape3(POINTS * self.dim));
-        // E_map only where the point is used and in contact (C > 0.5)
-        let embedding_map = embedding_map.mask_fill(self.per_coordinate(touch_mask.clone()).lower_elem(0.5), 0.0);
+        let touch_rows = (!touch_index.is_empty()).then(|| {
+            let n = touch_index.len();
+            let index = Tensor::<1, Int>::from_data(TensorData::new(touch_index, [n]), device);
+            let rows = self.embedding.clone().select(0, Tensor::from_data(TensorData::new(touch_ids, [n]), device));
+            (index, rows)
+        });
         Stage1Batch {
             x0: Tensor::cat(vec![contact.clone(), embedding_map], 2),
+            touch_rows,
             condition: Tensor::from_data(TensorData::new(condition, shape3(CONDITION)), device),
             valid: Tensor::from_data(TensorData::new(valid, [batch, length]), device),
             contact,
             point_mask,
-            points,
-            touch_mask,
-            touches,
+            points: points as f64,
+            touches: touches as f64,
         }
     }
 
@@ -308,12 +331,37 @@ impl Stage1 {
     pub fn loss(&self, x0_hat: Tensor<3>, batch: &Stage1Batch, weights: &Stage1Weights) -> Stage1Loss {
         let [b, l, width] = x0_hat.dims();
         let logits = x0_hat.clone().slice([0..b, 0..l, 0..POINTS]);
-        let predicted = x0_hat.slice([0..b, 0..l, POINTS..width]).reshape([b, l, POINTS, self.dim]);
-        let target = batch.x0.clone().slice([0..b, 0..l, POINTS..width]).reshape([b, l, POINTS, self.dim]);
-        let bce = softplus(logits.clone(), 1.0) - batch.contact.clone() * logits;
+        let e_hat = x0_hat.slice([0..b, 0..l, POINTS..width]);
+        let rows = self.touch_rows(e_hat, batch);
+        self.loss_of_parts(logits, rows, batch, weights)
+    }
+
+    /// The rows `[touches, d]` of the points in contact of an E part `[B, L, 1024·d]`.
+    fn touch_rows(&self, e: Tensor<3>, batch: &Stage1Batch) -> Option<Tensor<2>> {
+        let [b, l, _] = e.dims();
+        let (index, _) = batch.touch_rows.as_ref()?;
+        Some(e.reshape([b * l * POINTS, self.dim]).select(0, index.clone()))
+    }
+
+    /// [`Stage1::loss`] of the C logits `[B, L, 1024]` and the rows of Ê (natural units)
+    /// at the batch's points in contact (`touch_rows`; None when there are none). The
+    /// embedding term is Σ over those points of ‖Ê − E‖², as the masked sum over all
+    /// points, at the cost of the points in contact only.
+    pub fn loss_of_parts(
+        &self,
+        logits: Tensor<3>,
+        e_hat_rows: Option<Tensor<2>>,
+        batch: &Stage1Batch,
+        weights: &Stage1Weights,
+    ) -> Stage1Loss {
+        let bce = softplus(logits.clone(), 1.0) - batch.contact.clone() * logits.clone();
         let contact = reduce::sum(bce * batch.point_mask.clone()) / batch.points.max(1.0);
-        let squared: Tensor<3> = (predicted - target).powi_scalar(2).sum_dim(3).reshape([b, l, POINTS]);
-        let embedding = reduce::sum(squared * batch.touch_mask.clone()) / batch.touches.max(1.0);
+        let embedding = match (e_hat_rows, &batch.touch_rows) {
+            (Some(rows), Some((_, target))) => {
+                reduce::sum((rows - target.clone()).powi_scalar(2)) / batch.touches.max(1.0)
+            }
+            _ => Tensor::<1>::zeros([1], &logits.device()),
+        };
         let total = contact.clone() * weights.contact + embedding.clone() * weights.embedding;
         Stage1Loss { total, contact, embedding }
     }
@@ -342,8 +390,10 @@ impl Stage1 {
 }
 
 /// The training loss at steps `t`: x_t = q_sample(x̃0, t, noise) of the standardised x0
-/// (zero on padded frames), the denoiser's output on the standardised ψ, its E part in
-/// natural units, then [`Stage1::loss`].
+/// (zero on padded frames), the denoiser's output on the standardised ψ (dropout from the
+/// masks of `dropout_key` on the autodiff device), its E part in natural units, then
+/// [`Stage1::loss`].
+#[allow(clippy::too_many_arguments)]
 pub fn training_loss(
     model: &crate::learn::model::Denoiser,
     stage: &Stage1,
@@ -351,6 +401,7 @@ pub fn training_loss(
     schedule: &crate::learn::diffusion::Schedule,
     t: &[usize],
     noise: Tensor<3>,
+    dropout_key: &[u64],
     weights: &Stage1Weights,
 ) -> Stage1Loss {
     let [b, l, _] = batch.x0.dims();
@@ -358,6 +409,22 @@ pub fn training_loss(
     let frame_mask = batch.valid.clone().float().reshape([b, l, 1]);
     let x_t = schedule.q_sample(stage.diffused(batch.x0.clone()), t, noise) * frame_mask;
     let condition = stage.network_condition(batch.condition.clone());
-    let output = model.forward(x_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
-    stage.output_loss(output, batch, weights)
+    // the output as C logits and standardised E, from the output layer's column blocks
+    let width = stage.target_width();
+    let [logits, e] = model.forward_train_columns(
+        x_t,
+        &schedule.timesteps_of(t),
+        condition,
+        batch.valid.clone(),
+        dropout_key,
+        [0..POINTS, POINTS..width],
+    );
+    // E standardised with one μ, σ per embedding coordinate (checked by set_statistics):
+    // only the rows of the points in contact are taken back to natural units
+    let per_coordinate = stage.norm.target.narrow(POINTS, stage.dim);
+    let rows = stage.touch_rows(e, batch).map(|r| {
+        let n = r.dims()[0];
+        per_coordinate.denormalise(r.reshape([1, n, stage.dim])).reshape([n, stage.dim])
+    });
+    stage.loss_of_parts(logits, rows, batch, weights)
 }

@@ -127,8 +127,13 @@ impl TrainConfig {
         let mut config: TrainConfig = toml::from_str(&text).map_err(|e| bad(path, e.to_string()))?;
         let folder = path.parent().unwrap_or(Path::new("."));
         for slot in [&mut config.data, &mut config.hand_model] {
+            // `file:///x` → `/x`; `s3://` kept as it is
+            if let Some(d) = slot.as_ref() {
+                *slot = Some(pipeline::store::location(d).map_err(|e| bad(path, e.to_string()))?);
+            }
             if let Some(d) = slot.as_ref()
                 && d.is_relative()
+                && !pipeline::store::is_remote(d)
             {
                 *slot = Some(folder.join(d));
             }

@@ -11,8 +11,10 @@
 //! fixed subset at fixed steps t, `metrics.parquet` and `run.json` in the run folder.
 //!
 //! Everything random is a function of (seed, step): the data order (the epoch plan), the
-//! diffusion steps t (drawn on the CPU), and the noise and dropout (`device.seed(mix(seed,
-//! step))` at the start of each step). A run stopped at step k and resumed therefore gives
+//! diffusion steps t (drawn on the CPU), the noise and the dropout masks (counter streams
+//! keyed by (seed, step), `learn::noise`, the same on every device) and the initial
+//! weights (burn draws each parameter at its first use, the first step's forward pass,
+//! from the device generator, seeded by `mix(seed, step)` at the start of each step). A run stopped at step k and resumed therefore gives
 //! the same steps from k on as the uninterrupted run.
 
 pub mod allocator;

@@ -61,8 +61,8 @@ pub trait Stage: Sized {
     /// Standardises with `stats` from now on.
     fn set_statistics(&mut self, stats: &Statistics, device: &Device) -> std::result::Result<(), String>;
     /// The total and the terms on `windows` at steps `t`, the diffusion noise
-    /// [`noise::standard_normal`] of `noise_key` (the dropout masks come from the seeded
-    /// device). `augment`: the step's counter generator for augmentation, None in validation.
+    /// [`noise::standard_normal`] of `noise_key`, the dropout masks
+    /// [`noise::DropoutMasks`] of the same key (on the autodiff device only). `augment`: the step's counter generator for augmentation, None in validation.
     #[allow(clippy::too_many_arguments)]
     fn loss(
         &self,
@@ -135,7 +135,7 @@ impl Stage for Stage1 {
         let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
         let tensors = self.batch(windows, device);
         let noise = noise::standard_normal_tensor(tensors.x0.dims(), noise_key, device);
-        let loss = stage1::training_loss(model, self, &tensors, schedule, t, noise, &weights);
+        let loss = stage1::training_loss(model, self, &tensors, schedule, t, noise, noise_key, &weights);
         (loss.total, vec![loss.contact, loss.embedding])
     }
 }
@@ -268,7 +268,7 @@ impl Stage for Stage2 {
         let frame_mask = batch.valid.clone().float().reshape([b, l, 1]).repeat_dim(2, stage2::TARGET);
         let z_t = schedule.q_sample(self.diffused(&batch), t, noise) * frame_mask;
         let condition = self.condition(&z_t, &batch, &keep);
-        let output = model.forward(z_t, &schedule.timesteps_of(t), condition, batch.valid.clone());
+        let output = model.forward_train(z_t, &schedule.timesteps_of(t), condition, batch.valid.clone(), noise_key);
         let penetration = step >= self.config.pen_start_step(config.steps);
         // the losses in natural units
         let loss = self.output_loss(output, &batch, penetration);

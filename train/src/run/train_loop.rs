@@ -96,9 +96,10 @@ pub fn mix(seed: u64, step: u64) -> u64 {
     data::counter_rng(&[seed, step, 0x5eed]).next_u64()
 }
 
-/// One optimiser step of stage `S` at global step `step` on `windows`: the device seeded by
-/// (seed, step) for dropout, t (and any augmentation) drawn on the CPU from the (seed, step)
-/// counter generator, the noise keyed by (seed, step) (`learn::noise`), the loss, its gradient and Adam's update. A loss
+/// One optimiser step of stage `S` at global step `step` on `windows`: t (and any
+/// augmentation) drawn on the CPU from the (seed, step) counter generator, the noise and
+/// the dropout masks keyed by (seed, step) (`learn::noise`; the device is seeded by (seed,
+/// step) too, for anything that draws from it), the loss, its gradient and Adam's update. A loss
 /// that is not finite leaves the model as it was and is an error naming the term. The
 /// training loop and the step benchmark (`cargo bench -p train --bench step`) both run
 /// exactly this.
@@ -182,6 +183,8 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
             .pen_start_step
             .or_else(|| (S::NAME == "stage2").then(|| old.config.stage2.pen_start_step(old.config.steps)));
         record.statistics = old.statistics.clone();
+        // what a kill inside an atomic write left (metrics, run.json) is not kept
+        pipeline::store::remove_temporaries(&run).map_err(|e| bad(&run, e.to_string()))?;
         Some(newest_checkpoint(&run)?)
     } else {
         if run_json.exists() || run.join(CHECKPOINTS).exists() {
@@ -241,7 +244,8 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
     stage_valid.set_statistics(&stats, &inner).map_err(RunError::Config)?;
     let weights = S::weights(&config);
     let (input, condition) = stage.widths();
-    // the initial weights come from the device generator: seeded first
+    // the initial weights come from the device generator when first used (in the first
+    // step, after its `device.seed`); seeded here too, for anything drawn before that
     device.seed(mix(config.seed, u64::MAX - 1));
     let mut model = config.denoiser(input, condition).init(&device).map_err(RunError::Config)?;
     let mut optimizer = AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init();

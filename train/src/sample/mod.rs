@@ -301,7 +301,11 @@ pub fn generate(
         kind: "generated".into(),
         schema_version: schemas::SCHEMA_VERSION.into(),
         data: g::DataRef {
-            dir: std::path::absolute(&data.dir).unwrap_or_else(|_| data.dir.clone()),
+            dir: if pipeline::store::is_remote(&data.dir) {
+                data.dir.clone()
+            } else {
+                std::path::absolute(&data.dir).unwrap_or_else(|_| data.dir.clone())
+            },
             manifest_sha256: data.identity.manifest_sha256.clone(),
             embedding_hash: data.identity.embedding_hash.clone(),
         },

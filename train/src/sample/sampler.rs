@@ -3,13 +3,14 @@
 //! frames, inpainted and crossfaded ([`window_plan`], [`stitch`]).
 
 use super::{ABSENT, POINTS, SampleOptions, SequenceInput, V};
-use crate::data::{self, Columns, PrepData, Values, Window};
+use crate::data::{Columns, PrepData, Values, Window};
 use crate::learn::diffusion::Schedule;
+use crate::learn::noise;
 use crate::learn::stage1::Stage1;
 use crate::learn::stage2::{self, Stage2, WindowContext};
 use crate::run::{self, Result, RunError, TrainedRun};
 use crate::sample::generated::{RunRef, Sample};
-use burn::tensor::{Bool, Device, Distribution, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Tensor, TensorData};
 use schemas::BPS_POINTS;
 use schemas::tables::frames;
 use std::collections::BTreeMap;
@@ -360,18 +361,16 @@ impl Sampler {
         (0..self.options.samples as u64).map(|k| self.options.seed.wrapping_add(k)).collect()
     }
 
-    /// The noise of all samples `[S, L, W]` at (stage, window, step, purpose).
+    /// The noise of all samples `[S, L, W]` at (stage, window, step, purpose): each sample's
+    /// [`noise::standard_normal`] keyed by (its seed, sequence, stage, window, step,
+    /// purpose), the same on every device and at any thread count.
     fn noise(&self, sequence: u64, stage: u64, window: u64, shape: [usize; 2], step: usize, purpose: u64) -> Tensor<3> {
-        let parts: Vec<Tensor<3>> = self
-            .seeds()
-            .iter()
-            .map(|&seed| {
-                let key = data::counter_rng(&[seed, sequence, stage, window, step as u64, purpose]).next_u64();
-                self.device.seed(key);
-                Tensor::<3>::random([1, shape[0], shape[1]], Distribution::Normal(0.0, 1.0), &self.device)
-            })
-            .collect();
-        Tensor::cat(parts, 0)
+        let count = shape[0] * shape[1];
+        let mut values = Vec::with_capacity(self.options.samples * count);
+        for seed in self.seeds() {
+            values.extend(noise::standard_normal(&[seed, sequence, stage, window, step as u64, purpose], count));
+        }
+        Tensor::from_data(TensorData::new(values, [self.options.samples, shape[0], shape[1]]), &self.device)
     }
 
     /// Stage 1's maps `[C | E_map]` of every frame, per sample (frames × 1024·(1+d)).
