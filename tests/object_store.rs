@@ -8,7 +8,7 @@ mod common;
 #[path = "common/s3_server.rs"]
 mod s3_server;
 
-use common::{copy_dir, replicated, repo, sample_root};
+use common::{KillOnDrop, block_last_object, copy_dir, journal_shards, replicated, repo, sample_root, wait_for};
 use s3_server::{BUCKET, KEY, SECRET, Server};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -310,26 +310,6 @@ fn three_shard_parts_in_the_bucket_merge_into_the_unsharded_prep() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Killed when dropped, so that a failed assertion leaves no child behind.
-struct KillOnDrop(std::process::Child);
-
-impl Drop for KillOnDrop {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Waits until `path` exists (the child still running), up to 300 s.
-fn wait_for(child: &mut KillOnDrop, what: &dyn Fn() -> bool) {
-    let start = std::time::Instant::now();
-    while !what() {
-        assert!(child.0.try_wait().unwrap().is_none(), "prep ended before the point the test waits for");
-        assert!(start.elapsed().as_secs() < 300, "nothing after 300 s");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-}
-
 #[test]
 fn a_prep_killed_mid_run_resumes_against_the_bucket_to_the_same_objects() {
     let dir = temp("resume");
@@ -338,19 +318,8 @@ fn a_prep_killed_mid_run_resumes_against_the_bucket_to_the_same_objects() {
     let cfg = config(&dir, &root, 0.5);
     let whole = dir.join("whole");
     ok(server.addr, &["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", whole.to_str().unwrap()]);
-    // the last sequence's object file becomes a pipe nobody writes: prep blocks there,
-    // after the shards before it are in the bucket, and is killed while it waits
-    let s10 = root.join("raw_seqs/s10");
-    let mut objects: Vec<PathBuf> = std::fs::read_dir(&s10)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.to_string_lossy().ends_with(".object.npy"))
-        .collect();
-    objects.sort();
-    let last = objects.pop().unwrap();
-    let target = std::fs::read_link(&last).unwrap();
-    std::fs::remove_file(&last).unwrap();
-    assert!(Command::new("mkfifo").arg(&last).status().unwrap().success(), "mkfifo");
+    // prep blocks on the last sequence's object file and is killed while it waits
+    let blocked = block_last_object(&root);
     let url = server.url("killed");
     let mut child = KillOnDrop(
         manidext(server.addr)
@@ -361,17 +330,11 @@ fn a_prep_killed_mid_run_resumes_against_the_bucket_to_the_same_objects() {
             .unwrap(),
     );
     let journal = server.objects("killed/.prep-journal.json");
-    let shards_in_journal = || {
-        let j: serde_json::Value =
-            std::fs::read(&journal).ok().and_then(|t| serde_json::from_slice(&t).ok()).unwrap_or_default();
-        j["shards"].as_array().map_or(0, Vec::len)
-    };
-    wait_for(&mut child, &|| shards_in_journal() > 0);
+    wait_for(&mut child, &|| journal_shards(&journal) > 0);
     std::thread::sleep(std::time::Duration::from_millis(500));
     assert!(child.0.try_wait().unwrap().is_none(), "prep is waiting on the pipe");
     drop(child);
-    std::fs::remove_file(&last).unwrap();
-    std::os::unix::fs::symlink(&target, &last).unwrap();
+    blocked.restore();
     assert!(!server.objects("killed/manifest.json").exists(), "no manifest after a kill");
     let said = ok(server.addr, &["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", &url, "--resume"]);
     assert!(said.contains("resumed with"), "resume kept the finished shards: {said}");

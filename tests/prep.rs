@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{copy_dir, replicated, repo, sample_root};
+use common::{KillOnDrop, block_last_object, copy_dir, journal_shards, replicated, repo, sample_root, wait_for};
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -192,32 +192,13 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
             .status
             .success()
     );
-    // the interrupted run: the last sequence's object file becomes a named pipe that
-    // nobody writes, so prep blocks there after it has written the shards before it, and
-    // is killed while it waits (no race with its finishing)
-    let s10 = root.join("raw_seqs/s10");
-    let mut objects: Vec<PathBuf> = std::fs::read_dir(&s10)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.to_string_lossy().ends_with(".object.npy"))
-        .collect();
-    objects.sort();
-    let last = objects.pop().unwrap();
-    let target = std::fs::read_link(&last).unwrap();
-    std::fs::remove_file(&last).unwrap();
-    assert!(Command::new("mkfifo").arg(&last).status().unwrap().success(), "mkfifo");
+    // the interrupted run: prep blocks on the last sequence's object file after it has
+    // written the shards before it, and is killed while it waits
+    let blocked = block_last_object(&root);
     // the same embedding, so that the interrupted run does not compute it again
     let killed = dir.join("killed");
     std::fs::create_dir_all(&killed).unwrap();
     std::fs::copy(whole.join("hand_embedding.parquet"), killed.join("hand_embedding.parquet")).unwrap();
-    // killed when dropped, so that a failed assertion leaves no prep waiting on the pipe
-    struct KillOnDrop(std::process::Child);
-    impl Drop for KillOnDrop {
-        fn drop(&mut self) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
     let mut child = KillOnDrop(
         manidext()
             .args(["prep", "--config", cfg.to_str().unwrap(), "--jobs", "1", "--out", killed.to_str().unwrap()])
@@ -227,25 +208,12 @@ fn resume_after_a_kill_gives_the_uninterrupted_output() {
             .unwrap(),
     );
     let journal = killed.join(".prep-journal.json");
-    let start = std::time::Instant::now();
-    let shards = loop {
-        let j: serde_json::Value =
-            std::fs::read(&journal).ok().and_then(|t| serde_json::from_slice(&t).ok()).unwrap_or_default();
-        let n = j["shards"].as_array().map_or(0, Vec::len);
-        if n > 0 {
-            break n;
-        }
-        assert!(child.0.try_wait().unwrap().is_none(), "prep ended before the pipe");
-        assert!(start.elapsed().as_secs() < 300, "no shard after 300 s");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    };
+    wait_for(&mut child, &|| journal_shards(&journal) > 0);
     // the journal is written after each shard; give prep time to block on the pipe
     std::thread::sleep(std::time::Duration::from_millis(500));
     assert!(child.0.try_wait().unwrap().is_none(), "prep is waiting on the pipe");
     drop(child);
-    assert!(shards > 0);
-    std::fs::remove_file(&last).unwrap();
-    std::os::unix::fs::symlink(&target, &last).unwrap();
+    blocked.restore();
     assert!(!killed.join("manifest.json").exists(), "no manifest after a kill");
     // what a kill inside an atomic write leaves (whether this one did depends on timing)
     std::fs::write(killed.join("..prep-journal.json.4242-7.partial"), b"{\"shards\"").unwrap();

@@ -51,3 +51,60 @@ pub fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// A child process killed when dropped, so that a failed assertion leaves none behind.
+pub struct KillOnDrop(pub std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Waits until `what` holds (the child still running), up to 300 s.
+pub fn wait_for(child: &mut KillOnDrop, what: &dyn Fn() -> bool) {
+    let start = std::time::Instant::now();
+    while !what() {
+        assert!(child.0.try_wait().unwrap().is_none(), "prep ended before the point the test waits for");
+        assert!(start.elapsed().as_secs() < 300, "nothing after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// The last s10 object file of a [`replicated`] root, made a named pipe nobody writes: a
+/// prep blocks there after it has written the shards before it, so a test can kill it
+/// while it waits (no race with its finishing). [`Blocked::restore`] puts the file back.
+pub struct Blocked {
+    last: PathBuf,
+    target: PathBuf,
+}
+
+pub fn block_last_object(root: &Path) -> Blocked {
+    let mut objects: Vec<PathBuf> = std::fs::read_dir(root.join("raw_seqs/s10"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".object.npy"))
+        .collect();
+    objects.sort();
+    let last = objects.pop().unwrap();
+    let target = std::fs::read_link(&last).unwrap();
+    std::fs::remove_file(&last).unwrap();
+    assert!(std::process::Command::new("mkfifo").arg(&last).status().unwrap().success(), "mkfifo");
+    Blocked { last, target }
+}
+
+impl Blocked {
+    pub fn restore(self) {
+        std::fs::remove_file(&self.last).unwrap();
+        std::os::unix::fs::symlink(&self.target, &self.last).unwrap();
+    }
+}
+
+/// How many finished shards a prep's journal (`.prep-journal.json`) lists; 0 while it is
+/// absent or half written.
+pub fn journal_shards(journal: &Path) -> usize {
+    let j: serde_json::Value =
+        std::fs::read(journal).ok().and_then(|t| serde_json::from_slice(&t).ok()).unwrap_or_default();
+    j["shards"].as_array().map_or(0, Vec::len)
+}
