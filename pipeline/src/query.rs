@@ -690,7 +690,7 @@ pub fn write_parquet(batches: &[RecordBatch], schema: Arc<Schema>, path: &Path) 
         w.write(b).map_err(|e| QueryError::Io(e.to_string()))?;
     }
     w.close().map_err(|e| QueryError::Io(e.to_string()))?;
-    crate::prep::sink::write_atomic(path, &bytes).map_err(|e| QueryError::Io(e.to_string()))
+    crate::store::write_atomic(path, &bytes).map_err(|e| QueryError::Io(e.to_string()))
 }
 
 // --- the stats report ------------------------------------------------------------------

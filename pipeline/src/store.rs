@@ -346,8 +346,21 @@ pub fn publish(temp: &Path, path: &Path) -> Result<u64> {
 
 /// Streams object `o` into the local file `file` (a temporary name beside it, renamed
 /// when complete); returns its size and SHA-256.
-fn download(o: &Object, key: &Key, url: &str, file: &Path) -> Result<(u64, String)> {
+/// Streams the object `key` of `o` through `each`, chunk by chunk (a local error of `each`
+/// ends it, reported like the store's own).
+fn for_each_chunk(o: &Object, key: &Key, url: &str, mut each: impl FnMut(&[u8]) -> std::io::Result<()>) -> Result<()> {
     use futures_util::StreamExt;
+    block_on(async {
+        let mut stream = o.store.get(key).await?.into_stream();
+        while let Some(chunk) = stream.next().await {
+            each(&chunk?).map_err(|e| object_store::Error::Generic { store: "local", source: Box::new(e) })?;
+        }
+        Ok::<(), object_store::Error>(())
+    })
+    .map_err(|e| remote_error(url, &e))
+}
+
+fn download(o: &Object, key: &Key, url: &str, file: &Path) -> Result<(u64, String)> {
     use std::io::Write;
     if let Some(dir) = file.parent() {
         std::fs::create_dir_all(dir).map_err(local_io(dir))?;
@@ -357,18 +370,11 @@ fn download(o: &Object, key: &Key, url: &str, file: &Path) -> Result<(u64, Strin
         let mut out = std::fs::File::create(&temp).map_err(local_io(&temp))?;
         let mut h = Sha256::new();
         let mut size = 0u64;
-        block_on(async {
-            let mut stream = o.store.get(key).await?.into_stream();
-            while let Some(chunk) = stream.next().await {
-                let chunk = chunk?;
-                h.update(&chunk);
-                size += chunk.len() as u64;
-                out.write_all(&chunk)
-                    .map_err(|e| object_store::Error::Generic { store: "local", source: Box::new(e) })?;
-            }
-            Ok::<(), object_store::Error>(())
-        })
-        .map_err(|e| remote_error(url, &e))?;
+        for_each_chunk(o, key, url, |chunk| {
+            h.update(chunk);
+            size += chunk.len() as u64;
+            out.write_all(chunk)
+        })?;
         out.sync_all().map_err(local_io(&temp))?;
         std::fs::rename(&temp, file).map_err(local_io(file))?;
         Ok((size, crate::embed::hex(&h.finalize())))
@@ -484,16 +490,11 @@ fn unique() -> u64 {
 pub fn sha256(path: &Path) -> Result<String> {
     let mut h = Sha256::new();
     if is_remote(path) {
-        use futures_util::StreamExt;
         let o = object(path)?;
-        block_on(async {
-            let mut stream = o.store.get(&o.key).await?.into_stream();
-            while let Some(chunk) = stream.next().await {
-                h.update(&chunk?);
-            }
-            Ok::<(), object_store::Error>(())
-        })
-        .map_err(|e| remote_error(&o.url, &e))?;
+        for_each_chunk(&o, &o.key, &o.url, |chunk| {
+            h.update(chunk);
+            Ok(())
+        })?;
     } else {
         let mut file = std::fs::File::open(path).map_err(local_io(path))?;
         let mut buf = vec![0u8; 1 << 16];

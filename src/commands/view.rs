@@ -105,7 +105,7 @@ pub(crate) fn run(args: ViewArgs) -> Result<ExitCode> {
             frame_mode,
         };
         let (bytes, f) = train::view::render::still(&scene, &still)?;
-        pipeline::prep::sink::write_atomic(png, &bytes)?;
+        pipeline::store::write_atomic(png, &bytes)?;
         outln!("view: frame {} drawn to {} ({} bytes)", scene.first + f, png.display(), bytes.len());
     }
     if args.png.is_none() || args.out.is_some() {

@@ -5,7 +5,7 @@
 use super::config::DatasetConfig;
 use super::config::PrepConfig;
 use super::process::{Context, Kept, Outcome, StageParams, process};
-use super::sink::{Location, ShardRecord, Sink, io, sha256_file, write_atomic};
+use super::sink::{Location, ShardRecord, Sink, io};
 use super::tables::{SequenceRecord, template_id};
 use crate::datasets::{RawSequence, SequenceInfo, arctic, grab, hoi4d};
 use crate::embed::{self, Embedding};
@@ -15,7 +15,7 @@ use crate::hand::{HandModels, LoadOptions};
 use crate::stages::bps::Basis;
 use crate::stages::labels;
 use crate::stages::object::ObjectModel;
-use crate::store;
+use crate::store::{self, write_atomic};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -533,7 +533,7 @@ fn keep_verified(old: Journal, journal: &mut Journal, out: &Path) -> Result<()> 
     for shard in old.shards {
         let stream = shard.path.rsplit_once('/').map_or(String::new(), |(dir, _)| dir.to_owned());
         let path = out.join(&shard.path);
-        if !broken.contains(&stream) && store::is_file(&path)? && sha256_file(&path)? == shard.sha256 {
+        if !broken.contains(&stream) && store::is_file(&path)? && store::sha256(&path)? == shard.sha256 {
             journal.sequences.extend(old.sequences.iter().filter(|s| s.location.shard == shard.path).cloned());
             journal.shards.push(shard);
         } else {
@@ -867,7 +867,7 @@ fn input_files(files: &[PathBuf]) -> Result<Vec<InputFile>> {
             Ok(InputFile {
                 path: relative(f),
                 bytes: std::fs::metadata(f).map_err(io(f))?.len(),
-                sha256: sha256_file(f)?,
+                sha256: store::sha256(f)?,
             })
         })
         .collect()

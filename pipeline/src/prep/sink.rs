@@ -44,17 +44,6 @@ fn parquet_err(e: parquet::errors::ParquetError) -> Error {
     Error::malformed("parquet", e.to_string())
 }
 
-/// SHA-256 of a file or object, hex.
-pub fn sha256_file(path: &Path) -> Result<String> {
-    crate::store::sha256(path)
-}
-
-/// Writes `bytes` to `path` atomically (a local temporary file, fsync and rename; or one
-/// object-store PUT).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    crate::store::write_atomic(path, bytes)
-}
-
 /// The writer settings of every frames shard: zstd, float lists BYTE_STREAM_SPLIT without
 /// dictionary, statistics on scalars, provenance in the key-value metadata.
 pub fn frames_properties(metadata: &[(String, String)]) -> WriterProperties {

@@ -3,10 +3,10 @@
 //! written atomically in one row group.
 
 use super::sink::Location;
-use super::sink::write_atomic;
 use crate::formats::{Error, Result};
 use crate::stages::bps::Basis;
 use crate::stages::object::ObjectModel;
+use crate::store::write_atomic;
 use arrow_array::builder::{
     BooleanBuilder, FixedSizeListBuilder, Float32Builder, ListBuilder, StringBuilder, UInt8Builder, UInt32Builder,
 };

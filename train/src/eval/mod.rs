@@ -423,5 +423,5 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
     let mut writer = parquet::arrow::ArrowWriter::try_new(&mut bytes, schema, None).map_err(|e| bad(e.to_string()))?;
     writer.write(&batch).map_err(|e| bad(e.to_string()))?;
     writer.close().map_err(|e| bad(e.to_string()))?;
-    pipeline::prep::sink::write_atomic(path, &bytes).map_err(|e| bad(e.to_string()))
+    pipeline::store::write_atomic(path, &bytes).map_err(|e| bad(e.to_string()))
 }

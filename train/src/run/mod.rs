@@ -68,7 +68,7 @@ const RUN_JSON: &str = "run.json";
 const METRICS: &str = "metrics.parquet";
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    pipeline::prep::sink::write_atomic(path, bytes).map_err(|e| bad(path, e.to_string()))
+    pipeline::store::write_atomic(path, bytes).map_err(|e| bad(path, e.to_string()))
 }
 
 fn sha256(bytes: &[u8]) -> String {

@@ -271,7 +271,7 @@ pub fn generate(
                 present,
             };
             let bytes = g::shard_bytes(&keys, &samples, &key)?;
-            pipeline::prep::sink::write_atomic(&path, &bytes)
+            pipeline::store::write_atomic(&path, &bytes)
                 .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
         }
         let bytes = std::fs::read(&path).map_err(io(&path))?;
@@ -318,7 +318,7 @@ pub fn generate(
         speed,
     };
     let path = out.join(g::MANIFEST);
-    pipeline::prep::sink::write_atomic(&path, &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))
+    pipeline::store::write_atomic(&path, &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))
         .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
     Ok(manifest)
 }
