@@ -9,10 +9,11 @@
 //! at 1 and 2 threads next to the same model in PyTorch (`scripts/bench_train_step.py`).
 //! Settings (environment): `MANIDEXT_BENCH_DATA` (default `out/sample` at the repository
 //! root), `BENCH_STEPS` (timed steps, default 3; one warm-up step before them),
-//! `BENCH_BATCH` (32), `BENCH_LATENT` (512), `BENCH_LOADER_EPOCHS` (20), `BENCH_STAGE` (1;
-//! 2: a stage-2 step of ManiDext's config, with the time of one MANO pass over the batch's
-//! hands and of the penetration search), `BENCH_KEEP_MEMORY` (1; 0: glibc's malloc defaults
-//! instead of `train::run::keep_freed_memory`).
+//! `BENCH_BATCH` (32), `BENCH_LATENT` (512), `BENCH_PARTS` (the config's `step_parts`, 2),
+//! `BENCH_LOADER_EPOCHS` (20), `BENCH_STAGE` (1; 2: a stage-2 step of ManiDext's config,
+//! with the time of one MANO pass over the batch's hands and of the penetration search),
+//! `BENCH_KEEP_MEMORY` (1; 0: glibc's malloc defaults instead of
+//! `train::run::keep_freed_memory`).
 
 use burn::optim::AdamConfig;
 use burn::tensor::{Device, Tensor};
@@ -54,6 +55,7 @@ fn main() {
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     let mut config = TrainConfig { batch_size: setting("BENCH_BATCH", 32), ..TrainConfig::default() };
     config.model.latent = setting("BENCH_LATENT", 512);
+    config.step_parts = setting("BENCH_PARTS", config.step_parts);
     // every sequence of the prep output: the benchmark measures work, not a split
     let chosen: Vec<usize> = (0..data.sequences.len()).collect();
     // sequences × epochs windows, cut into full batches
@@ -158,10 +160,11 @@ fn bench_steps<S: Stage>(
     let denoiser = config.denoiser(input, condition);
     device.seed(7);
     let mut model = denoiser.init(device).expect("paper sizes are valid");
+    model.materialise(); // as the training loop draws them, whatever `step_parts`
     let mut optimizer = AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init();
     let windows = loaded(config, data, chosen, S::COLUMNS, steps);
     println!(
-        "{} step: batch {} × L {} × input {} (condition {}), latent {}, {} layers, {} heads, ff {}",
+        "{} step: batch {} × L {} × input {} (condition {}), latent {}, {} layers, {} heads, ff {}; step_parts {}",
         S::NAME,
         config.batch_size,
         config.window,
@@ -170,7 +173,8 @@ fn bench_steps<S: Stage>(
         denoiser.latent,
         denoiser.layers,
         denoiser.heads,
-        denoiser.feed_forward
+        denoiser.feed_forward,
+        if S::NAME == "stage1" { config.step_parts.to_string() } else { "1 (stage 2 computes its step whole)".into() }
     );
     let mut times = Vec::new();
     for (step, batch) in windows.chunks_exact(config.batch_size).enumerate() {

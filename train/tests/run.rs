@@ -244,11 +244,13 @@ fn every_baseline_config_trains() {
 /// and 6.0 M elements, above the 4 Mi at which flex's own `sum()` would add its partials in
 /// rayon's scheduling order (train::learn::reduce takes them). A 1-thread and a 2-thread
 /// rayon pool give bitwise the same losses, gradient norms and weights, for both stages
-/// (stage 2 with its penetration search from step 0, which runs on rayon too).
+/// (stage 2 with its penetration search from step 0, which runs on rayon too). Stage 1's
+/// steps are split into two parts (of one and two windows), computed at once on two threads.
 #[test]
 fn one_and_two_rayon_threads_give_the_same_bits_where_flex_goes_parallel() {
     for stage in [1u8, 2] {
-        let mut config = TrainConfig { steps: 2, checkpoint_every: 2, validate_every: 2, ..tiny() };
+        let mut config =
+            TrainConfig { steps: 2, batch_size: 3, step_parts: 2, checkpoint_every: 2, validate_every: 2, ..tiny() };
         config.model.latent = 256;
         config.model.feed_forward = 64;
         config.stage2.pen_start = 0.0;
@@ -274,5 +276,38 @@ fn one_and_two_rayon_threads_give_the_same_bits_where_flex_goes_parallel() {
         assert!(seen[0].0.iter().all(|(m, norm)| m.1.is_finite() && *norm > 0.0), "{:?}", seen[0].0);
         assert_eq!(seen[0].0, seen[1].0, "stage {stage}: metrics at one and two threads");
         assert!(seen[0].1 == seen[1].1, "stage {stage}: model.safetensors differs between one and two threads");
+    }
+}
+
+/// A step split into fixed parts (`step_parts`) computes the whole batch's loss and
+/// gradient: with dropout off (the only draw keyed by part), the same seed gives the same
+/// losses, terms, gradient norms and validation losses (after the updates) as the step
+/// computed whole, to float rounding. Three windows in two parts of one and two: the parts'
+/// terms must be normalised by the whole batch's point and contact counts, not their own.
+#[test]
+fn a_step_split_into_parts_is_the_whole_batch_step() {
+    let mut config = TrainConfig { steps: 3, batch_size: 3, checkpoint_every: 3, validate_every: 3, ..tiny() };
+    config.model.dropout = 0.0;
+    let mut seen = Vec::new();
+    for parts in [1, 2] {
+        let dir = temp(&format!("parts-{parts}"));
+        train(TrainConfig { step_parts: parts, ..config.clone() }, &dir, false).unwrap();
+        seen.push(run::read_metrics(&dir.join("metrics.parquet")).unwrap());
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    let close = |a: f32, b: f32, what: &str| {
+        assert!((a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-3), "{what}: whole {a}, in parts {b}");
+    };
+    assert_eq!(seen[0].len(), 3);
+    for (whole, split) in seen[0].iter().zip(&seen[1]) {
+        close(whole.loss, split.loss, &format!("step {} loss", whole.step));
+        close(whole.gradient_norm, split.gradient_norm, &format!("step {} gradient norm", whole.step));
+        for ((name, a), (_, b)) in whole.terms.iter().zip(&split.terms) {
+            close(*a, *b, &format!("step {} {name}", whole.step));
+        }
+        assert_eq!(whole.validation_loss.is_some(), split.validation_loss.is_some());
+        if let (Some(a), Some(b)) = (whole.validation_loss, split.validation_loss) {
+            close(a, b, "validation loss after the updates");
+        }
     }
 }

@@ -252,3 +252,79 @@ fn e_map_is_gated_by_contact_in_the_target_and_in_the_sampled_x0() {
         assert!(sampled[1024 + q * dim..1024 + (q + 1) * dim].iter().all(|x| *x == want), "point {q}");
     }
 }
+
+/// A batch split into fixed parts (`train::run::Stage::split`) computes the whole batch's
+/// loss: each part's terms over the whole batch's point and contact counts, its diffusion
+/// noise the whole batch's at its windows, so that with dropout off the parts' totals and
+/// terms add up to the whole's (to float rounding), and their gradients to its gradient.
+/// Three windows of different clips in parts of one and two.
+#[test]
+fn the_parts_of_a_split_batch_add_up_to_the_whole_batch_and_its_gradient() {
+    use train::run::{Stage, TrainConfig};
+    let data = Arc::new(PrepData::open(&prepared()).unwrap());
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    let stage = Stage1::new(&data.embedding, data.embedding_dim, &device);
+    let model = tiny(&stage).init(&device).unwrap();
+    model.materialise();
+    let copy = model.clone().fork(&device);
+    let w = windows(&data, &[("grab/s1/cylinder", 0), ("hoi4d/", 0), ("arctic/", 0)]);
+    let schedule = Schedule::cosine(DIFFUSION_STEPS);
+    let config = TrainConfig::default();
+    let (t, key) = (vec![10, 400, 900], [7u64, 1]);
+    let (whole, whole_terms) = Stage::loss(&stage, &model, &w, &data, &schedule, &t, None, 1, &key, &config, &device);
+    // both parts have points in contact (a part without would hide per-part touch counts)
+    assert!(stage.batch(&w[..1], &device).touches > 0.0 && stage.batch(&w[1..], &device).touches > 0.0);
+    let parts = stage.split(&w, &t, &key, &config, &device, 2).expect("stage 1 splits");
+    assert_eq!(parts.len(), 2);
+    let losses: Vec<_> = parts.iter().map(|p| stage.part_loss(&model, p, &schedule)).collect();
+    assert_eq!(
+        scalar(stage.part_loss(&copy, &parts[1], &schedule).0),
+        scalar(losses[1].0.clone()),
+        "a forked copy computes as the model"
+    );
+    let sum = |k: Option<usize>| {
+        losses.iter().map(|(total, terms)| scalar(k.map_or(total.clone(), |k| terms[k].clone()))).sum::<f64>()
+    };
+    let close =
+        |a: f64, b: f64, what: &str| assert!((a - b).abs() <= 1e-5 * a.abs().max(1e-6), "{what}: whole {a}, parts {b}");
+    close(scalar(whole.clone()), sum(None), "total");
+    for (k, term) in whole_terms.iter().enumerate() {
+        assert!(scalar(term.clone()) > 0.0);
+        close(scalar(term.clone()), sum(Some(k)), &format!("term {k}"));
+    }
+    // the gradients: the whole's against the parts' added
+    let grads = GradientsParams::from_grads(whole.backward(), &model);
+    let mut acc = burn::optim::GradientsAccumulator::<train::learn::model::Denoiser>::new();
+    for (total, _) in losses {
+        acc.accumulate(&model, GradientsParams::from_grads(total.backward(), &model));
+    }
+    let added = acc.grads();
+    // every parameter's gradient, the whole's against the parts' added
+    struct Compare<'a> {
+        whole: &'a GradientsParams,
+        added: &'a GradientsParams,
+        worst: f32,
+        scale: f32,
+        params: usize,
+    }
+    impl burn::module::ModuleVisitor for Compare<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let values = |g: &GradientsParams| g.get::<D>(param.id).map(|t| t.into_data().try_to_vec::<f32>().unwrap());
+            if let (Some(a), Some(b)) = (values(self.whole), values(self.added)) {
+                self.params += 1;
+                self.scale = a.iter().fold(self.scale, |m, v| m.max(v.abs()));
+                self.worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(self.worst, f32::max);
+            }
+        }
+    }
+    let mut compare = Compare { whole: &grads, added: &added, worst: 0.0, scale: 0.0, params: 0 };
+    model.visit(&mut compare);
+    assert!(compare.params > 10 && compare.scale > 0.0, "{} parameters compared", compare.params);
+    assert!(
+        compare.worst <= 1e-4 * compare.scale,
+        "gradients: largest difference {} of {}",
+        compare.worst,
+        compare.scale
+    );
+}

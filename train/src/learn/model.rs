@@ -98,6 +98,20 @@ pub struct Denoiser {
 }
 
 impl Denoiser {
+    /// Draws every parameter that is still lazy (burn initialises a parameter from the
+    /// device generator when it is first used), now and in the module's order, so that the
+    /// initial weights do not depend on which ops first use them (a step computed whole or
+    /// in parts, [`crate::run::TrainConfig::step_parts`]).
+    pub fn materialise(&self) {
+        struct Draw;
+        impl burn::module::ModuleVisitor for Draw {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                let _ = param.val();
+            }
+        }
+        self.visit(&mut Draw);
+    }
+
     /// x̂0 `[B, L, input]` from x_t `[B, L, input]`, the base diffusion step of each sample,
     /// the condition `[B, L, condition]` and `valid` `[B, L]` (false = padded frame); no
     /// dropout (sampling, validation, evaluation).

@@ -72,6 +72,14 @@ pub struct TrainConfig {
     pub validation_windows: usize,
     /// The fixed diffusion steps the validation loss is taken at (cycled over the windows).
     pub validation_t: Vec<usize>,
+    /// A training step computes its batch as this many fixed parts of consecutive windows
+    /// (stage 1; stage 2 computes it whole), concurrently on the CPU's threads, their
+    /// gradients added in part order: 2 lets both cores of a CPU work through the many ops
+    /// that run on one thread. The bits depend on this number, not on the thread count; 1
+    /// computes the batch whole (on a GPU, where one op fills the device, likely the faster:
+    /// not measured). At most one part per window. It is part of the config's hash: a run
+    /// resumes with the value it started with.
+    pub step_parts: usize,
     pub loader_workers: usize,
     pub prefetch: usize,
     pub cache_mb: usize,
@@ -108,6 +116,7 @@ impl Default for TrainConfig {
             validate_every: 5_000,
             validation_windows: 64,
             validation_t: vec![10, 100, 500, 900],
+            step_parts: 2,
             loader_workers: 2,
             prefetch: 4,
             cache_mb: 2048,
@@ -150,6 +159,7 @@ impl TrainConfig {
             ("windows_per_sequence", self.windows_per_sequence),
             ("keep_checkpoints", self.keep_checkpoints),
             ("validation_windows", self.validation_windows),
+            ("step_parts", self.step_parts),
         ] {
             if value == 0 {
                 return fail(format!("{name} must be positive"));

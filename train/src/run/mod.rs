@@ -10,12 +10,14 @@
 //! validation loss kept), `--resume` from the newest complete checkpoint, validation on a
 //! fixed subset at fixed steps t, `metrics.parquet` and `run.json` in the run folder.
 //!
-//! Everything random is a function of (seed, step): the data order (the epoch plan), the
-//! diffusion steps t (drawn on the CPU), the noise and the dropout masks (counter streams
-//! keyed by (seed, step), `learn::noise`, the same on every device) and the initial
-//! weights (burn draws each parameter at its first use, the first step's forward pass,
-//! from the device generator, seeded by `mix(seed, step)` at the start of each step). A run stopped at step k and resumed therefore gives
-//! the same steps from k on as the uninterrupted run.
+//! Everything random is a function of the seed and the step: the data order (the epoch
+//! plan), the diffusion steps t (drawn on the CPU), the noise and the dropout masks (counter
+//! streams keyed by (seed, step), and by the part of a split step, `learn::noise`, the same
+//! on every device) and the initial weights (drawn before the first step in the module's
+//! order, `Denoiser::materialise`, from the device generator seeded by the seed alone). A
+//! step split into `step_parts` parts computes them at once on rayon's threads and adds
+//! their gradients in part order, so the thread count changes no bit. A run stopped at step
+//! k and resumed therefore gives the same steps from k on as the uninterrupted run.
 
 pub mod allocator;
 pub mod checkpoint;

@@ -11,7 +11,7 @@ use crate::learn::noise;
 use crate::learn::normalise::{Accumulator, SegmentSpec, Statistics};
 use crate::learn::stage1::{self, Stage1, Stage1Weights};
 use crate::learn::stage2::{self, Stage2};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use pipeline::geometry::rng::SplitMix64;
 
 /// What one optimiser step measured.
@@ -26,7 +26,7 @@ pub struct StepOutcome {
 /// What the loop needs of a stage: its columns, its loss terms and their λ, its denoiser's
 /// widths, its loss on a batch of windows and how it takes and uses its normalisation
 /// statistics.
-pub trait Stage: Sized {
+pub trait Stage: Sized + Sync {
     const NAME: &'static str;
     const TERMS: &'static [&'static str];
     const COLUMNS: &'static [&'static str];
@@ -77,6 +77,42 @@ pub trait Stage: Sized {
         config: &TrainConfig,
         device: &Device,
     ) -> (Tensor<1>, Vec<Tensor<1>>);
+    /// One of a training step's fixed parts ([`Stage::split`]).
+    type Part: Send + Sync;
+    /// A training step's batch as `parts` fixed parts of consecutive windows
+    /// ([`part_ranges`]) whose totals, terms and gradients add up to the whole batch's
+    /// (each part's terms are normalised by the whole batch's counts; its diffusion noise is
+    /// the whole batch's at its windows; its dropout masks are keyed by (`noise_key`, part)),
+    /// for [`Stage::part_loss`]. None: the stage computes its step whole ([`Stage::loss`]).
+    #[allow(clippy::too_many_arguments)]
+    fn split(
+        &self,
+        windows: &[Window],
+        t: &[usize],
+        noise_key: &[u64],
+        config: &TrainConfig,
+        device: &Device,
+        parts: usize,
+    ) -> Option<Vec<Self::Part>>;
+    /// The total and the terms of one part of [`Stage::split`].
+    fn part_loss(&self, model: &Denoiser, part: &Self::Part, schedule: &Schedule) -> (Tensor<1>, Vec<Tensor<1>>);
+}
+
+/// The windows of `parts` fixed parts of a batch of `windows`: consecutive, in order, their
+/// sizes differing by at most one (no more parts than windows).
+pub fn part_ranges(windows: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let parts = parts.clamp(1, windows.max(1));
+    (0..parts).map(|k| k * windows / parts..(k + 1) * windows / parts).collect()
+}
+
+/// A part of a stage-1 step: its windows' tensors (the whole batch's counts), their steps t,
+/// their diffusion noise and the part's dropout key.
+pub struct Stage1Part {
+    batch: stage1::Stage1Batch,
+    t: Vec<usize>,
+    noise: Tensor<3>,
+    dropout_key: Vec<u64>,
+    weights: Stage1Weights,
 }
 
 impl Stage for Stage1 {
@@ -132,12 +168,81 @@ impl Stage for Stage1 {
         config: &TrainConfig,
         device: &Device,
     ) -> (Tensor<1>, Vec<Tensor<1>>) {
-        let weights = Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding);
+        let weights = stage1_weights(config);
         let tensors = self.batch(windows, device);
         let noise = noise::standard_normal_tensor(tensors.x0.dims(), noise_key, device);
         let loss = stage1::training_loss(model, self, &tensors, schedule, t, noise, noise_key, &weights);
         (loss.total, vec![loss.contact, loss.embedding])
     }
+
+    type Part = Stage1Part;
+
+    fn split(
+        &self,
+        windows: &[Window],
+        t: &[usize],
+        noise_key: &[u64],
+        config: &TrainConfig,
+        device: &Device,
+        parts: usize,
+    ) -> Option<Vec<Stage1Part>> {
+        let ranges = part_ranges(windows.len(), parts);
+        let mut batches: Vec<_> = ranges.iter().map(|r| self.batch(&windows[r.clone()], device)).collect();
+        // the terms are means over the whole batch's points and touches
+        let points = batches.iter().map(|b| b.points).sum::<f64>();
+        let touches = batches.iter().map(|b| b.touches).sum::<f64>();
+        let [_, length, width] = batches[0].x0.dims();
+        let per_window = length * width;
+        // the whole batch's noise, cut at the parts' windows (the last part first: each
+        // split_off moves only the tail; the first part keeps the buffer, shrunk)
+        let mut noise = noise::standard_normal(noise_key, windows.len() * per_window);
+        let mut noises: Vec<Vec<f32>> =
+            ranges[1..].iter().rev().map(|r| noise.split_off(r.start * per_window)).collect();
+        noise.shrink_to_fit();
+        noises.push(noise);
+        noises.reverse();
+        let weights = stage1_weights(config);
+        Some(
+            ranges
+                .iter()
+                .zip(batches.iter_mut())
+                .zip(noises)
+                .enumerate()
+                .map(|(k, ((r, batch), noise))| {
+                    batch.points = points;
+                    batch.touches = touches;
+                    let shape = [r.len(), length, width];
+                    let mut dropout_key = noise_key.to_vec();
+                    dropout_key.push(k as u64);
+                    Stage1Part {
+                        batch: batch.clone(),
+                        t: t[r.clone()].to_vec(),
+                        noise: Tensor::from_data(TensorData::new(noise, shape), device),
+                        dropout_key,
+                        weights: weights.clone(),
+                    }
+                })
+                .collect(),
+        )
+    }
+
+    fn part_loss(&self, model: &Denoiser, part: &Stage1Part, schedule: &Schedule) -> (Tensor<1>, Vec<Tensor<1>>) {
+        let loss = stage1::training_loss(
+            model,
+            self,
+            &part.batch,
+            schedule,
+            &part.t,
+            part.noise.clone(),
+            &part.dropout_key,
+            &part.weights,
+        );
+        (loss.total, vec![loss.contact, loss.embedding])
+    }
+}
+
+fn stage1_weights(config: &TrainConfig) -> Stage1Weights {
+    Stage1Weights::new().with_contact(config.loss.contact).with_embedding(config.loss.embedding)
 }
 
 /// Loads the hand model a prep output was made with: `config.hand_model`, else the path in
@@ -273,5 +378,48 @@ impl Stage for Stage2 {
         // the losses in natural units
         let loss = self.output_loss(output, &batch, penetration);
         (loss.total, loss.terms)
+    }
+
+    /// Stage 2 computes its step whole (a split of its terms is not written).
+    type Part = std::convert::Infallible;
+
+    fn split(
+        &self,
+        _windows: &[Window],
+        _t: &[usize],
+        _noise_key: &[u64],
+        _config: &TrainConfig,
+        _device: &Device,
+        _parts: usize,
+    ) -> Option<Vec<Self::Part>> {
+        None
+    }
+
+    fn part_loss(&self, _model: &Denoiser, part: &Self::Part, _schedule: &Schedule) -> (Tensor<1>, Vec<Tensor<1>>) {
+        match *part {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::part_ranges;
+
+    #[test]
+    fn parts_cover_the_batch_in_order_with_sizes_within_one() {
+        assert_eq!(part_ranges(32, 2), vec![0..16, 16..32]);
+        assert_eq!(part_ranges(3, 2), vec![0..1, 1..3]);
+        assert_eq!(part_ranges(2, 5), vec![0..1, 1..2], "no more parts than windows");
+        assert_eq!(part_ranges(7, 1), vec![0..7]);
+        for windows in 1..40 {
+            for parts in 1..6 {
+                let ranges = part_ranges(windows, parts);
+                assert_eq!(ranges.len(), parts.min(windows));
+                assert_eq!(ranges[0].start, 0);
+                assert_eq!(ranges.last().unwrap().end, windows);
+                assert!(ranges.windows(2).all(|w| w[0].end == w[1].start));
+                let sizes: Vec<usize> = ranges.iter().map(|r| r.len()).collect();
+                assert!(sizes.iter().max().unwrap() - sizes.iter().min().unwrap() <= 1, "{sizes:?}");
+            }
+        }
     }
 }

@@ -99,10 +99,12 @@ pub fn mix(seed: u64, step: u64) -> u64 {
 /// One optimiser step of stage `S` at global step `step` on `windows`: t (and any
 /// augmentation) drawn on the CPU from the (seed, step) counter generator, the noise and
 /// the dropout masks keyed by (seed, step) (`learn::noise`; the device is seeded by (seed,
-/// step) too, for anything that draws from it), the loss, its gradient and Adam's update. A loss
-/// that is not finite leaves the model as it was and is an error naming the term. The
-/// training loop and the step benchmark (`cargo bench -p train --bench step`) both run
-/// exactly this.
+/// step) too, for anything that draws from it), the loss, its gradient and Adam's update.
+/// With `step_parts` > 1 a stage that splits ([`Stage::split`]) computes the loss and its
+/// gradient as that many fixed parts at once ([`split_step`]; the dropout keys get the
+/// part's index). A loss that is not finite leaves the model as it was and is an error
+/// naming the term. The training loop and the step benchmark (`cargo bench -p train
+/// --bench step`) both run exactly this.
 #[allow(clippy::too_many_arguments)]
 pub fn train_step<S: Stage>(
     model: Denoiser,
@@ -118,20 +120,81 @@ pub fn train_step<S: Stage>(
     device.seed(mix(config.seed, step));
     let mut rng = data::counter_rng(&[config.seed, step, 0x7]);
     let t: Vec<usize> = (0..windows.len()).map(|_| data::uniform(&mut rng, config.diffusion_steps - 1)).collect();
-    let (total_tensor, term_tensors) =
-        stage.loss(&model, windows, data, schedule, &t, Some(&mut rng), step, &[config.seed, step], config, device);
-    let total = scalar(total_tensor.clone());
-    let terms: Vec<f64> = term_tensors.into_iter().map(scalar).collect();
+    let key = [config.seed, step];
+    let parts = match config.step_parts {
+        1 => None,
+        parts => stage.split(windows, &t, &key, config, device, parts),
+    };
+    let (total, terms, grads) = match parts {
+        None => {
+            let (total_tensor, term_tensors) =
+                stage.loss(&model, windows, data, schedule, &t, Some(&mut rng), step, &key, config, device);
+            let total = scalar(total_tensor.clone());
+            let terms: Vec<f64> = term_tensors.into_iter().map(scalar).collect();
+            let grads = (total.is_finite() && terms.iter().all(|v| v.is_finite()))
+                .then(|| GradientsParams::from_grads(total_tensor.backward(), &model));
+            (total, terms, grads)
+        }
+        Some(parts) => split_step(&model, stage, schedule, &parts, device),
+    };
     if !total.is_finite() {
         return (model, Err(RunError::NotFinite { step, term: "total", value: total }));
     }
     if let Some((k, &value)) = terms.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return (model, Err(RunError::NotFinite { step, term: S::TERMS[k], value }));
     }
-    let grads = GradientsParams::from_grads(total_tensor.backward(), &model);
+    let grads = grads.expect("finite losses have gradients");
     let gradient_norm = gradient_norm(&model, &grads);
     let model = optimizer.step(config.learning_rate, model, grads);
     (model, Ok(StepOutcome { total, terms, gradient_norm }))
+}
+
+/// The parts of a split step ([`Stage::split`]), each on its own copy of the model's
+/// parameters (the same values and ids, its own autodiff graph), forward and backward
+/// concurrently on rayon's threads; their totals and terms summed and their gradients added
+/// in part order, so that the sums do not depend on the thread count. No gradients where a
+/// loss is not finite. The parts share no tracked tensor (the copies' parameters are new
+/// leaves; the stage's constants are untracked), so their graphs stay apart: a shared
+/// tracked tensor would merge them under one graph lock, which a thread holding it in a
+/// backward pass and stealing the other part's job from rayon would take again (a deadlock),
+/// and a draw from the device generator inside a part would depend on the scheduling.
+fn split_step<S: Stage>(
+    model: &Denoiser,
+    stage: &S,
+    schedule: &Schedule,
+    parts: &[S::Part],
+    device: &Device,
+) -> (f64, Vec<f64>, Option<GradientsParams>) {
+    use rayon::prelude::*;
+    // (the training loop has drawn the weights already; a model that has not draws them
+    // here in the module's order, not in the order the parts' forward passes reach them)
+    model.materialise();
+    let copies: Vec<Denoiser> = (1..parts.len()).map(|_| model.clone().fork(device)).collect();
+    let results: Vec<(f64, Vec<f64>, Option<GradientsParams>)> = parts
+        .par_iter()
+        .enumerate()
+        .map(|(k, part)| {
+            let model = if k == 0 { model } else { &copies[k - 1] };
+            let (total_tensor, term_tensors) = stage.part_loss(model, part, schedule);
+            let total = scalar(total_tensor.clone());
+            let terms: Vec<f64> = term_tensors.into_iter().map(scalar).collect();
+            let grads = (total.is_finite() && terms.iter().all(|v| v.is_finite()))
+                .then(|| GradientsParams::from_grads(total_tensor.backward(), model));
+            (total, terms, grads)
+        })
+        .collect();
+    let mut total = 0.0;
+    let mut terms = vec![0.0; results[0].1.len()];
+    let mut sum = Some(burn::optim::GradientsAccumulator::<Denoiser>::new());
+    for (part_total, part_terms, grads) in results {
+        total += part_total;
+        terms.iter_mut().zip(part_terms).for_each(|(t, v)| *t += v);
+        match (grads, sum.as_mut()) {
+            (Some(grads), Some(acc)) => acc.accumulate(model, grads),
+            _ => sum = None,
+        }
+    }
+    (total, terms, sum.map(|mut acc| acc.grads()))
 }
 
 /// Trains stage 1 from `request`, reporting through `progress`.
@@ -244,8 +307,8 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
     stage_valid.set_statistics(&stats, &inner).map_err(RunError::Config)?;
     let weights = S::weights(&config);
     let (input, condition) = stage.widths();
-    // the initial weights come from the device generator when first used (in the first
-    // step, after its `device.seed`); seeded here too, for anything drawn before that
+    // the initial weights come from the device generator, seeded here, drawn below in the
+    // module's order (`Denoiser::materialise`; a resume loads them instead)
     device.seed(mix(config.seed, u64::MAX - 1));
     let mut model = config.denoiser(input, condition).init(&device).map_err(RunError::Config)?;
     let mut optimizer = AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init();
@@ -263,6 +326,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         best = all_checkpoints(&run)?.iter().filter_map(|(_, s)| s.validation_loss).min_by(f64::total_cmp);
         progress(Progress::Note(&format!("resumed from {} (step {first_step})", dir.display())));
     }
+    model.materialise();
     let total = config.steps;
     progress(Progress::Start { from: first_step, to: total });
     let loader_options = LoaderOptions {
