@@ -187,7 +187,7 @@ impl Stage for Stage1 {
         parts: usize,
     ) -> Option<Vec<Stage1Part>> {
         let ranges = part_ranges(windows.len(), parts);
-        let mut batches: Vec<_> = ranges.iter().map(|r| self.batch(&windows[r.clone()], device)).collect();
+        let batches: Vec<_> = ranges.iter().map(|r| self.batch(&windows[r.clone()], device)).collect();
         // the terms are means over the whole batch's points and touches
         let points = batches.iter().map(|b| b.points).sum::<f64>();
         let touches = batches.iter().map(|b| b.touches).sum::<f64>();
@@ -205,17 +205,15 @@ impl Stage for Stage1 {
         Some(
             ranges
                 .iter()
-                .zip(batches.iter_mut())
+                .zip(batches)
                 .zip(noises)
                 .enumerate()
                 .map(|(k, ((r, batch), noise))| {
-                    batch.points = points;
-                    batch.touches = touches;
                     let shape = [r.len(), length, width];
                     let mut dropout_key = noise_key.to_vec();
                     dropout_key.push(k as u64);
                     Stage1Part {
-                        batch: batch.clone(),
+                        batch: stage1::Stage1Batch { points, touches, ..batch },
                         t: t[r.clone()].to_vec(),
                         noise: Tensor::from_data(TensorData::new(noise, shape), device),
                         dropout_key,

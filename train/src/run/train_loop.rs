@@ -126,15 +126,10 @@ pub fn train_step<S: Stage>(
         parts => stage.split(windows, &t, &key, config, device, parts),
     };
     let (total, terms, grads) = match parts {
-        None => {
-            let (total_tensor, term_tensors) =
-                stage.loss(&model, windows, data, schedule, &t, Some(&mut rng), step, &key, config, device);
-            let total = scalar(total_tensor.clone());
-            let terms: Vec<f64> = term_tensors.into_iter().map(scalar).collect();
-            let grads = (total.is_finite() && terms.iter().all(|v| v.is_finite()))
-                .then(|| GradientsParams::from_grads(total_tensor.backward(), &model));
-            (total, terms, grads)
-        }
+        None => backward(
+            &model,
+            stage.loss(&model, windows, data, schedule, &t, Some(&mut rng), step, &key, config, device),
+        ),
         Some(parts) => split_step(&model, stage, schedule, &parts, device),
     };
     if !total.is_finite() {
@@ -175,12 +170,7 @@ fn split_step<S: Stage>(
         .enumerate()
         .map(|(k, part)| {
             let model = if k == 0 { model } else { &copies[k - 1] };
-            let (total_tensor, term_tensors) = stage.part_loss(model, part, schedule);
-            let total = scalar(total_tensor.clone());
-            let terms: Vec<f64> = term_tensors.into_iter().map(scalar).collect();
-            let grads = (total.is_finite() && terms.iter().all(|v| v.is_finite()))
-                .then(|| GradientsParams::from_grads(total_tensor.backward(), model));
-            (total, terms, grads)
+            backward(model, stage.part_loss(model, part, schedule))
         })
         .collect();
     let mut total = 0.0;
@@ -195,6 +185,15 @@ fn split_step<S: Stage>(
         }
     }
     (total, terms, sum.map(|mut acc| acc.grads()))
+}
+
+/// The values of a loss's total and terms, and the total's gradient where all are finite.
+fn backward(model: &Denoiser, (total, terms): (Tensor<1>, Vec<Tensor<1>>)) -> (f64, Vec<f64>, Option<GradientsParams>) {
+    let value = scalar(total.clone());
+    let terms: Vec<f64> = terms.into_iter().map(scalar).collect();
+    let grads = (value.is_finite() && terms.iter().all(|v| v.is_finite()))
+        .then(|| GradientsParams::from_grads(total.backward(), model));
+    (value, terms, grads)
 }
 
 /// Trains stage 1 from `request`, reporting through `progress`.
