@@ -2,14 +2,14 @@
 //! merge of three shard parts in the bucket, and the loader's windows/s from the bucket
 //! against from the local folder (cache off: every window decoded from its shard; cache
 //! on: a second pass). The bucket is `s3s-fs` on 127.0.0.1 in this process (as in
-//! `tests/object_store.rs`), so the figures measure the request path and the object
+//! `tests/it/object_store.rs`), so the figures measure the request path and the object
 //! store's overheads, not a network.
 //!
 //! `cargo bench --bench store` (the embedded sample, all three datasets; its embedding is
 //! taken from `out/sample/hand_embedding.parquet` when there, else computed once).
 //! `BENCH_LOADER_EPOCHS` (default 20) sets the loader's plan length.
 
-#[path = "../tests/common/s3_server.rs"]
+#[path = "../tests/it/common/s3_server.rs"]
 mod s3_server;
 
 use pipeline::prep::config::PrepConfig;

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """The Tab. 3 hand representations of the stand-in hand, from numpy alone, for the Rust
-tests of `correspondence = "parts" | "vertex"` (pipeline/tests/correspondence.rs):
+tests of `correspondence = "parts" | "vertex"` (pipeline/tests/it/correspondence.rs):
 
 - parts: MANO joint of each vertex's largest skinning weight (numpy's argmax: the first
   maximum, i.e. the lowest joint on ties), read from data/hand_model/MANO_RIGHT.pkl as

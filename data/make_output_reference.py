@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Independent reference values for the prep output contract (tests/contract.rs).
+"""Independent reference values for the prep output contract (tests/it/contract.rs).
 
 Part 1, from the raw sample files only (numpy, scipy, trimesh; nothing of manidext's):
 for each sample sequence and two of its contact frames,

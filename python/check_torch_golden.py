@@ -1,5 +1,5 @@
 """Checks python/manidext_torch.py against burn: for the tiny runs under python/golden/,
-`manidext_torch.load(run)` on the fixed input of train/tests/torch_golden.rs must give
+`manidext_torch.load(run)` on the fixed input of train/tests/it/torch_golden.rs must give
 burn's output (golden.safetensors) within 1e-5 (|torch - burn| / max(|burn|, 1)), and
 its sinusoid table must be burn's.
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Reference values of MDM's diffusion (diffusion/gaussian_diffusion.py, respace.py), written
-here in numpy float64 from MDM's formulas, for train/tests/diffusion.rs:
+here in numpy float64 from MDM's formulas, for train/tests/it/diffusion.rs:
 
     python3 -m venv /tmp/refvenv && /tmp/refvenv/bin/pip install numpy
     /tmp/refvenv/bin/python scripts/diffusion_reference.py   # → train/tests/fixtures/diffusion_reference.json

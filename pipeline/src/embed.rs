@@ -13,6 +13,8 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::hex::hex;
+
 /// Optimisation settings (METHOD.md §5 defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EmbedConfig {
@@ -450,10 +452,6 @@ pub fn embedding_hash(embedding: &Embedding) -> String {
         hasher.update((*v as f32).to_le_bytes());
     }
     hex(&hasher.finalize())
-}
-
-pub(crate) fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Writes `hand_embedding.parquet` atomically (temporary name, then rename) and returns

@@ -14,6 +14,7 @@ pub mod embed;
 pub mod formats;
 pub mod geometry;
 pub mod hand;
+mod hex;
 pub mod posing;
 pub mod prep;
 #[cfg(feature = "sql")]

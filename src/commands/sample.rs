@@ -20,7 +20,7 @@ pub(crate) struct SampleArgs {
     sequence: Vec<String>,
     #[arg(long, default_value = "test")]
     split: String,
-    /// New object trajectories instead, one file each (see the README: "Trajectory files").
+    /// New object trajectories instead, one file each (docs/cli.md, "Trajectory files").
     #[arg(long, num_args = 1.., conflicts_with_all = ["sequence"])]
     trajectory: Vec<PathBuf>,
     /// Respaced diffusion steps of both stages (default: each run's sample_steps).

@@ -72,7 +72,7 @@ fn read_part(dir: &Path) -> Result<Part> {
         .and_then(|(i, n)| Some((i.parse::<u64>().ok()?, n.parse::<u64>().ok()?)))
         .filter(|(i, n)| i < n)
         .ok_or_else(|| bad(format!("{}: shard_of {shard:?} is not I/N", path.display())))?;
-    let manifest_sha256 = crate::embed::hex(&Sha256::digest(&bytes));
+    let manifest_sha256 = crate::hex::hex(&Sha256::digest(&bytes));
     Ok(Part { dir: dir.to_owned(), manifest, manifest_sha256, index: i, of: n })
 }
 

@@ -264,7 +264,7 @@ impl HandTemplate {
             side: side.into(),
             source: file.to_string_lossy().into_owned(),
             vertices,
-            sha256: crate::embed::hex(&hasher.finalize()),
+            sha256: crate::hex::hex(&hasher.finalize()),
         })
     }
 }

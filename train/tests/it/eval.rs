@@ -1,0 +1,542 @@
+//! The metrics on constructed cases whose answers are known by hand (METHOD.md §7), the
+//! wrist closing on the hand model, and eval of the ground truth against itself.
+
+use crate::common;
+
+use pipeline::datasets::Articulation;
+use pipeline::stages::object::ObjectModel;
+use std::path::PathBuf;
+use train::data::objects::Object;
+use train::eval::solid::{Closure, Solid, shared_voxels};
+use train::eval::{EvalOptions, FrameHands, ObjectFrame, frame_score};
+
+/// A box [lo, hi] as 8 vertices and 12 outward triangles.
+fn cuboid(lo: [f64; 3], hi: [f64; 3]) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
+    let v: Vec<[f64; 3]> = (0..8)
+        .map(|i| {
+            [
+                if i & 1 == 0 { lo[0] } else { hi[0] },
+                if i & 2 == 0 { lo[1] } else { hi[1] },
+                if i & 4 == 0 { lo[2] } else { hi[2] },
+            ]
+        })
+        .collect();
+    let f = vec![
+        [0, 2, 1],
+        [1, 2, 3], // z = lo
+        [4, 5, 6],
+        [5, 7, 6], // z = hi
+        [0, 1, 4],
+        [1, 5, 4], // y = lo
+        [2, 6, 3],
+        [3, 6, 7], // y = hi
+        [0, 4, 2],
+        [2, 4, 6], // x = lo
+        [1, 3, 5],
+        [3, 7, 5], // x = hi
+    ];
+    (v, f)
+}
+
+fn solid(lo: [f64; 3], hi: [f64; 3]) -> Solid {
+    let (v, f) = cuboid(lo, hi);
+    Solid::new(v, f, 0.005)
+}
+
+fn edges_have_two_faces(faces: &[[u32; 3]]) -> bool {
+    let mut count = std::collections::HashMap::new();
+    for f in faces {
+        for k in 0..3 {
+            let (a, b) = (f[k].min(f[(k + 1) % 3]), f[k].max(f[(k + 1) % 3]));
+            *count.entry((a, b)).or_insert(0) += 1;
+        }
+    }
+    count.values().all(|&c| c == 2)
+}
+
+#[test]
+fn pen_of_two_overlapping_boxes_is_their_shared_volume_within_one_voxel_layer() {
+    let _device = common::device_lock();
+    let h = 0.005;
+    // off the grid on purpose: the shared box is 2.13 × 3.07 × 1.91 cm
+    let a = solid([0.0013, 0.0021, 0.0007], [0.0413, 0.0421, 0.0407]);
+    let b = solid([0.0200, 0.0114, 0.0216], [0.0600, 0.0614, 0.0616]);
+    let (dx, dy, dz) = (0.0413 - 0.0200, 0.0421 - 0.0114, 0.0407 - 0.0216);
+    let exact = dx * dy * dz;
+    let measured = shared_voxels(&[&a], &[&b], h) as f64 * h * h * h;
+    let layer = 2.0 * (dx * dy + dy * dz + dx * dz) * h; // one voxel layer over the shared box's surface
+    assert!((measured - exact).abs() <= layer, "measured {measured:e} m³, exact {exact:e}, layer {layer:e}");
+    assert!(measured > 0.0);
+    // a box inside the other, on the grid's own planes: exact
+    let inner = solid([0.010, 0.010, 0.010], [0.030, 0.025, 0.020]);
+    let got = shared_voxels(&[&a], &[&inner], h);
+    assert_eq!(got, 4 * 3 * 2, "2 × 1.5 × 1 cm is 24 voxels of 5 mm");
+    // apart: 0
+    let far = solid([0.1, 0.1, 0.1], [0.14, 0.14, 0.14]);
+    assert_eq!(shared_voxels(&[&a], &[&far], h), 0);
+    // touching faces share no volume
+    let beside = solid([0.0413, 0.0021, 0.0007], [0.0813, 0.0421, 0.0407]);
+    assert_eq!(shared_voxels(&[&a], &[&beside], h), 0);
+}
+
+#[test]
+fn inside_tests_and_surface_distances_of_a_box() {
+    let _device = common::device_lock();
+    let a = solid([0.0, 0.0, 0.0], [0.04, 0.04, 0.04]);
+    assert!(a.contains(&[0.02, 0.02, 0.02]));
+    assert!(a.contains(&[0.001, 0.039, 0.02]));
+    assert!(!a.contains(&[0.05, 0.02, 0.02]));
+    assert!(!a.contains(&[0.02, 0.02, -0.001]));
+    assert!((a.surface_distance(&[0.02, 0.02, 0.02]) - 0.02).abs() < 1e-12);
+    assert!((a.surface_distance(&[0.01, 0.03, 0.035]) - 0.005).abs() < 1e-12);
+    assert!((a.surface_distance(&[0.05, 0.02, 0.02]) - 0.01).abs() < 1e-12);
+    // a corner region: distance to the corner point
+    assert!((a.surface_distance(&[0.043, 0.044, 0.04]) - 0.005).abs() < 1e-12);
+}
+
+#[test]
+fn the_closed_wrist_makes_the_hand_a_closed_surface() {
+    let _device = common::device_lock();
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/hand_model");
+    let models = pipeline::hand::HandModels::load_dir(&dir, &pipeline::hand::LoadOptions::default()).unwrap();
+    for model in [&models.left, &models.right] {
+        assert!(!edges_have_two_faces(&model.faces), "the model's wrist is open");
+        let closure = Closure::new(model.v_template.len(), &model.faces).unwrap();
+        assert_eq!(closure.loops.len(), 1, "one boundary loop: the wrist");
+        assert!(edges_have_two_faces(&closure.faces), "closed: every edge has two faces");
+        // consistently oriented: every directed edge once
+        let mut directed = std::collections::HashSet::new();
+        for f in &closure.faces {
+            for k in 0..3 {
+                assert!(directed.insert((f[k], f[(k + 1) % 3])), "directed edge used twice");
+            }
+        }
+        // the closed template encloses a positive volume (divergence theorem, outward normals)
+        let v = closure.close(&model.v_template);
+        let volume: f64 = closure
+            .faces
+            .iter()
+            .map(|f| {
+                let [a, b, c] = f.map(|i| v[i as usize]);
+                (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                    + a[2] * (b[0] * c[1] - b[1] * c[0]))
+                    / 6.0
+            })
+            .sum();
+        assert!(volume > 1e-5, "a hand-sized volume: {volume:e} m³");
+        // and its voxel count agrees with that volume within a voxel layer of its area
+        let solid = Solid::new(v.clone(), closure.faces.clone(), 0.005);
+        let everything = Solid::new(cuboid([-1.0; 3], [1.0; 3]).0, cuboid([-1.0; 3], [1.0; 3]).1, 0.5);
+        let h = 0.002;
+        let voxels = shared_voxels(&[&solid], &[&everything], h) as f64 * h * h * h;
+        let area: f64 = closure
+            .faces
+            .iter()
+            .map(|f| {
+                let [a, b, c] = f.map(|i| v[i as usize]);
+                let (u, w) = ([0, 1, 2].map(|k| b[k] - a[k]), [0, 1, 2].map(|k| c[k] - a[k]));
+                let n = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
+                0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+            })
+            .sum();
+        assert!((voxels - volume).abs() <= area * h, "voxels {voxels:e}, volume {volume:e}");
+    }
+}
+
+fn box_object() -> Object {
+    // a 4 cm cube with vertices every 1 cm on its faces (the distance to it is to its vertices)
+    let (mut v, f) = cuboid([0.0; 3], [0.04; 3]);
+    for i in 0..=4 {
+        for j in 0..=4 {
+            let (x, y) = (i as f64 * 0.01, j as f64 * 0.01);
+            v.push([x, y, 0.04]);
+        }
+    }
+    let labels = vec![0u8; v.len()];
+    Object { model: ObjectModel::new("cube", v, f, labels, None), articulation: Articulation::Rigid }
+}
+
+#[test]
+fn v_contact_and_v_mpvpe_on_constructed_hands() {
+    let _device = common::device_lock();
+    let object = box_object();
+    let frame = ObjectFrame::new(&object, 0.0);
+    // two "hands": small closed boxes (no boundary), one resting 3 mm above the top face at
+    // a vertex of it, one 5 cm away
+    let (near_v, faces) = cuboid([0.0, 0.0, 0.043], [0.01, 0.01, 0.053]);
+    let (far_v, _) = cuboid([0.0, 0.0, 0.09], [0.01, 0.01, 0.10]);
+    let closures = [Closure::new(8, &faces).unwrap(), Closure::new(8, &faces).unwrap()];
+    assert!(closures[0].loops.is_empty());
+    let options = EvalOptions::default();
+    let sigma = 0.01;
+    // both hands expected in contact (max C > 0.8): one is, one is not
+    let hands = FrameHands { hands: [Some(&near_v), Some(&far_v)], max_contact: [0.9, 0.95], truth: [None, None] };
+    let s = frame_score(&frame, &hands, &closures, sigma, &options);
+    assert_eq!((s.contact_pairs, s.contact_hits), (2, 1));
+    assert_eq!(s.v_contact(), Some(0.5));
+    assert_eq!(s.pen(), 0.0, "no overlap");
+    assert_eq!(s.v_mpvpe(), None, "no ground truth given");
+    // max C at 0.8 or below: not counted
+    let hands = FrameHands { hands: [Some(&near_v), Some(&far_v)], max_contact: [0.8, 0.1], truth: [None, None] };
+    assert_eq!(frame_score(&frame, &hands, &closures, sigma, &options).contact_pairs, 0);
+    // V-MPVPE: the generated hand is the truth moved by 1 cm along x. Vertices of the truth
+    // within σ√(−2 ln 0.8) = 6.68 mm of an object vertex count: the four bottom corners of
+    // the near box (3 mm above the cube's grid vertices); the top ones are 13 mm away.
+    let moved: Vec<[f64; 3]> = near_v.iter().map(|p| [p[0] + 0.01, p[1], p[2]]).collect();
+    let hands = FrameHands { hands: [Some(&moved), None], max_contact: [0.0, 0.0], truth: [Some(&near_v), None] };
+    let s = frame_score(&frame, &hands, &closures, sigma, &options);
+    assert_eq!(s.mpvpe_vertices, 4);
+    assert!((s.v_mpvpe().unwrap() - 1.0).abs() < 1e-9, "{:?}", s.v_mpvpe());
+    // a coarse mesh: a 10 cm triangle, and a hand whose nearest point is 3 mm above its
+    // middle but 2.8 cm or more from each of its corners: in contact (to the surface), and
+    // its truth counted in V-MPVPE (3 mm < 6.68 mm); 8 mm above it, neither
+    let plate = Object {
+        model: ObjectModel::new(
+            "plate",
+            vec![[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, -0.01]],
+            vec![[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]],
+            vec![0; 4],
+            None,
+        ),
+        articulation: Articulation::Rigid,
+    };
+    let plate_frame = ObjectFrame::new(&plate, 0.0);
+    for (height, counts) in [(0.003, true), (0.008, false)] {
+        let (above, _) = cuboid([0.03, 0.03, height], [0.035, 0.035, height + 0.005]);
+        let hands = FrameHands { hands: [Some(&above), None], max_contact: [0.9, 0.0], truth: [Some(&above), None] };
+        let s = frame_score(&plate_frame, &hands, &closures, sigma, &options);
+        assert_eq!(s.contact_hits, u64::from(counts), "{height} m above the plate");
+        assert_eq!(s.mpvpe_vertices, if counts { 4 } else { 0 }, "{height} m above the plate: its bottom corners");
+    }
+    // a hand sunk 1 cm into the cube: Pen = the shared volume, and vertices deeper than 5 mm
+    let (sunk, _) = cuboid([0.010, 0.010, 0.020], [0.020, 0.020, 0.030]);
+    let hands = FrameHands { hands: [Some(&sunk), None], max_contact: [0.9, 0.0], truth: [None, None] };
+    let s = frame_score(&frame, &hands, &closures, sigma, &options);
+    assert!((s.pen() - 1.0).abs() < 1e-9, "1 cm³ inside, on the grid: {}", s.pen());
+    assert_eq!((s.contact_pairs, s.contact_hits), (1, 1), "inside counts as contact");
+    // corners 10 mm or more from every face: all 8 deeper than 5 mm
+    assert_eq!((s.deep_vertices, s.hand_vertices), (8, 8));
+}
+
+#[test]
+fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen() {
+    let _device = common::device_lock();
+    use train::sample::SequenceInput;
+    use train::sample::generated::{self, FrameKeys, GeneratedManifest, Sample};
+    let data = train::data::PrepData::open(&common::prepared()).unwrap();
+    let dir = std::env::temp_dir().join(format!("manidext-eval-gt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join(generated::SHARDS)).unwrap();
+    let mut sequences = Vec::new();
+    for index in data.split("test").unwrap() {
+        let input = SequenceInput::from_data(&data, index).unwrap();
+        let u16s = |name: &str| match &input.columns[name].1 {
+            train::data::Values::U16(v) => v.clone(),
+            _ => unreachable!(),
+        };
+        let sample = Sample {
+            sample: 0,
+            seed: 0,
+            hand: input.floats(schemas::tables::frames::HAND).to_vec(),
+            contact: input.floats(schemas::tables::frames::CONTACT).to_vec(),
+            nearest_vertex: u16s(schemas::tables::frames::NEAREST_VERTEX),
+            correspondence: u16s(schemas::tables::frames::CORRESPONDENCE),
+            correspondence_weight: input.floats(schemas::tables::frames::CORRESPONDENCE_WEIGHT).to_vec(),
+        };
+        let keys = FrameKeys {
+            id: &input.id,
+            dataset: &input.dataset,
+            split: &input.split,
+            object: &input.object,
+            frames: input.frames,
+            articulation: input.floats(schemas::tables::frames::ARTICULATION),
+            rotation: input.floats(schemas::tables::frames::OBJECT_ROTATION),
+            translation: input.floats(schemas::tables::frames::OBJECT_TRANSLATION),
+            betas: input.floats(schemas::tables::frames::BETAS),
+            present: input.present(),
+        };
+        let name = generated::shard_name(&input.id);
+        std::fs::write(dir.join(generated::SHARDS).join(&name), generated::shard_bytes(&keys, &[sample], "k").unwrap())
+            .unwrap();
+        sequences.push(generated::GeneratedSequence {
+            id: input.id.clone(),
+            dataset: input.dataset.clone(),
+            split: input.split.clone(),
+            object: input.object.clone(),
+            frames: input.frames,
+            fps: input.fps,
+            source: "data".into(),
+            hand_template: input.hand_template.clone(),
+            shard: format!("{}/{name}", generated::SHARDS),
+            sha256: String::new(),
+            samples: 1,
+        });
+    }
+    let run = |stage: &str| generated::RunRef {
+        dir: PathBuf::new(),
+        stage: stage.into(),
+        config_hash: String::new(),
+        checkpoint_step: 0,
+        model_sha256: String::new(),
+        steps: 0,
+        window: 0,
+        overlap: 0,
+    };
+    let manifest = GeneratedManifest {
+        kind: "generated".into(),
+        schema_version: schemas::SCHEMA_VERSION.into(),
+        data: generated::DataRef {
+            dir: data.dir.clone(),
+            manifest_sha256: data.identity.manifest_sha256.clone(),
+            embedding_hash: data.identity.embedding_hash.clone(),
+        },
+        stage1: run("stage1"),
+        stage2: run("stage2"),
+        samples: 1,
+        seed: 0,
+        gt_contact: true,
+        sequences,
+        speed: Default::default(),
+    };
+    std::fs::write(dir.join(generated::MANIFEST), serde_json::to_vec(&manifest).unwrap()).unwrap();
+    let device = train::learn::device::open("flex").unwrap();
+    let (_, rows) = train::eval::evaluate(&dir, &data, &device, &EvalOptions::default(), &mut |_, _, _| {}).unwrap();
+    let summary = train::eval::summarise(&rows);
+    assert!(!summary.is_empty());
+    let mut datasets = 0;
+    for pair in summary.chunks(2) {
+        let [(d1, m1, _, truth), (d2, m2, _, generated)] = pair else { panic!("pairs: {summary:?}") };
+        assert_eq!((d1, m1.as_str(), m2.as_str()), (d2, "ground truth", "generated"));
+        // the same hands: no vertex error where there are contact vertices, none measured elsewhere
+        let want = if generated.mpvpe_vertices > 0 { Some(0.0) } else { None };
+        assert_eq!(generated.v_mpvpe(), want, "{d1}");
+        assert_eq!(generated.pen(), truth.pen(), "{d1}: Pen of the data's own hands");
+        assert_eq!(generated.v_contact(), truth.v_contact());
+        assert_eq!(generated.penetration_rate(), truth.penetration_rate());
+        assert_eq!(generated.contact_movement(), truth.contact_movement(), "seeded: the same scores");
+        assert_eq!(generated.articulation_consistency(), truth.articulation_consistency());
+        assert_eq!(generated.contact_movement().is_some(), d1 == "hoi4d", "the physics scores are HOI4D's");
+        datasets += 1;
+    }
+    assert_eq!(datasets, 3, "arctic, grab, hoi4d");
+    // the prior AUC of each dataset, computed here: the train split's mean C per (hand,
+    // point) over the frames with the hand present, scored against the test split's labels
+    // C > 0.5, binned as the histograms bin (1000 bins), by the rank-sum formula
+    for (dataset, method, _, score) in &summary {
+        let (mut sum, mut count) = (vec![0.0f64; 1024], vec![0.0f64; 1024]);
+        let mut scored: Vec<(usize, bool)> = Vec::new();
+        for entry in data.sequences.iter().filter(|e| &e.dataset == dataset) {
+            let decoded = train::data::decode_sequence(entry, &["contact", "hand_present"]).unwrap();
+            let (train::data::Values::F32(c), train::data::Values::Bool(present)) =
+                (&decoded.columns["contact"].1, &decoded.columns["hand_present"].1)
+            else {
+                panic!()
+            };
+            for (k, &x) in c.iter().enumerate() {
+                let (frame, q) = (k / 1024, k % 1024);
+                if present[2 * frame + q / 512] {
+                    if entry.split == "train" {
+                        sum[q] += f64::from(x);
+                        count[q] += 1.0;
+                    } else if entry.split == "test" {
+                        scored.push((q, x > 0.5));
+                    }
+                }
+            }
+        }
+        let prior: Vec<f64> = sum.iter().zip(&count).map(|(s, n)| s / n.max(1.0)).collect();
+        let bin = |p: f64| ((p as f32 as f64).clamp(0.0, 1.0) * 1000.0) as usize;
+        let mut ranked: Vec<(usize, bool)> = scored.iter().map(|&(q, l)| (bin(prior[q]).min(999), l)).collect();
+        ranked.sort_unstable();
+        // midranks over equal bins, then U = Σ positive ranks − P(P+1)/2
+        let (mut rank_sum, mut i) = (0.0f64, 0usize);
+        while i < ranked.len() {
+            let j = (i..ranked.len()).find(|&j| ranked[j].0 != ranked[i].0).unwrap_or(ranked.len());
+            let midrank = (i + 1 + j) as f64 / 2.0;
+            rank_sum += midrank * ranked[i..j].iter().filter(|r| r.1).count() as f64;
+            i = j;
+        }
+        let p = ranked.iter().filter(|r| r.1).count() as f64;
+        let n = ranked.len() as f64 - p;
+        let want = (rank_sum - p * (p + 1.0) / 2.0) / (p * n);
+        let got = score.prior.auc().unwrap();
+        assert!((got - want).abs() < 1e-9, "{dataset} {method}: prior AUC {got} vs {want} computed here");
+        // the data's own C against its label C > 0.5: only pairs that share bin 500 tie
+        assert!(score.stage1.auc().unwrap() > 0.999, "{dataset} {method}");
+    }
+    assert!(summary.iter().any(|(_, _, _, s)| s.mpvpe_vertices > 0), "some vertices are in contact");
+    // eval.parquet is written and read back
+    train::eval::write_scores(&dir.join("eval.parquet"), &rows).unwrap();
+    {
+        use arrow_array::{Float64Array, StringArray, UInt64Array};
+        let file = std::fs::File::open(dir.join("eval.parquet")).unwrap();
+        let reader =
+            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+        let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
+        let (mut ids, mut methods, mut frames, mut pen, mut mpvpe) = (vec![], vec![], vec![], vec![], vec![]);
+        for batch in &batches {
+            let col =
+                |name: &str| batch.column_by_name(name).unwrap_or_else(|| panic!("eval.parquet has no {name}")).clone();
+            let (i, m) = (col("sequence_id"), col("method"));
+            let (i, m) =
+                (i.as_any().downcast_ref::<StringArray>().unwrap(), m.as_any().downcast_ref::<StringArray>().unwrap());
+            ids.extend(i.iter().map(|v| v.unwrap().to_owned()));
+            methods.extend(m.iter().map(|v| v.unwrap().to_owned()));
+            frames.extend(col("frames").as_any().downcast_ref::<UInt64Array>().unwrap().values().iter().copied());
+            pen.extend(col("pen_cm3").as_any().downcast_ref::<Float64Array>().unwrap().values().iter().copied());
+            let v = col("v_mpvpe_cm");
+            mpvpe.extend(v.as_any().downcast_ref::<Float64Array>().unwrap().iter());
+        }
+        assert_eq!(ids.len(), rows.len());
+        for (i, r) in rows.iter().enumerate() {
+            assert_eq!((ids[i].as_str(), methods[i].as_str()), (r.sequence_id.as_str(), r.method.as_str()));
+            assert_eq!(frames[i], r.score.frames);
+            assert_eq!(pen[i], r.score.pen(), "{}", r.sequence_id);
+            assert_eq!(mpvpe[i], r.score.v_mpvpe(), "{}: V-MPVPE, null where none was measured", r.sequence_id);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_contact_auc_is_the_share_of_correctly_ordered_pairs() {
+    let _device = common::device_lock();
+    use train::eval::Histogram;
+    let of = |pairs: &[(f32, bool)]| {
+        let mut h = Histogram::default();
+        for &(s, l) in pairs {
+            h.push(s, l);
+        }
+        h.auc()
+    };
+    assert_eq!(of(&[(0.9, true), (0.8, true), (0.1, false), (0.2, false)]), Some(1.0));
+    assert_eq!(of(&[(0.1, true), (0.9, false)]), Some(0.0));
+    assert_eq!(of(&[(0.5, true), (0.5, false)]), Some(0.5), "a tie counts half");
+    // 2 positives × 3 negatives: pairs ordered right 0.9>{0.3,0.6,0.7}: 3, 0.4>{0.3}: 1 → 4/6
+    let auc = of(&[(0.9, true), (0.4, true), (0.3, false), (0.6, false), (0.7, false)]).unwrap();
+    assert!((auc - 4.0 / 6.0).abs() < 1e-12, "{auc}");
+    assert_eq!(of(&[(0.9, true)]), None, "no negatives");
+    // pooled counts are the AUC of the pooled pairs
+    let (mut a, mut b) = (Histogram::default(), Histogram::default());
+    a.push(0.9, true);
+    a.push(0.3, false);
+    b.push(0.4, true);
+    b.push(0.6, false);
+    b.push(0.7, false);
+    a.add(&b);
+    assert!((a.auc().unwrap() - 4.0 / 6.0).abs() < 1e-12);
+}
+
+#[test]
+fn a_dataset_pools_its_sequences_counts_and_spreads_the_physics_over_seeds() {
+    let _device = common::device_lock();
+    use train::eval::{Score, SequenceScore};
+    let row = |dataset: &str, method: &str, id: &str, score: Score| SequenceScore {
+        sequence_id: id.into(),
+        dataset: dataset.into(),
+        object: "cube".into(),
+        method: method.into(),
+        sample: (method == "generated").then_some(0),
+        score,
+    };
+    let s1 = Score {
+        frames: 10,
+        pen_cm3: 5.0,
+        contact_pairs: 4,
+        contact_hits: 1,
+        mpvpe_cm: 2.0,
+        mpvpe_vertices: 1,
+        deep_vertices: 3,
+        hand_vertices: 100,
+        physics: vec![1.0, 0.4],
+        physics_sequences: 1,
+        ..Score::default()
+    };
+    let s2 = Score {
+        frames: 30,
+        pen_cm3: 55.0,
+        mpvpe_cm: 10.0,
+        mpvpe_vertices: 4,
+        hand_vertices: 300,
+        physics: vec![0.0, 0.8],
+        physics_sequences: 1,
+        ..Score::default()
+    };
+    let truth = Score { frames: 40, hand_vertices: 400, ..Score::default() };
+    let rows = vec![
+        row("b", "generated", "b/1", s1),
+        row("b", "ground truth", "b/1", truth.clone()),
+        row("b", "generated", "b/2", s2),
+        row("a", "generated", "a/1", Score { frames: 5, pen_cm3: 1.0, ..Score::default() }),
+    ];
+    let summary = train::eval::summarise(&rows);
+    let keys: Vec<(&str, &str, usize)> = summary.iter().map(|(d, m, n, _)| (d.as_str(), m.as_str(), *n)).collect();
+    assert_eq!(
+        keys,
+        [("a", "generated", 1), ("b", "ground truth", 1), ("b", "generated", 2)],
+        "datasets in order, the ground truth first"
+    );
+    let b = &summary[2].3;
+    // pooled over frames, pairs and vertices, not the mean of the sequences' means
+    assert_eq!(b.frames, 40);
+    assert_eq!(b.pen(), 60.0 / 40.0, "(5 + 55) cm³ over 40 frames (the mean of means would be 1.17)");
+    assert_eq!(b.v_contact(), Some(0.25), "1 of 4 pairs (b/2 has none)");
+    assert_eq!(b.v_mpvpe(), Some(12.0 / 5.0), "12 cm over 5 vertices (the mean of means would be 2.25)");
+    assert_eq!(b.penetration_rate(), 3.0 / 400.0);
+    // physics: per seed the mean over sequences, [0.5, 0.6]; their mean and population std
+    let (mean, std) = b.contact_movement().unwrap();
+    assert!((mean - 0.55).abs() < 1e-12 && (std - 0.05).abs() < 1e-12, "{mean} ± {std}");
+    assert_eq!(b.articulation_consistency(), None, "no sequence scored");
+    assert_eq!(summary[1].3, truth);
+    assert_eq!(summary[0].3.v_contact(), None);
+    assert_eq!(summary[0].3.pen(), 0.2);
+}
+
+#[test]
+fn hoi4d_pools_per_category_into_a_tab4_shaped_table() {
+    let _device = common::device_lock();
+    use train::eval::{Score, SequenceScore, category, category_table, summarise_categories};
+    assert_eq!(category("hoi4d", "pliers_N07"), "pliers");
+    assert_eq!(category("hoi4d", "scissors_N15"), "scissors");
+    assert_eq!(category("grab", "cube_small"), "cube_small", "only HOI4D's ids carry a category");
+    let row = |object: &str, method: &str, deep: u64, physics: Vec<f64>| SequenceScore {
+        sequence_id: format!("hoi4d/{object}"),
+        dataset: "hoi4d".into(),
+        object: object.into(),
+        method: method.into(),
+        sample: None,
+        score: Score {
+            frames: 10,
+            deep_vertices: deep,
+            hand_vertices: 1000,
+            physics_sequences: u64::from(!physics.is_empty()),
+            articulation: physics.clone(),
+            articulation_sequences: u64::from(!physics.is_empty()),
+            physics,
+            ..Score::default()
+        },
+    };
+    let rows = vec![
+        row("scissors_N15", "generated", 2, vec![0.5, 0.7]),
+        row("pliers_N07", "generated", 4, vec![0.9, 0.9]),
+        row("pliers_N11", "generated", 0, vec![0.7, 0.7]),
+        row("pliers_N07", "ground truth", 0, vec![1.0, 1.0]),
+        // another dataset is not in Tab. 4
+        SequenceScore { dataset: "grab".into(), ..row("cube", "generated", 9, Vec::new()) },
+        // a HOI4D clip too short for the physics scores counts in Pen (%) only
+        row("scissors_N24", "generated", 8, Vec::new()),
+    ];
+    let summary = summarise_categories(&rows, &["hoi4d".to_owned()]);
+    let keys: Vec<(&str, &str, usize)> = summary.iter().map(|(_, c, m, n, _)| (c.as_str(), m.as_str(), *n)).collect();
+    assert_eq!(keys, [("pliers", "ground truth", 1), ("pliers", "generated", 2), ("scissors", "generated", 2)]);
+    let pliers = &summary[1].4;
+    assert_eq!(100.0 * pliers.penetration_rate(), 0.2, "4 of 2000 vertices: 0.2 %");
+    let (mov, std) = pliers.contact_movement().unwrap();
+    assert!((mov - 0.8).abs() < 1e-12 && std.abs() < 1e-12);
+    let text = category_table(&summary);
+    assert!(text.contains("Pen % ↓") && text.contains("Mov ↑") && text.contains("Art ↑"), "{text}");
+    let line = text.lines().find(|l| l.contains("scissors")).unwrap();
+    // Pen: (2 + 8) of 2000 vertices = 0.5 %; Mov over the one clip that has it
+    assert!(line.contains("0.500") && line.contains("0.600±0.100"), "{line}");
+    assert!(category_table(&[]).is_empty());
+}

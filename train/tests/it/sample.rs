@@ -1,0 +1,484 @@
+//! Two-stage sampling (METHOD.md §6): determinism per seed, independence of the samples
+//! drawn beside each other, the residual from the sampled maps (not the ground truth),
+//! the windows' inpainting and crossfade and one denoising chain on oracles, trajectory files, and the refusals.
+
+use crate::common;
+
+use schemas::tables::frames;
+use std::path::Path;
+use train::data::{PrepData, Values};
+use train::sample::{SampleOptions, Sampler, SequenceInput, over_windows, stitch, window_plan};
+
+fn device() -> burn::tensor::Device {
+    train::learn::device::open("flex").unwrap().autodiff()
+}
+
+fn data() -> PrepData {
+    PrepData::open(&common::prepared()).unwrap()
+}
+
+fn options(samples: usize, seed: u64, gt_contact: bool) -> SampleOptions {
+    SampleOptions { steps: None, samples, seed, overlap: None, gt_contact }
+}
+
+fn input(data: &PrepData, prefix: &str) -> SequenceInput {
+    let index = data.sequences.iter().position(|s| s.id.starts_with(prefix)).unwrap();
+    SequenceInput::from_data(data, index).unwrap()
+}
+
+fn max_difference(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).filter(|(x, y)| !(x.is_nan() && y.is_nan())).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+#[test]
+fn sampling_is_deterministic_for_a_seed_and_differs_across_seeds() {
+    let _device = common::device_lock();
+    let (r1, r2) = common::runs();
+    let data = data();
+    let input = input(&data, "arctic");
+    assert!(input.frames > 16, "a sequence longer than the window: {} frames", input.frames);
+    let sampler = Sampler::open(r1, r2, &data, &device(), options(2, 5, false)).unwrap();
+    let (first, _) = sampler.sample(&input).unwrap();
+    let (again, _) = sampler.sample(&input).unwrap();
+    assert_eq!(first, again, "the same seed, the same samples");
+    assert_eq!((first[0].seed, first[1].seed), (5, 6));
+    assert!(max_difference(&first[0].hand, &first[1].hand) > 1e-3, "two seeds, two samples");
+    assert!(max_difference(&first[0].contact, &first[1].contact) > 1e-3);
+    for s in &first {
+        assert_eq!(s.hand.len(), input.frames * 198);
+        let present = input.present();
+        for f in 0..input.frames {
+            for h in 0..2 {
+                let values = &s.hand[(2 * f + h) * 99..(2 * f + h + 1) * 99];
+                assert!(if present[2 * f + h] {
+                    values.iter().all(|x| x.is_finite())
+                } else {
+                    values.iter().all(|x| x.is_nan())
+                });
+            }
+        }
+        assert!(s.contact.iter().all(|c| (0.0..=1.0).contains(c)));
+    }
+    // sample 1 of seed 5 is sample 0 of seed 6, drawn alone
+    let alone = Sampler::open(r1, r2, &data, &device(), options(1, 6, false)).unwrap();
+    let (single, _) = alone.sample(&input).unwrap();
+    assert!(
+        max_difference(&single[0].hand, &first[1].hand) < 1e-4,
+        "{}",
+        max_difference(&single[0].hand, &first[1].hand)
+    );
+    assert!(max_difference(&single[0].contact, &first[1].contact) < 1e-4);
+}
+
+#[test]
+fn the_residual_comes_from_the_sampled_maps_not_from_the_ground_truth() {
+    let _device = common::device_lock();
+    let (r1, r2) = common::runs();
+    let data = data();
+    let input = input(&data, "grab");
+    // the ground truth's hands and contact information replaced by other values
+    let mut swapped = input.clone();
+    let edit = |name: &str, columns: &mut train::data::Columns| match &mut columns.get_mut(name).unwrap().1 {
+        Values::F32(v) => v.iter_mut().for_each(|x| *x = 1.0 - *x * 0.5),
+        Values::U16(v) => v.iter_mut().for_each(|x| *x = (*x + 101) % 778),
+        Values::Bool(_) => unreachable!(),
+    };
+    for name in
+        [frames::HAND, frames::CONTACT, frames::NEAREST_VERTEX, frames::CORRESPONDENCE, frames::CORRESPONDENCE_WEIGHT]
+    {
+        edit(name, &mut swapped.columns);
+    }
+    let sampler = Sampler::open(r1, r2, &data, &device(), options(1, 0, false)).unwrap();
+    let (a, _) = sampler.sample(&input).unwrap();
+    let (b, _) = sampler.sample(&swapped).unwrap();
+    assert_eq!(a, b, "nothing of the ground truth's hands or maps enters sampling");
+    // the ground-truth path reads them: the same swap changes its hands
+    let from_truth = Sampler::open(r1, r2, &data, &device(), options(1, 0, true)).unwrap();
+    let (c, _) = from_truth.sample(&input).unwrap();
+    let (d, _) = from_truth.sample(&swapped).unwrap();
+    assert!(max_difference(&c[0].hand, &d[0].hand) > 1e-4);
+    assert_eq!(
+        c[0].contact,
+        input
+            .floats(frames::CONTACT)
+            .iter()
+            .zip(input.present().iter().flat_map(|&p| [p; 512]))
+            .map(|(&c, p)| if p { c } else { 0.0 })
+            .collect::<Vec<f32>>()
+    );
+    // and with the ground truth's maps, the correspondences are the shards' own
+    let Values::U16(truth) = &input.columns[frames::CORRESPONDENCE].1 else { unreachable!() };
+    let weights = input.floats(frames::CORRESPONDENCE_WEIGHT);
+    for k in 0..truth.len() {
+        if weights[k] > 0.0 {
+            assert_eq!(c[0].correspondence[k], truth[k], "j* at {k}");
+            assert!((c[0].correspondence_weight[k] - weights[k]).abs() < 1e-5);
+        }
+    }
+}
+
+#[test]
+fn windows_overlap_and_stitch_without_a_jump() {
+    let _device = common::device_lock();
+    // the plan: windows of 16 sharing 4 frames, the last aligned to the end
+    assert_eq!(window_plan(10, 16, 4), vec![(0, 0)]);
+    assert_eq!(window_plan(16, 16, 4), vec![(0, 0)]);
+    assert_eq!(window_plan(30, 16, 4), vec![(0, 0), (12, 4), (14, 14)]);
+    assert_eq!(window_plan(40, 16, 4), vec![(0, 0), (12, 4), (24, 4)]);
+    for n in 17..200 {
+        let plan = window_plan(n, 16, 4);
+        let mut end = 0;
+        for &(start, known) in &plan {
+            assert!(known < 16 && (start == 0 || known >= 4), "{n}: {plan:?}");
+            assert_eq!(end, if start == 0 { 0 } else { start + known });
+            end = start + 16;
+        }
+        assert_eq!(end, n, "the last window ends at the end");
+    }
+    // two windows of a smooth ramp that disagree by an offset of 1: the stitched sequence
+    // steps by at most offset/(known+1) plus the ramp's own step, never by the offset
+    let (width, length, known) = (3, 16, 4);
+    let ramp =
+        |f: usize, offset: f32| -> Vec<f32> { (0..width).map(|c| 0.01 * f as f32 + c as f32 + offset).collect() };
+    let mut out = vec![0.0f32; 28 * width];
+    let first: Vec<f32> = (0..length).flat_map(|f| ramp(f, 0.0)).collect();
+    stitch(&mut out, width, &first, 0, 0, length);
+    let second: Vec<f32> = (0..length).flat_map(|f| ramp(12 + f, 1.0)).collect();
+    stitch(&mut out, width, &second, 12, known, length);
+    let steps: Vec<f32> = (1..28).map(|f| (out[f * width] - out[(f - 1) * width]).abs()).collect();
+    let bound = 1.0 / (known + 1) as f32 + 0.01 + 1e-6;
+    assert!(steps.iter().all(|&s| s <= bound), "{steps:?}");
+    assert_eq!(out[11 * width], first[11 * width], "before the overlap: the first window");
+    assert_eq!(out[16 * width], second[4 * width], "after it: the second");
+    // without the crossfade the seam would jump by the offset
+    let mut hard = out.clone();
+    stitch(&mut hard, width, &second, 12, 0, length);
+    assert!((hard[12 * width] - hard[11 * width]).abs() > 0.9);
+}
+
+fn values(t: burn::tensor::Tensor<3>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+#[test]
+fn windows_are_inpainted_from_the_stitched_frames_and_crossfaded_exactly() {
+    let _device = common::device_lock();
+    let device = train::learn::device::open("flex").unwrap();
+    // an oracle for window k of sample j: at its frame f and channel c, 10^k·(j+1) + c + f/10
+    let value = |k: usize, j: usize, f: usize, c: usize| {
+        (10f64.powi(k as i32) * (j + 1) as f64 + c as f64 + 0.1 * f as f64) as f32
+    };
+    let (width, samples, length) = (2, 2, 6);
+    for (frames, overlap) in [(10, 2), (9, 2), (11, 4), (5, 2)] {
+        let plan = window_plan(frames, length, overlap);
+        let mut seen = Vec::new();
+        let out = over_windows(frames, length, overlap, samples, width, &device, &mut |k, start, known| {
+            seen.push((k, start, known.map(|(x0, mask)| (values(x0), values(mask)))));
+            (0..samples * length * width)
+                .map(|i| value(k, i / (length * width), (i / width) % length, i % width))
+                .collect()
+        });
+        assert_eq!(
+            seen.iter().map(|s| (s.0, s.1)).collect::<Vec<_>>(),
+            plan.iter().enumerate().map(|(k, p)| (k, p.0)).collect::<Vec<_>>()
+        );
+        // the stitched frames, window by window: over the first `known` frames a window
+        // shares, a linear crossfade with weight (f+1)/(known+1) on it, then it alone; a
+        // window is given the stitched values of the frames it shares, masked 1
+        let mut want = vec![vec![0f64; frames * width]; samples];
+        for (k, &(start, known)) in plan.iter().enumerate() {
+            let given = &seen[k].2;
+            assert_eq!(given.is_some(), known > 0, "{frames} frames, window {k}");
+            for (j, wanted) in want.iter_mut().enumerate() {
+                for f in 0..length {
+                    for c in 0..width {
+                        let at = (j * length + f) * width + c;
+                        if let Some((x0, mask)) = given {
+                            let expected =
+                                if f < known { (wanted[(start + f) * width + c] as f32, 1.0) } else { (0.0, 0.0) };
+                            assert!(
+                                (x0[at] - expected.0).abs() <= 1e-5 * expected.0.abs() && mask[at] == expected.1,
+                                "{frames} frames, window {k}: sample {j} frame {f}: given {} (mask {}), want {expected:?}",
+                                x0[at],
+                                mask[at]
+                            );
+                        }
+                        if start + f < frames {
+                            let a = if f < known { (f + 1) as f64 / (known + 1) as f64 } else { 1.0 };
+                            let slot = &mut wanted[(start + f) * width + c];
+                            *slot = (1.0 - a) * *slot + a * f64::from(value(k, j, f, c));
+                        }
+                    }
+                }
+            }
+        }
+        for j in 0..samples {
+            for (i, (got, w)) in out[j].iter().zip(&want[j]).enumerate() {
+                let got = f64::from(*got);
+                assert!((got - w).abs() <= 1e-5 * w.abs(), "{frames} frames: sample {j} value {i}: {got} vs {w}");
+            }
+        }
+    }
+    // the plans the cases above walk through: two windows, a last one that shares more,
+    // four windows (the third inpainted from crossfaded frames), one padded window
+    assert_eq!(window_plan(10, 6, 2), vec![(0, 0), (4, 2)]);
+    assert_eq!(window_plan(9, 6, 2), vec![(0, 0), (3, 3)]);
+    assert_eq!(window_plan(11, 6, 4), vec![(0, 0), (2, 4), (4, 4), (5, 5)]);
+    assert_eq!(window_plan(5, 6, 2), vec![(0, 0)]);
+}
+
+/// The cosine schedule's ᾱ at base step i of `t` (DDPM's `betas_for_alpha_bar` product),
+/// computed here from the formula.
+fn alpha_bar_at(i: usize, t: usize) -> f64 {
+    let f = |s: f64| ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+    (0..=i).map(|k| 1.0 - (1.0 - f((k + 1) as f64 / t as f64) / f(k as f64 / t as f64)).min(0.999)).product()
+}
+
+#[test]
+fn one_denoising_chain_is_the_posterior_of_the_prediction_with_inpainting_and_padding() {
+    let _device = common::device_lock();
+    use burn::tensor::{Bool, Tensor, TensorData};
+    let device = train::learn::device::open("flex").unwrap();
+    // a base schedule of three steps, so that the middle posterior mixes x̂0 and x_t and
+    // the last β is clipped at 0.999 (respacing has its own tests)
+    let schedule = train::learn::diffusion::Schedule::cosine(3);
+    assert_eq!(schedule.timesteps, vec![0, 1, 2]);
+    let (s, l, w) = (2, 3, 2);
+    let n = s * l * w;
+    let tensor = |v: Vec<f64>| {
+        Tensor::<3>::from_data(TensorData::new(v.iter().map(|&x| x as f32).collect::<Vec<f32>>(), [s, l, w]), &device)
+    };
+    // noise(k, purpose): a fixed pattern per (k, purpose)
+    let eps = |k: usize, purpose: u64| -> Vec<f64> {
+        (0..n).map(|i| ((i as f64 + 1.0) * (k as f64 + 2.0) * (purpose as f64 + 3.0)).sin()).collect()
+    };
+    // sample 1's last frame is padding; frame 0 of both is known
+    let valid =
+        Tensor::<2, Bool>::from_data(TensorData::new(vec![true, true, true, true, true, false], [s, l]), &device);
+    let frame_valid = |i: usize| !(i / (l * w) == 1 && (i / w) % l == 2);
+    let is_known = |i: usize| (i / w).is_multiple_of(l);
+    let known_x0: Vec<f64> = (0..n).map(|i| if is_known(i) { 0.5 + i as f64 * 0.1 } else { 0.0 }).collect();
+    let mask: Vec<f64> = (0..n).map(|i| f64::from(u8::from(is_known(i)))).collect();
+    // the oracle's x̂0 does not depend on its input; post adds 1
+    let oracle: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).cos()).collect();
+    let calls = std::cell::RefCell::new(Vec::new());
+    let conditions = std::cell::RefCell::new(Vec::new());
+    let out = train::sample::denoise(
+        &|x, t, c| {
+            calls.borrow_mut().push((values(x), t.to_vec()));
+            conditions.borrow_mut().push(values(c));
+            tensor(oracle.clone())
+        },
+        &schedule,
+        [s, l, w],
+        &valid,
+        Some((tensor(known_x0.clone()), tensor(mask.clone()))),
+        &mut |x| x.clone() * 2.0,
+        &|x0| x0 + 1.0,
+        &|k, purpose| tensor(eps(k, purpose)),
+    );
+    // by hand: ᾱ of steps 0, 1, 2, β' from consecutive ᾱ, the posterior
+    // μ = β'√ᾱ_prev/(1−ᾱ)·x̂0 + (1−ᾱ_prev)√(1−β')/(1−ᾱ)·x_t, σ² = β'(1−ᾱ_prev)/(1−ᾱ)
+    let kept = [0, 1, 2].map(|i| alpha_bar_at(i, 3));
+    let inpaint = |x: &[f64], k: usize| -> Vec<f64> {
+        let (a, e) = (kept[k], eps(k, 1));
+        (0..n).map(|i| if is_known(i) { a.sqrt() * known_x0[i] + (1.0 - a).sqrt() * e[i] } else { x[i] }).collect()
+    };
+    let pad = |x: Vec<f64>| -> Vec<f64> {
+        x.iter().enumerate().map(|(i, v)| if frame_valid(i) { *v } else { 0.0 }).collect()
+    };
+    let mut x = pad(eps(3, 0));
+    let mut inputs = Vec::new();
+    for k in (0..3).rev() {
+        x = inpaint(&x, k);
+        inputs.push(x.clone());
+        let (a, prev) = (kept[k], if k == 0 { 1.0 } else { kept[k - 1] });
+        let beta = 1.0 - a / prev;
+        let (c1, c2) = (beta * prev.sqrt() / (1.0 - a), (1.0 - prev) * (1.0 - beta).sqrt() / (1.0 - a));
+        let sigma = if k == 0 { 0.0 } else { (beta * (1.0 - prev) / (1.0 - a)).sqrt() };
+        let e = eps(k, 2);
+        x = pad((0..n).map(|i| c1 * (oracle[i] + 1.0) + c2 * x[i] + sigma * e[i]).collect());
+        if k == 1 {
+            assert!(c2 > 0.1 && c1 > 0.1, "the middle step mixes both: {c1}, {c2}");
+        }
+    }
+    let calls = calls.into_inner();
+    assert_eq!(
+        calls.iter().map(|c| c.1.clone()).collect::<Vec<_>>(),
+        vec![vec![2, 2], vec![1, 1], vec![0, 0]],
+        "the network sees the base steps"
+    );
+    let close = |got: &[f32], want: &[f64], what: &str| {
+        for (i, (g, e)) in got.iter().zip(want).enumerate() {
+            assert!((f64::from(*g) - e).abs() <= 2e-6 * (1.0 + e.abs()), "{what}[{i}]: {g} vs {e}");
+        }
+    };
+    let conditions = conditions.into_inner();
+    for (k, (call, input)) in calls.iter().zip(&inputs).enumerate() {
+        close(&call.0, input, &format!("call {k}: x_t, inpainted"));
+        close(&conditions[k], &input.iter().map(|x| 2.0 * x).collect::<Vec<_>>(), &format!("call {k}: its condition"));
+    }
+    // at step 0 the posterior mean is x̂0 itself (β'_0 = 1 − ᾱ_0, ᾱ_prev = 1), without noise
+    let x0 = x;
+    close(&values(out), &x0, "x_0");
+}
+
+#[test]
+fn mismatched_runs_and_unknown_sequences_are_refused_by_name() {
+    let _device = common::device_lock();
+    let (r1, r2) = common::runs();
+    let data = data();
+    // the stages swapped
+    let text = Sampler::open(r2, r1, &data, &device(), options(1, 0, false)).err().unwrap().to_string();
+    assert!(text.contains("the run trains stage2, but stage1"), "{text}");
+    // a stage-2 run trained on other data: both values named
+    let other = std::env::temp_dir().join(format!("manidext-sample-other-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&other);
+    copy_dir(r2, &other);
+    let path = other.join("run.json");
+    let mut record: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    record["data"]["embedding_hash"] = "0123abcd".into();
+    std::fs::write(&path, serde_json::to_vec(&record).unwrap()).unwrap();
+    let text = Sampler::open(r1, &other, &data, &device(), options(1, 0, false)).err().unwrap().to_string();
+    assert!(
+        text.contains("different data") && text.contains("0123abcd") && text.contains(&data.identity.embedding_hash),
+        "{text}"
+    );
+    let _ = std::fs::remove_dir_all(&other);
+    // a sequence that is not in the data: near matches
+    let wanted = data.sequences[0].id.replacen('/', "_", 1);
+    let text = train::sample::choose(&data, &[wanted], "test").err().unwrap().to_string();
+    assert!(text.contains("near matches") && text.contains(&data.sequences[0].id), "{text}");
+    assert_eq!(train::sample::choose(&data, &[data.sequences[1].id.clone()], "x").unwrap(), vec![1]);
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_trajectory_file_gives_the_condition_prep_gives_the_same_motion() {
+    let _device = common::device_lock();
+    let data = data();
+    for prefix in ["arctic", "hoi4d"] {
+        let input = input(&data, prefix);
+        let dir = std::env::temp_dir().join(format!("manidext-trajectory-{prefix}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("motion.txt");
+        std::fs::write(&file, common::trajectory_of(&input)).unwrap();
+        let read = train::sample::trajectory::read(&file, &data).unwrap();
+        assert_eq!(
+            (read.frames, read.dataset.as_str(), read.object.as_str()),
+            (input.frames, input.dataset.as_str(), input.object.as_str())
+        );
+        assert_eq!(read.id, "trajectory/motion");
+        for (name, tolerance) in [
+            (frames::ANGULAR_VELOCITY, 1e-4),
+            (frames::LINEAR_VELOCITY, 1e-5),
+            (frames::ARTICULATION_VELOCITY, 1e-5),
+            (frames::BPS_CENTER, 1e-5),
+            (frames::BPS, 1e-4),
+        ] {
+            let d = max_difference(read.floats(name), input.floats(name));
+            assert!(d < tolerance, "{prefix} {name}: {d}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[test]
+fn bad_trajectory_files_are_refused_with_the_line_and_field() {
+    let _device = common::device_lock();
+    let objects = vec![("arctic".to_owned(), "box".to_owned())];
+    let path = Path::new("t.txt");
+    let parse = |text: &str| {
+        train::sample::trajectory::parse(path, text, &objects).err().map(|e| e.to_string()).unwrap_or_default()
+    };
+    let good = "1 0 0 0 1 0 0 0 1 0 0 0.5 0";
+    assert!(
+        train::sample::trajectory::parse(path, &format!("object = arctic/box\n{good}\n{good}\n"), &objects).is_ok()
+    );
+    let text = parse(&format!("object = arctic/box\n{good}\n1 0 0 0 1 0 0 0 1 0 NaN 0.5 0\n"));
+    assert!(text.contains("line 3") && text.contains("field 11 (ty)"), "{text}");
+    let text = parse(&format!("object = arctic/box\n# a comment\n{good}\n1 0.1 0 0 1 0 0 0 1 0 0 0.5 0\n"));
+    assert!(text.contains("line 4") && text.contains("not a rotation"), "{text}");
+    let text = parse("object = arctic/box\n-1 0 0 0 1 0 0 0 1 0 0 0.5 0\n");
+    assert!(text.contains("line 2") && text.contains("det"), "a reflection: {text}");
+    let text = parse(&format!("object = arctic/boxx\n{good}\n"));
+    assert!(text.contains("line 1") && text.contains("arctic/box"), "near match named: {text}");
+    let text = parse(&format!("object = arctic/box\n{good} 7\n"));
+    assert!(text.contains("line 2") && text.contains("14 numbers"), "{text}");
+    let text = parse(&format!("{good}\n"));
+    assert!(text.contains("no `object"), "{text}");
+    let text = parse(&format!("object = arctic/box\nspeed = 3\n{good}\n"));
+    assert!(text.contains("line 2") && text.contains("unknown setting"), "{text}");
+}
+
+#[test]
+fn the_stage2_condition_from_the_ground_truths_maps_is_the_one_training_builds_bit_for_bit() {
+    let _device = common::device_lock();
+    use burn::tensor::{Tensor, TensorData};
+    use std::sync::Arc;
+    use train::learn::stage2::{self, Stage2Config, TARGET};
+    use train::run::{Stage, TrainConfig};
+    let data = Arc::new(data());
+    let device = train::learn::device::open("flex").unwrap();
+    let config = TrainConfig { stage2: Stage2Config::default(), ..TrainConfig::default() };
+    let stage = train::learn::stage2::Stage2::open(&data, &config, &device).unwrap();
+    let (length, dim) = (120, data.embedding_dim);
+    // ARCTIC (two hands), GRAB (a template, padded frames), HOI4D (no left hand)
+    for prefix in ["arctic/s01/box_use", "grab/s1/cylinder", "hoi4d/"] {
+        // training: the loader's window of the shards, masking off
+        let trained = common::windows_of(&data, &[(prefix, 0)], length, &stage2::COLUMNS);
+        let batch = stage.batch(&trained, &stage2::contexts(&data, &trained), &device);
+        // sampling: the ground truth's maps as stage 1 would give them, turned into stage 2's
+        // inputs as the sampler does, in the sampler's window
+        let input = input(&data, prefix);
+        let maps = train::sample::ground_truth_maps(&input, &data.embedding, dim);
+        let replaced = train::sample::stage2_inputs(&input, &data.embedding, dim, &maps);
+        let window = input.window(0, length, &replaced);
+        let context = stage2::WindowContext {
+            basis: &input.basis,
+            templates: [0, 1].map(|h| input.templates[h].as_deref()),
+            object: None,
+        };
+        let sampled = stage.batch(&[window], &[context], &device);
+        // the same noisy hands in both (the sampler's batch holds no hands)
+        let mut rng = pipeline::geometry::rng::SplitMix64::new(3);
+        let noise: Vec<f32> =
+            (0..length * TARGET).map(|_| (rng.next_53() / (1u64 << 53) as f64 - 0.5) as f32 * 0.02).collect();
+        let z_t = batch.z.clone() + Tensor::<3>::from_data(TensorData::new(noise, [1, length, TARGET]), &device);
+        let keep = Tensor::<2>::ones([1, length], &device);
+        let a: Vec<f32> = stage.condition(&z_t, &batch, &keep).into_data().try_to_vec().unwrap();
+        let b: Vec<f32> = stage.condition(&z_t, &sampled, &keep).into_data().try_to_vec().unwrap();
+        let differ = a.iter().zip(&b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+        assert_eq!(differ, 0, "{prefix}: {differ} of {} condition values differ", a.len());
+        // and the condition's E_map is zero wherever C ≤ 0.5, in contact it is E[nearest_vertex]
+        let width = stage.condition_width();
+        let (c_at, e_at) = (train::learn::stage1::CONDITION, train::learn::stage1::CONDITION + 1024);
+        let (mut touching, mut gated) = (0, 0);
+        for f in 0..input.frames.min(length) {
+            let row = &a[f * width..(f + 1) * width];
+            for q in 0..1024 {
+                let e = &row[e_at + q * dim..e_at + (q + 1) * dim];
+                if row[c_at + q] > 0.5 {
+                    touching += 1;
+                    assert!(e.iter().any(|x| *x != 0.0), "{prefix} frame {f} point {q}: E_map in contact");
+                } else {
+                    gated += 1;
+                    assert!(e.iter().all(|x| *x == 0.0), "{prefix} frame {f} point {q}: E_map gated by C ≤ 0.5");
+                }
+            }
+        }
+        assert!(touching > 0 && gated > 0, "{prefix}: {touching} points in contact, {gated} not");
+    }
+}
