@@ -1,5 +1,6 @@
 //! `manidext`: the command line. `main` parses the arguments and dispatches; each
-//! subcommand's flags and glue are in `commands/` (one file each); nothing else lives here.
+//! subcommand's flags and glue are in `commands/` (one file each). Its one test checks that
+//! docs/cli.md names every subcommand and flag clap defines.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};

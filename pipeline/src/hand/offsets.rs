@@ -58,7 +58,7 @@ fn pose_offsets_n<const N: usize>(posedirs: &[f64], features: &[[f64; POSE_BASIS
     }
 }
 
-/// Frames per pose-corrective matrix product in [`ManoModel::forward_batch`].
+/// Frames per pose-corrective matrix product in [`ManoModel::forward_batch`](super::ManoModel::forward_batch).
 pub(super) const CHUNK: usize = 32;
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 use super::NUM_JOINTS;
 use nalgebra::{Matrix3, Vector3};
 
-/// One frame's forward kinematics (see [`ManoModel::kinematics`]).
+/// One frame's forward kinematics (see [`ManoModel::kinematics`](super::ManoModel::kinematics)).
 pub(super) struct Kinematics {
     pub(super) world_rot: [Matrix3<f64>; NUM_JOINTS],
     pub(super) world_pos: [Vector3<f64>; NUM_JOINTS],

@@ -316,7 +316,8 @@ fn hoi4d_sample_matches_the_recorded_positions() {
 /// (scipy's cKDTree, hand vertices to object vertices, per frame and hand) gives the contact
 /// range the script found, for every sequence of the three datasets; each sequence has
 /// silent frames at both ends, so a clip that kept everything would fail. (The end-to-end
-/// clip of a prep run is checked against the same facts in `tests/it/prep.rs`.)
+/// clip of a prep run is checked against the same facts in the root package's
+/// `tests/it/prep.rs`.)
 #[test]
 fn prep_clips_every_sample_sequence_to_the_contact_the_script_found() {
     use pipeline::stages::clip::clip_range;

@@ -88,7 +88,6 @@ fn parts_and_vertex_data_train_both_stages_and_sample() {
 
 #[test]
 fn a_geodesic_table_with_repeated_rows_is_refused_by_row() {
-    let _device = common::device_lock();
     let e = [0.5f32, 1.0, 2.0, 0.0, 0.5, 1.0];
     let text = train::learn::stage2::distinct_rows(&e, 2).unwrap_err();
     assert!(text.contains("rows 0 and 2"), "{text}");

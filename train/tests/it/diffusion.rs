@@ -42,7 +42,6 @@ fn check_schedule(s: &Schedule, want: &Json, what: &str) {
 
 #[test]
 fn schedule_and_posterior_equal_numpy() {
-    let _device = common::device_lock();
     let r = reference();
     let base = Schedule::cosine(DIFFUSION_STEPS);
     check_schedule(&base, &r["full"], "T=1000");

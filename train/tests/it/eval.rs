@@ -56,7 +56,6 @@ fn edges_have_two_faces(faces: &[[u32; 3]]) -> bool {
 
 #[test]
 fn pen_of_two_overlapping_boxes_is_their_shared_volume_within_one_voxel_layer() {
-    let _device = common::device_lock();
     let h = 0.005;
     // off the grid on purpose: the shared box is 2.13 × 3.07 × 1.91 cm
     let a = solid([0.0013, 0.0021, 0.0007], [0.0413, 0.0421, 0.0407]);
@@ -81,7 +80,6 @@ fn pen_of_two_overlapping_boxes_is_their_shared_volume_within_one_voxel_layer() 
 
 #[test]
 fn inside_tests_and_surface_distances_of_a_box() {
-    let _device = common::device_lock();
     let a = solid([0.0, 0.0, 0.0], [0.04, 0.04, 0.04]);
     assert!(a.contains(&[0.02, 0.02, 0.02]));
     assert!(a.contains(&[0.001, 0.039, 0.02]));
@@ -96,7 +94,6 @@ fn inside_tests_and_surface_distances_of_a_box() {
 
 #[test]
 fn the_closed_wrist_makes_the_hand_a_closed_surface() {
-    let _device = common::device_lock();
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/hand_model");
     let models = pipeline::hand::HandModels::load_dir(&dir, &pipeline::hand::LoadOptions::default()).unwrap();
     for model in [&models.left, &models.right] {
@@ -158,7 +155,6 @@ fn box_object() -> Object {
 
 #[test]
 fn v_contact_and_v_mpvpe_on_constructed_hands() {
-    let _device = common::device_lock();
     let object = box_object();
     let frame = ObjectFrame::new(&object, 0.0);
     // two "hands": small closed boxes (no boundary), one resting 3 mm above the top face at
@@ -400,7 +396,6 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
 
 #[test]
 fn the_contact_auc_is_the_share_of_correctly_ordered_pairs() {
-    let _device = common::device_lock();
     use train::eval::Histogram;
     let of = |pairs: &[(f32, bool)]| {
         let mut h = Histogram::default();
@@ -429,7 +424,6 @@ fn the_contact_auc_is_the_share_of_correctly_ordered_pairs() {
 
 #[test]
 fn a_dataset_pools_its_sequences_counts_and_spreads_the_physics_over_seeds() {
-    let _device = common::device_lock();
     use train::eval::{Score, SequenceScore};
     let row = |dataset: &str, method: &str, id: &str, score: Score| SequenceScore {
         sequence_id: id.into(),
@@ -494,7 +488,6 @@ fn a_dataset_pools_its_sequences_counts_and_spreads_the_physics_over_seeds() {
 
 #[test]
 fn hoi4d_pools_per_category_into_a_tab4_shaped_table() {
-    let _device = common::device_lock();
     use train::eval::{Score, SequenceScore, category, category_table, summarise_categories};
     assert_eq!(category("hoi4d", "pliers_N07"), "pliers");
     assert_eq!(category("hoi4d", "scissors_N15"), "scissors");

@@ -119,7 +119,6 @@ fn the_residual_comes_from_the_sampled_maps_not_from_the_ground_truth() {
 
 #[test]
 fn windows_overlap_and_stitch_without_a_jump() {
-    let _device = common::device_lock();
     // the plan: windows of 16 sharing 4 frames, the last aligned to the end
     assert_eq!(window_plan(10, 16, 4), vec![(0, 0)]);
     assert_eq!(window_plan(16, 16, 4), vec![(0, 0)]);
@@ -397,7 +396,6 @@ fn a_trajectory_file_gives_the_condition_prep_gives_the_same_motion() {
 
 #[test]
 fn bad_trajectory_files_are_refused_with_the_line_and_field() {
-    let _device = common::device_lock();
     let objects = vec![("arctic".to_owned(), "box".to_owned())];
     let path = Path::new("t.txt");
     let parse = |text: &str| {

@@ -170,7 +170,6 @@ fn the_loss_is_the_masked_bce_and_embedding_error_over_their_own_counts_as_compu
 
 #[test]
 fn impossible_sizes_are_refused() {
-    let _device = common::device_lock();
     let config = DenoiserConfig::new(10, 4).with_latent(30).with_heads(4);
     assert!(config.validate().unwrap_err().contains("does not divide"));
     assert!(DenoiserConfig::new(0, 4).validate().unwrap_err().contains("input"));

@@ -317,7 +317,6 @@ fn penetration_is_zero_away_from_a_box_positive_inside_it_and_a_step_pushes_the_
 
 #[test]
 fn masking_rates_are_those_of_the_config() {
-    let _device = common::device_lock();
     let mut rng = SplitMix64::new(4);
     let (samples, length) = (10_000, 120);
     let keep = stage2::masking(&mut rng, samples, length, 0.2, 0.3);

@@ -7,7 +7,7 @@
 //! test checks that burn, loading the committed model.safetensors, still gives that output
 //! (within 1e-5: flex's SIMD kernels differ in the last bits between CPU models), so the
 //! PyTorch check compares against burn of today. Regenerate (new runs, new golden) with
-//! `MANIDEXT_WRITE_GOLDEN=1 cargo test --release -p train --test torch_golden`.
+//! `MANIDEXT_WRITE_GOLDEN=1 cargo test --release --workspace torch_golden`.
 
 use crate::common;
 
@@ -162,7 +162,6 @@ fn burn_still_gives_the_committed_golden_output() {
 
 #[test]
 fn the_fixed_input_is_the_documented_formula() {
-    let _device = common::device_lock();
     // the formula python/check_torch_golden.py computes: two values by hand
     assert_eq!(x_t(1)[1], (0.47f64).sin() as f32);
     assert_eq!(condition(1)[2], (0.5 * (0.52f64).cos()) as f32);

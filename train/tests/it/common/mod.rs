@@ -10,9 +10,11 @@ use std::sync::{Mutex, MutexGuard, OnceLock};
 /// Held while a test draws from the device generator or depends on what it draws: burn-flex
 /// keeps one seeded generator per process (`Backend::seed`), and a training run seeds it and
 /// then draws its initial weights from it, so a test drawing beside it would change those
-/// weights. Every test of a module that trains, samples, seeds or initialises a model holds
-/// it for its whole length. Re-entrant on one thread, so helpers that train (`runs`,
-/// `train_tiny`) may take it again inside a test that holds it.
+/// weights. Every test that seeds, draws, trains, samples or opens a model (and the other
+/// device tests of those modules) holds it for its whole length, as its first statement.
+/// Re-entrant on one thread, so helpers that train (`runs`, `train_tiny`) take it again
+/// inside a test that holds it. Take it on the test's own thread only, never inside a rayon
+/// pool (`pool.install`): a worker thread would wait for the test thread that holds it.
 pub struct DeviceLock {
     _guard: Option<MutexGuard<'static, ()>>,
 }
