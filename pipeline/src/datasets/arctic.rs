@@ -25,6 +25,17 @@ pub struct SequenceRef {
     pub object: PathBuf,
 }
 
+/// The object and the action of a sequence's file stem `<object>_<grab|use>_NN`, with
+/// ARCTIC's own suffixes `_retake` and `_retake2` on seven sequences
+/// (`microwave_use_01_retake`): the first two `_` fields, as ARCTIC's code takes them
+/// (object names have no underscore). `None` for a stem with fewer than three fields.
+fn object_and_action(stem: &str) -> Option<(&str, &str)> {
+    let mut fields = stem.split('_');
+    let (object, action) = (fields.next()?, fields.next()?);
+    fields.next()?;
+    (!object.is_empty() && !action.is_empty()).then_some((object, action))
+}
+
 /// The ARCTIC root: the folder holding `raw_seqs/` and `meta/`.
 pub struct Arctic {
     root: PathBuf,
@@ -47,7 +58,7 @@ impl Arctic {
         Ok(Arctic { root, test_subjects: test_subjects.to_vec(), objects: Mutex::new(HashMap::new()) })
     }
 
-    /// Every `<object>_<action>_NN.mano.npy` under `raw_seqs/sNN/`, sorted by id.
+    /// Every `<object>_<action>_NN[_retake[2]].mano.npy` under `raw_seqs/sNN/`, sorted by id.
     pub fn discover(&self) -> Result<Vec<SequenceRef>> {
         let raw = self.root.join("raw_seqs");
         let read_dir = |p: &Path| std::fs::read_dir(p).map_err(|error| Error::Io { path: p.to_owned(), error });
@@ -62,10 +73,8 @@ impl Arctic {
                 let path = entry.map_err(|error| Error::Io { path: subject.clone(), error })?.path();
                 let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
                 let Some(stem) = name.strip_suffix(".mano.npy") else { continue };
-                // <object>_<grab|use>_NN; object names have no underscore in ARCTIC
-                let parts: Vec<&str> = stem.rsplitn(3, '_').collect();
-                let [_, action, object] = parts[..] else {
-                    return Err(bad(&path, format!("{name}: expected <object>_<grab|use>_NN.mano.npy")));
+                let Some((object, action)) = object_and_action(stem) else {
+                    return Err(bad(&path, format!("{name}: expected <object>_<grab|use>_NN[_retake[2]].mano.npy")));
                 };
                 let split = if self.test_subjects.contains(&subject_name) { "test" } else { "train" };
                 out.push(SequenceRef {
@@ -195,5 +204,29 @@ fn to_flat_mean(model: &ManoModel, rot: &[f64], pose: &[f64], trans: &[f64], bet
         global_orient: Orient::AxisAngle([rot[0], rot[1], rot[2]]),
         hand_pose: Pose::AxisAngle(pose.iter().zip(&model.hands_mean).map(|(p, m)| p + m).collect()),
         transl: [trans[0], trans[1], trans[2]],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::object_and_action;
+
+    #[test]
+    fn the_object_is_the_first_field_and_the_action_the_second_retakes_included() {
+        // the names ARCTIC ships (bash/assets/checksum.json), the seven retakes among them
+        for (stem, object, action) in [
+            ("box_grab_01", "box", "grab"),
+            ("capsulemachine_use_04", "capsulemachine", "use"),
+            ("microwave_use_01_retake", "microwave", "use"),
+            ("espressomachine_use_01_retake", "espressomachine", "use"),
+            ("ketchup_grab_01_retake2", "ketchup", "grab"),
+            ("laptop_use_02_retake", "laptop", "use"),
+            ("waffleiron_grab_01_retake", "waffleiron", "grab"),
+        ] {
+            assert_eq!(object_and_action(stem), Some((object, action)), "{stem}");
+        }
+        for stem in ["box", "box_grab", "_grab_01", "box__01", ""] {
+            assert_eq!(object_and_action(stem), None, "{stem:?}");
+        }
     }
 }

@@ -11,6 +11,7 @@ mod embedding;
 mod formats;
 mod geodesic;
 mod hand;
+mod real_arctic;
 mod sample;
 mod sources;
 mod stages;

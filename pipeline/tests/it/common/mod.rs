@@ -51,3 +51,19 @@ pub fn assert_close(a: &[f64], b: &[f64], tol: f64, what: &str) {
         assert!((x - y).abs() <= tol, "{what}[{i}]: {x} vs {y} (tolerance {tol})");
     }
 }
+
+/// A folder of the real research data in `../shared/data/` beside the repository
+/// (`MANIDEXT_REAL_DATA` names another place), or `None` with a one-line message saying the
+/// test is skipped. The data is licensed for research and never copied into the project.
+pub fn real_data(name: &str) -> Option<PathBuf> {
+    let base = std::env::var_os("MANIDEXT_REAL_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
+    let dir = base.join(name);
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("skipped: no real data at {} (set MANIDEXT_REAL_DATA)", dir.display());
+        None
+    }
+}
