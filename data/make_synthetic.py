@@ -6,7 +6,8 @@ ground truth, in GRAB's real layout and encodings (np.savez_compressed of pickle
 binary PLY meshes by trimesh), exactly as data/make_sample.py writes the embedded sample.
 
     pip install numpy scipy trimesh
-    python3 data/make_synthetic.py OUT [--sequences N] [--test-share 0.2] [--seed 0]
+    python3 data/make_synthetic.py OUT [--contacts motion|random] [--sequences N] [--test-share 0.2] [--seed 0]
+                                       [--trajectories FILE.npz]
 
 Subjects s1..s4 are the training split, s10 the test split (prep's `test_subjects`), so
 the test sequences are unseen trajectories (and an unseen hand shape) of the same
@@ -15,9 +16,33 @@ surface (flexion by bisection to 1.5 mm from the surface, make_sample's Grasp), 
 object is lifted by a random height, turned about a random axis by a random angle and
 slid in a random direction, then released; the left hand idles away from the object.
 Frame counts vary (150 to 270 at 120 fps).
+
+Two sets (`--contacts`):
+
+- `motion` (the default, the benchmark's): the grasp follows from the object's motion, so
+  that a stage 1 that reads ψ can beat the per-object prior. Each object has four grasps,
+  one on each side face (+x, +z, −x, −z in the object's frame; MOTION_GRASPS). The object
+  slides in its own frame along one of the four directions u_k = (cos kπ/2, 0, sin kπ/2),
+  to within ±SLIDE_SPREAD, by 6 to 15 cm, while it is lifted and turned about the up axis
+  by at most ±TURN_MAX; the hand holds the side that trails the slide (the face at −u_k,
+  palm towards +u_k). The rule, as ψ shows it: **grasp k is the 90° sector, centred on
+  u_k, that holds the horizontal (x, z) part of Σ_l v_l**, the sum of the object-frame
+  velocities v_l = R_{l−1}ᵀ(D_l − D_{l−1}) over the sequence (the turn moves the direction
+  by at most TURN_MAX / 2, so the sector has a margin of 45° − SLIDE_SPREAD − TURN_MAX / 2).
+  The generator checks the rule on every sequence it writes and records each sequence's
+  grasp in `grab/grasps.json` (scripts/synthetic/learnability.py reads it).
+  `--trajectories FILE.npz` also writes every sequence's object poses at 30 fps (GRAB's
+  encoding: `global_orient`, `transl`, concatenated, `offsets` between sequences), its
+  `grasp`, `object` and whether it is a `test` sequence: the small golden behind
+  pipeline's test of the rule through prep's own ψ (data/synthetic_motion.npz).
+- `random`: the set of before, bit for bit for the same seed: two grasps per object, the
+  grasp drawn independently of a random lift, turn (about a random axis, up to ±1.2 rad)
+  and slide, so that given the object and its motion both grasps are equally likely (the
+  check of a generative stage 1's diversity: mode coverage).
 """
 
 import argparse
+import json
 import os
 import sys
 
@@ -42,6 +67,23 @@ GRASPS = {
     "cylindermedium": [([0, 0, 1], [-1, 0, 0], [0.03, 0.0, -0.015]), ([0, 0, -1], [1, 0, 0], [-0.03, 0.02, 0.015])],
     "flatbox": [([0, 0, 1], [0, -1, 0], [0.0, 0.015, -0.01]), ([1, 0, 0], [0, -1, 0], [-0.02, 0.015, 0.0])],
 }
+# --contacts motion: one grasp per side face, the palm towards +u_k on the face at −u_k
+# (k = 0..3: +x, +z, −x, −z), fingers up on the cube and the cylinder (about y), along the
+# face on the flat box (its sides are 3 cm high)
+HALF = {"cubesmall": (0.025, 0.025), "cylindermedium": (0.03, 0.03), "flatbox": (0.05, 0.035)}
+SIDES = [np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), np.array([-1.0, 0, 0]), np.array([0, 0, -1.0])]
+
+
+def motion_grasp(name, k):
+    u = SIDES[k]
+    half = HALF[name][k % 2]
+    finger = [0.0, 1.0, 0.0] if name != "flatbox" else list(np.cross([0.0, 1.0, 0.0], u))
+    return finger, list(u), list(-u * half)
+
+
+MOTION_GRASPS = {name: [motion_grasp(name, k) for k in range(4)] for name in OBJECTS}
+SLIDE_SPREAD = np.radians(20.0)
+TURN_MAX = 0.4
 SUBJECTS = ["s1", "s2", "s3", "s4", "s10"]
 
 
@@ -65,6 +107,29 @@ def trajectory(rng, T):
     return Rs, ts, approach, closure
 
 
+def motion_trajectory(rng, T, k):
+    """--contacts motion: a lift, a turn about the up axis and a slide along u_k (± SLIDE_SPREAD) in the object's frame."""
+    s, approach, closure, move, lift = ms.phases(T)
+    yaw = rng.uniform(-np.pi, np.pi)
+    base_R = rodrigues(np.array([0.0, 1.0, 0.0]) * yaw)
+    base_t = np.array([rng.uniform(-0.2, 0.2), 0.8, rng.uniform(-0.2, 0.2)])
+    height = rng.uniform(0.05, 0.25)
+    angle = rng.uniform(-TURN_MAX, TURN_MAX)
+    heading = k * np.pi / 2 + rng.uniform(-SLIDE_SPREAD, SLIDE_SPREAD)
+    slide = base_R @ np.array([np.cos(heading), 0.0, np.sin(heading)]) * rng.uniform(0.06, 0.15)
+    Rs = np.array([rodrigues(np.array([0.0, 1.0, 0.0]) * angle * move[k_]) @ base_R for k_ in range(T)])
+    ts = np.array([base_t + np.array([0, height, 0]) * lift[k_] + slide * move[k_] for k_ in range(T)])
+    return Rs, ts, approach, closure
+
+
+def grasp_of_motion(Rs, ts):
+    """The rule of --contacts motion: the sector of the summed object-frame velocity's (x, z)."""
+    v = np.einsum("lji,lj->li", Rs[:-1], ts[1:] - ts[:-1])  # R_{l-1}^T (D_l - D_{l-1})
+    total = v.sum(axis=0)
+    heading = np.arctan2(total[2], total[0])
+    return int(np.round(heading / (np.pi / 2))) % 4
+
+
 def write_mesh(path, v, f):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "wb") as fh:
@@ -77,7 +142,11 @@ def main():
     ap.add_argument("--sequences", type=int, default=240)
     ap.add_argument("--test-share", type=float, default=0.2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--contacts", choices=["motion", "random"], default="motion",
+                    help="motion: the grasp follows from the object's motion (4 per object); random: drawn apart from it (2)")
+    ap.add_argument("--trajectories", help="also write the object poses at 30 fps and the grasps to this .npz")
     args = ap.parse_args()
+    grasp_table = GRASPS if args.contacts == "random" else MOTION_GRASPS
     rng = np.random.default_rng(args.seed)
     root = os.path.join(args.out, "grab")
     for name, ((v, f), _) in OBJECTS.items():
@@ -90,19 +159,33 @@ def main():
     tests = int(round(args.sequences * args.test_share))
     plan = [("s10", k) for k in range(tests)] + [(SUBJECTS[k % 4], k) for k in range(args.sequences - tests)]
     grasps = {}
+    labels = {}
+    poses = {"global_orient": [], "transl": [], "offsets": [0], "grasp": [], "object": [], "test": []}
     hands = {}  # the right hand's model on each subject's template
     n_comps = 24
     for count, (sbj, k) in enumerate(plan):
         name = list(OBJECTS)[rng.integers(len(OBJECTS))]
-        variant = int(rng.integers(len(GRASPS[name])))
+        variant = int(rng.integers(len(grasp_table[name])))
         (ov, _), sdf = OBJECTS[name]
         key = (sbj, name, variant)
         if key not in grasps:
-            finger, palm, point = GRASPS[name][variant]
+            finger, palm, point = grasp_table[name][variant]
             grasps[key] = ms.Grasp("right", betas[sbj], finger, palm, point, {"sdf": sdf})
         grasp = grasps[key]
         T = int(rng.integers(150, 271))
-        obj_R, obj_t, approach, closure = trajectory(rng, T)
+        if args.contacts == "random":
+            obj_R, obj_t, approach, closure = trajectory(rng, T)
+        else:
+            obj_R, obj_t, approach, closure = motion_trajectory(rng, T, variant)
+            if grasp_of_motion(obj_R, obj_t) != variant:
+                raise SystemExit(f"make_synthetic: {sbj}/{name}_move_{k}: the motion rule gives another grasp than {variant}")
+        poses["global_orient"].append(np.array([axis_angle(R.T) for R in obj_R[::4]], np.float32))
+        poses["transl"].append(obj_t[::4].astype(np.float32))
+        poses["offsets"].append(poses["offsets"][-1] + len(obj_R[::4]))
+        poses["grasp"].append(variant)
+        poses["object"].append(list(OBJECTS).index(name))
+        poses["test"].append(sbj == "s10")
+        labels[f"{sbj}/{name}_move_{k}"] = {"object": name, "grasp": variant, "contacts": args.contacts}
         idle_R, _ = ms.hand_frame([0, 1, 0], [0, 0, -1], [0, 0, 0])
         idle_t = obj_t[0] + np.array([-0.45, -0.1, 0.3])
         if sbj not in hands:
@@ -147,6 +230,14 @@ def main():
         np.savez_compressed(path, **data)
         if (count + 1) % 20 == 0 or count + 1 == len(plan):
             print(f"make_synthetic: {count + 1}/{len(plan)} sequences", flush=True)
+    with open(os.path.join(root, "grasps.json"), "w") as fh:
+        json.dump(labels, fh, indent=1, sort_keys=True)
+    if args.trajectories:
+        np.savez_compressed(args.trajectories, global_orient=np.concatenate(poses["global_orient"]),
+                            transl=np.concatenate(poses["transl"]), offsets=np.array(poses["offsets"], np.int64),
+                            grasp=np.array(poses["grasp"], np.int64), object=np.array(poses["object"], np.int64),
+                            test=np.array(poses["test"], np.int64))
+        print("wrote", args.trajectories)
     print("wrote", root)
 
 

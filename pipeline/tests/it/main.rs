@@ -15,3 +15,4 @@ mod real_arctic;
 mod sample;
 mod sources;
 mod stages;
+mod synthetic_motion;
