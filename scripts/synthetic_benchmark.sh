@@ -1,21 +1,35 @@
 #!/usr/bin/env bash
 # Does it learn? The learning benchmark on a synthetic set with known ground truth
 # (data/make_synthetic.py: the stand-in hand grasping a cube, a cylinder and a flat box along
-# random trajectories, GRAB layout, 240 sequences, the test subject's 48 unseen): the paper's
-# Tab. 2, all five rows.
+# random trajectories, GRAB layout, 960 sequences, the test subject's 48 unseen): the paper's
+# Tab. 2, all five rows, and stage 1's contact maps scored as a generative model's.
 #
-#   scripts/synthetic_benchmark.sh            # about 25 minutes on a 2-core CPU
+#   scripts/synthetic_benchmark.sh                   # the motion set, Tab. 2 (times: docs/benchmarks.md)
+#   CONTACTS=random scripts/synthetic_benchmark.sh   # the random set, Tab. 2
+#   TABLE=3 scripts/synthetic_benchmark.sh           # the motion set, Tab. 3 and World*
 #
-# It preps the set, trains a small stage 1, then stage 2 five times from it at equal step
-# budgets — MDM† (ψ only), C-Map (ψ + C), C&E-Map (ψ + C + E_map), C&E-Map* (the same with
-# the attraction and consistency losses) and ManiDext (with the residual), the configs
+# Two sets (`make_synthetic.py --contacts`): `motion` (the default), where each sequence's
+# grasp is a documented function of the object's motion as ψ shows it (four side grasps per
+# object; the side that trails the slide in the object's frame), so that a stage 1 that reads
+# ψ can beat the per-object prior; and `random`, where the grasp (two per object) is drawn
+# apart from the motion, the check of a generative stage 1's diversity (mode coverage). Each
+# set lives in its own folder (target/synthetic, target/synthetic-random). On the motion set
+# the script first checks that the set can be learnt at all: a nearest-centroid classifier
+# on the prepped ψ must recover at least 95 % of the test grasps
+# (scripts/synthetic/learnability.py), or it stops.
+#
+# It preps the set, trains a stage 1 and, from it, stage 2 five times at equal step budgets —
+# MDM† (ψ only), C-Map (ψ + C), C&E-Map (ψ + C + E_map), C&E-Map* (the same with the
+# attraction and consistency losses) and ManiDext (with the residual), the configs
 # scripts/synthetic/stage2_*.toml, scaled-down copies of data/configs/stage2_*.toml — on the
 # CPU (flex), samples the test split with each (and once more from the ground truth's maps,
 # for V-MPVPE), evaluates, and prints Tab. 2 (Pen, V-Contact, V-MPVPE, penetration rate)
-# with a ground-truth row, stage 1's contact AUC on the held-out trajectories next to the
-# trivial predictor's (the train split's mean C per object point), and whether the paper's
-# ordering holds. Each run's loss curves (weighted terms and validation loss against step)
-# go to target/synthetic/plots/<run>.png.
+# with a ground-truth row and whether the paper's ordering holds. Stage 1 is then sampled
+# STAGE1_SAMPLES (4) times per test sequence and scored against the priors over all points
+# and over each object's candidate points (`manidext eval`'s stage-1 table: per-sample AUC,
+# AUC of the mean of the samples, best of them, IoU of C > 0.5, mode accuracy and coverage),
+# with the targets of issue 37. Each run's loss curves (weighted terms and validation loss
+# against step) go to $W/plots/<run>.png.
 #
 # TABLE=3 runs the paper's Tab. 3 instead: ManiDext (the object frame, the geodesic
 # embedding) against the same model in the world frame ("World Coord", `prep --frame world`)
@@ -23,19 +37,28 @@
 # parts|vertex`), each with a stage 1 and a stage 2 of its own at equal budgets, and prints
 # Tab. 3's table (Pen, V-Contact, V-MPVPE) with the verdict on the paper's ordering.
 #
-# Environment: TABLE (2, default, or 3), STEPS1 (stage 1 steps, default 500), STEPS2 (each stage 2, default 240),
-# SEQUENCES (240), SAMPLE_STEPS (20), BUDGET_S (a hard stop per training run: Ctrl-C, so
-# the run writes its checkpoint and sampling uses it; default 300), PYTHON (an interpreter
-# with numpy, scipy, trimesh, pyarrow and matplotlib; default: a venv of its own in
-# target/synth-venv), BIN (a manidext binary to use instead of building target/release/manidext).
+# Environment: CONTACTS (motion, default, or random), TABLE (2, default, or 3), STEPS1 (stage
+# 1 steps, default 3000), STEPS2 (each stage 2, default 600), SEQUENCES (960), TEST_SHARE
+# (0.05: 48 test sequences, so that sampling stays short while training sees 912), SAMPLE_STEPS
+# (20), STAGE1_SAMPLES (4), BUDGET_S (a hard stop per training run: Ctrl-C, so the run writes
+# its checkpoint and sampling uses it; default 600), PYTHON (an interpreter with numpy, scipy,
+# trimesh, pyarrow and matplotlib; default: a venv of its own in target/synth-venv), BIN (a
+# manidext binary to use instead of building target/release/manidext).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS1=${STEPS1:-500}
-STEPS2=${STEPS2:-240}
-SEQUENCES=${SEQUENCES:-240}
+CONTACTS=${CONTACTS:-motion}
+STEPS1=${STEPS1:-3000}
+STEPS2=${STEPS2:-600}
+SEQUENCES=${SEQUENCES:-960}
+TEST_SHARE=${TEST_SHARE:-0.05}
 SAMPLE_STEPS=${SAMPLE_STEPS:-20}
-BUDGET_S=${BUDGET_S:-300}
-W=target/synthetic
+STAGE1_SAMPLES=${STAGE1_SAMPLES:-4}
+BUDGET_S=${BUDGET_S:-600}
+case "$CONTACTS" in
+    motion) W=target/synthetic ;;
+    random) W=target/synthetic-random ;;
+    *) echo "CONTACTS must be motion or random, not $CONTACTS" >&2; exit 2 ;;
+esac
 if [ -z "${PYTHON:-}" ]; then
     if [ ! -x target/synth-venv/bin/python ]; then
         python3 -m venv target/synth-venv
@@ -49,18 +72,27 @@ if [ -z "${BIN:-}" ]; then
 fi
 start=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - start )) s] $*"; }
-if [ ! -f "$W/raw/done" ]; then
-    rm -rf "$W/raw"
-    "$PYTHON" data/make_synthetic.py "$W/raw" --sequences "$SEQUENCES"
-    touch "$W/raw/done"
+made="--contacts $CONTACTS --sequences $SEQUENCES --test-share $TEST_SHARE"
+if [ "$(cat "$W/raw/done" 2>/dev/null)" != "$made" ]; then
+    rm -rf "$W/raw" "$W/prep" "$W"/prep_*
+    "$PYTHON" data/make_synthetic.py "$W/raw" $made
+    echo "$made" > "$W/raw/done"
 fi
-stamp "synthetic set written"
-"$BIN" prep --config scripts/synthetic/prep.toml --resume
+stamp "synthetic set written ($made)"
+prep() { # out [settings...]
+    local out=$1
+    shift
+    "$BIN" prep --config scripts/synthetic/prep.toml --input "$W/raw/grab" --out "$out" --resume "$@"
+}
+prep "$W/prep"
 stamp "prepped"
+if [ "$CONTACTS" = motion ]; then
+    "$PYTHON" scripts/synthetic/learnability.py "$W/prep" "$W/raw/grab/grasps.json"
+fi
 train() { # stage config run steps [data]
     local code=0
     timeout -s INT "$BUDGET_S" "$BIN" train "$1" --config "scripts/synthetic/$2.toml" --run "$W/$RUNS/$3" --steps "$4" \
-        ${5:+--data "$5"} || code=$?
+        --data "${5:-$W/prep}" || code=$?
     [ "$code" = 0 ] || [ "$code" = 130 ] || [ "$code" = 124 ] || exit "$code"
     stamp "trained $3"
 }
@@ -73,7 +105,7 @@ if [ "${TABLE:-2}" = 3 ]; then
         if [ "$v" != geodesic ]; then
             data="$W/prep_$v"
             if [ "$v" = world ]; then setting="--frame world"; else setting="--correspondence $v"; fi
-            "$BIN" prep --config scripts/synthetic/prep.toml $setting --out "$data" --resume
+            prep "$data" $setting
             stamp "prepped $v"
         fi
         train stage1 stage1 "stage1_$v" "$STEPS1" "$data"
@@ -215,5 +247,43 @@ for dataset, (k, (metric, lower)) in ((d, e) for d in datasets for e in enumerat
     broken = [f"{vals[i][0]} → {vals[i + 1][0]}" for i in range(len(vals) - 1) if not better(vals[i + 1][1], vals[i][1])]
     order = ", ".join(f"{l} {v:.3f}" for l, v in vals)
     print(f"  {metric}: best {best}; " + ("each step better" if not broken else "not better at " + ", ".join(broken)) + f"  ({order})")
+PY
+stamp "Tab. 2 done"
+# stage 1 as a generative model: STAGE1_SAMPLES samples per test sequence, scored against the priors
+out="$W/gen/stage1-k$STAGE1_SAMPLES"
+"$BIN" sample --stage1 "$W/runs/stage1" --stage2 "$W/runs/manidext" --data "$W/prep" --split test \
+    --steps "$SAMPLE_STEPS" --samples "$STAGE1_SAMPLES" --seed 0 --out "$out"
+"$BIN" eval --generated "$out" --format json > "$out.json"
+python3 - "$out.json" "$CONTACTS" <<'PY'
+import json, sys
+report, contacts = json.load(open(sys.argv[1])), sys.argv[2]
+fmt = lambda v: "-" if v is None else f"{v:.3f}"
+for s in report["stage1"]:
+    print()
+    print(f"stage 1's contact maps on the {contacts} set ({s['dataset']}): {s['sequences']} test sequences × {s['samples']} samples")
+    print(f"{'predictor':<22} {'AUC all':>8} {'AUC cand':>9} {'IoU all':>8} {'IoU cand':>9}")
+    p = s["predictors"]
+    for label, v in p.items():
+        print(f"{label:<22} {fmt(v['auc']):>8} {fmt(v['auc_candidates']):>9} {fmt(v['iou']):>8} {fmt(v['iou_candidates']):>9}")
+    print(f"mode accuracy (a sample's grasp is its sequence's): {fmt(s['mode_accuracy'])}")
+    prior, one = p["prior (object)"], p["stage 1, per sample"]
+    mean = next(v for k, v in p.items() if k.startswith("stage 1, mean of"))
+    if contacts == "motion" and None not in (prior["auc_candidates"], one["auc_candidates"], mean["auc_candidates"]):
+        checks = [
+            (f"AUC of the mean of {s['samples']} on candidates ≥ the object prior's + 0.10",
+             mean["auc_candidates"], prior["auc_candidates"] + 0.10, mean["auc_candidates"] >= prior["auc_candidates"] + 0.10),
+            ("per-sample AUC on candidates > the object prior's", one["auc_candidates"], prior["auc_candidates"],
+             one["auc_candidates"] > prior["auc_candidates"]),
+            ("per-sample IoU ≥ 1.5 × the object prior's (its top n points)", one["iou"], 1.5 * prior["iou"],
+             one["iou"] >= 1.5 * prior["iou"]),
+        ]
+        for text, got, need, ok in checks:
+            print(f"  {'met' if ok else 'NOT met'}: {text} ({got:.3f} against {need:.3f})")
+print()
+print("modes per object (train footprints clustered greedily; counts per mode, the last: none)")
+print(f"{'object':<16} {'train':<20} {'test truth':<20} {'sampled':<20} {'coverage':>8}")
+for m in report["modes"]:
+    j = lambda v: " ".join(map(str, v))
+    print(f"{m['object']:<16} {j(m['train']):<20} {j(m['test']):<20} {j(m['sampled']):<20} {fmt(m['coverage']):>8}")
 PY
 stamp "done"

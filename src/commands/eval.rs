@@ -27,7 +27,10 @@ pub(crate) enum EvalFormat {
 }
 
 pub(crate) fn run(args: EvalArgs) -> Result<ExitCode> {
-    use train::eval::{EvalOptions, category_table, evaluate, summarise, summarise_categories, table, write_scores};
+    use train::eval::maps::{mode_summary, stage1_summary, stage1_table};
+    use train::eval::{
+        EvalOptions, category_table, contact_prior, evaluate, summarise, summarise_categories, table, write_scores,
+    };
     // a generated folder in a bucket: read from a local copy; eval.parquet goes back
     let output = super::Output::open(&args.generated, false, &[])?;
     let generated = output.local.clone();
@@ -47,10 +50,14 @@ pub(crate) fn run(args: EvalArgs) -> Result<ExitCode> {
     output.sync()?;
     let summary = summarise(&rows);
     let categories = summarise_categories(&rows, &options.physics_datasets);
+    let stage1 = stage1_summary(&rows);
+    // the train split's modes per object (evaluate scored with the same)
+    let modes = mode_summary(&rows, &contact_prior(&data)?.1);
     match args.format {
         EvalFormat::Table => {
             out!("{}", table(&summary, manifest.gt_contact));
             out!("{}", category_table(&categories));
+            out!("{}", stage1_table(&stage1, &modes));
             outln!("eval: {} rows in {} ({:.1} s)", rows.len(), path.display(), started.elapsed().as_secs_f64());
         }
         EvalFormat::Json => {
@@ -81,10 +88,41 @@ pub(crate) fn run(args: EvalArgs) -> Result<ExitCode> {
                     })
                 })
                 .collect();
+            let stage1_json: Vec<serde_json::Value> = stage1
+                .iter()
+                .map(|s| {
+                    let rows: serde_json::Map<String, serde_json::Value> = s
+                        .rows
+                        .iter()
+                        .map(|(label, v)| {
+                            (
+                                label.clone(),
+                                serde_json::json!({
+                                    "auc": v[0], "auc_candidates": v[1], "iou": v[2], "iou_candidates": v[3]
+                                }),
+                            )
+                        })
+                        .collect();
+                    serde_json::json!({
+                        "dataset": s.dataset, "sequences": s.sequences, "samples": s.samples,
+                        "predictors": rows, "mode_accuracy": s.mode_accuracy,
+                    })
+                })
+                .collect();
+            let modes_json: Vec<serde_json::Value> = modes
+                .iter()
+                .map(|m| {
+                    serde_json::json!({
+                        "dataset": m.dataset, "object": m.object, "train": m.train, "test": m.test,
+                        "sampled": m.sampled, "coverage": m.coverage,
+                    })
+                })
+                .collect();
             outln!(
                 "{}",
                 serde_json::to_string_pretty(&serde_json::json!({
-                    "summary": json, "categories": per_category, "gt_contact": manifest.gt_contact
+                    "summary": json, "categories": per_category, "gt_contact": manifest.gt_contact,
+                    "stage1": stage1_json, "modes": modes_json,
                 }))?
             );
         }

@@ -34,6 +34,7 @@
 //! Totals are pooled over frames (Pen, penetration rate), pairs (V-Contact) and vertices
 //! (V-MPVPE) of every sequence and sample of a dataset.
 
+pub mod maps;
 pub mod physics;
 pub mod score;
 pub use pipeline::geometry::solid;
@@ -114,7 +115,7 @@ pub fn evaluate(
     let hands = Hands::new(&models, device)?;
     let objects = crate::data::objects::read_objects(&data.dir)?;
     let sigma = data.manifest.config.contact_sigma;
-    let prior = contact_prior(data)?;
+    let (prior, object_priors) = contact_prior(data)?;
     let mut rows = Vec::new();
     for (k, sequence) in manifest.sequences.iter().enumerate() {
         progress(k, manifest.sequences.len(), &sequence.id);
@@ -136,8 +137,18 @@ pub fn evaluate(
             let posed = pose_columns(&hands, &input.columns, templates, data.identity.frame);
             let mut score = score_frames(&hands, object, &input.columns, &posed, Some(&posed), sigma, options);
             let labels = contact_labels(&input);
-            score.stage1 = histogram(input.floats(frames::CONTACT), &labels);
+            let contact = input.floats(frames::CONTACT);
+            let present = input.present().to_vec();
+            score.stage1 = histogram(contact, &labels);
             score.prior = prior_histogram(prior.get(&sequence.dataset), &labels);
+            let object_prior = object_priors.get(&(sequence.dataset.clone(), sequence.object.clone()));
+            let maps = maps::Truth { labels: &labels, prior: object_prior };
+            score.maps = maps.score(contact, &present, None);
+            if let Some(p) = prior.get(&sequence.dataset) {
+                let tiled: Vec<f32> = (0..labels.len()).map(|k| p[k % (2 * BPS_POINTS)]).collect();
+                score.maps.prior_candidates = maps.candidate_histogram(&tiled);
+            }
+            let mode = object_prior.and_then(|p| maps::mode_of(&p.modes, &maps::footprint(contact, &present)));
             if options.physics_datasets.contains(&sequence.dataset) {
                 add_physics(&mut score, object, &input.columns, &posed, options.seeds);
             }
@@ -149,20 +160,26 @@ pub fn evaluate(
                 sample: None,
                 score,
             });
-            Some((posed, labels))
+            Some((posed, labels, present, object_prior, mode, rows.len() - 1))
         } else {
             None
         };
         let path = generated_dir.join(&sequence.shard);
         let shard = generated::read_shard(&path, sequence.frames)?;
+        let mut sampled: Vec<&[f32]> = Vec::new();
         for (sample, _, columns) in &shard.samples {
             let generated = pose_columns(&hands, columns, templates, data.identity.frame);
             let truth_posed = truth.as_ref().map(|t| &t.0).filter(|_| manifest.gt_contact);
             let mut score = score_frames(&hands, object, columns, &generated, truth_posed, sigma, options);
-            if let Some((_, labels)) = &truth {
+            if let Some((_, labels, present, object_prior, mode, _)) = &truth {
                 let Values::F32(contact) = &columns[frames::CONTACT].1 else { panic!("contact is f32") };
                 score.stage1 = histogram(contact, labels);
                 score.prior = prior_histogram(prior.get(&sequence.dataset), labels);
+                let maps = maps::Truth { labels, prior: *object_prior };
+                score.maps = maps.score(contact, present, *mode);
+                if contact.len() == labels.len() {
+                    sampled.push(contact);
+                }
             }
             if options.physics_datasets.contains(&sequence.dataset) {
                 add_physics(&mut score, object, columns, &generated, options.seeds);
@@ -175,6 +192,10 @@ pub fn evaluate(
                 sample: Some(*sample),
                 score,
             });
+        }
+        if let Some((_, labels, _, object_prior, _, at)) = &truth {
+            let maps = maps::Truth { labels, prior: *object_prior };
+            maps.aggregate(&mut rows[*at].score.maps, &sampled);
         }
     }
     progress(manifest.sequences.len(), manifest.sequences.len(), "");
@@ -214,10 +235,14 @@ fn prior_histogram(prior: Option<&Vec<f32>>, labels: &[Option<bool>]) -> Histogr
     h
 }
 
-/// The trivial contact predictor: per dataset, the train split's mean C of each (hand,
-/// object point), over the frames where the hand is present.
-fn contact_prior(data: &PrepData) -> Result<BTreeMap<String, Vec<f32>>> {
+/// The trivial contact predictors: per dataset, the train split's mean C of each (hand,
+/// object point), over the frames where the hand is present; and per object the same with
+/// its candidate points and modes ([`maps::PriorBuilder`]).
+pub type ObjectPriors = BTreeMap<(String, String), maps::ObjectPrior>;
+
+pub fn contact_prior(data: &PrepData) -> Result<(BTreeMap<String, Vec<f32>>, ObjectPriors)> {
     let mut sums: BTreeMap<String, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+    let mut objects = maps::PriorBuilder::default();
     for entry in data.sequences.iter().filter(|s| s.split == "train") {
         let decoded = crate::data::decode_sequence(entry, &[frames::CONTACT, frames::HAND_PRESENT])?;
         let (Values::F32(c), Values::Bool(present)) =
@@ -233,11 +258,13 @@ fn contact_prior(data: &PrepData) -> Result<BTreeMap<String, Vec<f32>>> {
                 count[k % (2 * BPS_POINTS)] += 1.0;
             }
         }
+        objects.push(&entry.dataset, &entry.object, c, present);
     }
-    Ok(sums
+    let datasets = sums
         .into_iter()
         .map(|(d, (sum, count))| (d, sum.iter().zip(&count).map(|(s, c)| (s / c.max(1.0)) as f32).collect()))
-        .collect())
+        .collect();
+    Ok((datasets, objects.finish()))
 }
 
 /// Pooled per (dataset, method), in dataset order, the ground truth first.
@@ -357,7 +384,11 @@ pub fn table(summary: &[(String, String, usize, Score)], gt_contact: bool) -> St
     out
 }
 
-/// `eval.parquet`: one row per sequence and method/sample, the sums and the metrics.
+/// `eval.parquet`: one row per sequence and method/sample, the sums and the metrics. Stage
+/// 1's map scores ([`maps`]): every row has its own C's AUC and IoU on the candidate points
+/// and its footprint's `mode`; the ground-truth row of a sequence also holds the priors' and
+/// its samples' aggregates (`samples_mean_auc*`: the mean of its K samples' C,
+/// `samples_best_auc*`: its best sample).
 pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
     use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
     use arrow_schema::{DataType, Field, Schema};
@@ -384,6 +415,19 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         f("contact_movement_std", DataType::Float64, true),
         f("articulation_consistency", DataType::Float64, true),
         f("articulation_consistency_std", DataType::Float64, true),
+        f("contact_auc_candidates", DataType::Float64, true),
+        f("contact_iou", DataType::Float64, true),
+        f("contact_iou_candidates", DataType::Float64, true),
+        f("prior_auc_candidates", DataType::Float64, true),
+        f("object_prior_auc", DataType::Float64, true),
+        f("object_prior_auc_candidates", DataType::Float64, true),
+        f("object_prior_iou", DataType::Float64, true),
+        f("object_prior_iou_candidates", DataType::Float64, true),
+        f("samples_mean_auc", DataType::Float64, true),
+        f("samples_mean_auc_candidates", DataType::Float64, true),
+        f("samples_best_auc", DataType::Float64, true),
+        f("samples_best_auc_candidates", DataType::Float64, true),
+        f("mode", DataType::UInt32, true),
     ]));
     let s = |g: &dyn Fn(&SequenceScore) -> String| -> ArrayRef {
         std::sync::Arc::new(StringArray::from_iter_values(rows.iter().map(g)))
@@ -416,6 +460,21 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         x(&|s| s.contact_movement().map(|v| v.1)),
         x(&|s| s.articulation_consistency().map(|v| v.0)),
         x(&|s| s.articulation_consistency().map(|v| v.1)),
+        x(&|s| s.maps.candidates.auc()),
+        x(&|s| s.maps.overlap[0].iou()),
+        x(&|s| s.maps.overlap[1].iou()),
+        x(&|s| s.maps.prior_candidates.auc()),
+        x(&|s| s.maps.object_prior[0].auc()),
+        x(&|s| s.maps.object_prior[1].auc()),
+        x(&|s| s.maps.object_prior_overlap[0].iou()),
+        x(&|s| s.maps.object_prior_overlap[1].iou()),
+        x(&|s| s.maps.mean_of_samples[0].auc()),
+        x(&|s| s.maps.mean_of_samples[1].auc()),
+        x(&|s| s.maps.best_of_samples[0].auc()),
+        x(&|s| s.maps.best_of_samples[1].auc()),
+        std::sync::Arc::new(UInt32Array::from_iter(
+            rows.iter().map(|r| r.score.maps.modes.iter().position(|&c| c > 0).map(|m| m as u32)),
+        )),
     ];
     let bad = |e: String| RunError::Bad { path: path.to_owned(), message: e };
     let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| bad(e.to_string()))?;

@@ -89,6 +89,8 @@ pub struct Score {
     pub physics_sequences: u64,
     pub articulation: Vec<f64>,
     pub articulation_sequences: u64,
+    /// Stage 1's maps scored as a generative model's ([`super::maps`]).
+    pub maps: super::maps::MapScore,
 }
 
 impl Score {
@@ -103,6 +105,7 @@ impl Score {
         self.hand_vertices += o.hand_vertices;
         self.stage1.add(&o.stage1);
         self.prior.add(&o.prior);
+        self.maps.add(&o.maps);
         for (sum, other) in [(&mut self.physics, &o.physics), (&mut self.articulation, &o.articulation)] {
             if sum.len() < other.len() {
                 sum.resize(other.len(), 0.0);

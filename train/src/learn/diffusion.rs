@@ -48,6 +48,24 @@ impl Schedule {
         Schedule::from_betas(betas, (0..steps).collect())
     }
 
+    /// The cosine schedule with its signal-to-noise ratio divided by `shift²` at every step
+    /// (`ᾱ' = ᾱ / (ᾱ + shift² (1 − ᾱ))`, β ≤ 0.999; Hoogeboom et al. 2023's shifted schedule
+    /// for high-dimensional targets): `shift = 1` is [`Schedule::cosine`] bit for bit.
+    pub fn shifted_cosine(steps: usize, shift: f64) -> Schedule {
+        if shift == 1.0 {
+            return Schedule::cosine(steps);
+        }
+        assert!(steps >= 2, "a schedule needs at least two steps");
+        let t = steps as f64;
+        let shifted = |x: f64| {
+            let a = alpha_bar(x);
+            a / (a + shift * shift * (1.0 - a))
+        };
+        let betas =
+            (0..steps).map(|i| (1.0 - shifted((i + 1) as f64 / t) / shifted(i as f64 / t)).min(0.999)).collect();
+        Schedule::from_betas(betas, (0..steps).collect())
+    }
+
     fn from_betas(betas: Vec<f64>, timesteps: Vec<usize>) -> Schedule {
         let n = betas.len();
         let mut alphas_cumprod = Vec::with_capacity(n);

@@ -103,6 +103,9 @@ pub struct Stage1 {
     frame: Frame,
     /// The standardisation of x0 and ψ (the identity until [`Stage1::set_statistics`]).
     norm: Normalisers,
+    /// The standardised motion part of ψ (ω, v, α) is multiplied by this
+    /// ([`crate::run::TrainConfig::motion_scale`]; 1: as standardised).
+    motion_scale: f32,
 }
 
 fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
@@ -114,8 +117,11 @@ fn floats<'a>(w: &'a Window, name: &str) -> &'a [f32] {
 
 /// How ψ is standardised, in both stages: μ per feature; one σ for all BPS offsets (they
 /// vary with the object only, and some barely), one for ω's six values (near the identity's,
-/// its information in 1e-2 differences), one for v's three, one for α. In the world frame
-/// the same groups hold R's 6D, D and a.
+/// its information in 1e-2 differences), one per component of v, one for α. In the world
+/// frame the same groups hold R's 6D, D and a. v's components get a σ each because one σ
+/// for all three is the lift's: on the learning benchmark's motion set the vertical speed's
+/// σ is several times the slide's, which is what decides the grasp, so a pooled σ left the
+/// deciding signal at a fraction of one unit.
 pub fn psi_specs(frame: Frame) -> Vec<SegmentSpec> {
     let names = match frame {
         Frame::Object => ["angular_velocity", "linear_velocity", "articulation_velocity"],
@@ -124,7 +130,7 @@ pub fn psi_specs(frame: Frame) -> Vec<SegmentSpec> {
     vec![
         SegmentSpec::pooled("bps", 3 * BPS_POINTS, 3 * BPS_POINTS),
         SegmentSpec::pooled(names[0], 6, 6),
-        SegmentSpec::pooled(names[1], 3, 3),
+        SegmentSpec::per_feature(names[1], 3),
         SegmentSpec::per_feature(names[2], 1),
     ]
 }
@@ -172,12 +178,19 @@ impl Stage1 {
             dim,
             frame: Frame::Object,
             norm: Normalisers::identity(target_width(dim), CONDITION, device),
+            motion_scale: 1.0,
         }
     }
 
     /// ψ in `frame` (default: the object's).
     pub fn with_frame(mut self, frame: Frame) -> Stage1 {
         self.frame = frame;
+        self
+    }
+
+    /// The factor on ψ's standardised motion values (default 1).
+    pub fn with_motion_scale(mut self, scale: f64) -> Stage1 {
+        self.motion_scale = scale as f32;
         self
     }
 
@@ -237,9 +250,18 @@ impl Stage1 {
         self.norm.target.denormalise(x)
     }
 
-    /// ψ as the network takes it (standardised).
+    /// ψ as the network takes it: standardised, its motion values (after the BPS offsets)
+    /// times the motion scale.
     pub fn network_condition(&self, condition: Tensor<3>) -> Tensor<3> {
-        self.norm.condition.normalise(condition)
+        let standardised = self.norm.condition.normalise(condition);
+        if self.motion_scale == 1.0 {
+            return standardised;
+        }
+        let [b, l, width] = standardised.dims();
+        let bps = 3 * BPS_POINTS;
+        let shape = standardised.clone().slice([0..b, 0..l, 0..bps]);
+        let motion = standardised.slice([0..b, 0..l, bps..width]) * self.motion_scale;
+        Tensor::cat(vec![shape, motion], 2)
     }
 
     /// The network's output with its E part in natural units (the C part stays a logit).

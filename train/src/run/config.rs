@@ -59,6 +59,22 @@ pub struct TrainConfig {
     pub adam_epsilon: f64,
     /// Diffusion steps of the base schedule (T).
     pub diffusion_steps: usize,
+    /// The training step's diffusion step t is `⌊T · u^p⌋` for u uniform in [0, 1): p = 1
+    /// (the default, MDM's) draws t uniformly; p < 1 draws the noisy steps more often
+    /// (P(t ≥ 0.9 T) = 1 − 0.9^(1/p)). A high-dimensional target such as stage 1's maps is
+    /// still legible in x_t at all but the noisiest steps, so with uniform t the network
+    /// learns to read its condition ψ from few of its steps (docs/benchmarks.md, issue 37).
+    pub timestep_power: f64,
+    /// The noise schedule's SNR is divided by `noise_shift²` at every step
+    /// ([`crate::learn::diffusion::Schedule::shifted_cosine`]), in training and in sampling
+    /// (the run's value); 1 (the default) is MDM's cosine schedule.
+    pub noise_shift: f64,
+    /// Stage 1: ψ's standardised motion values (ω, v, α; in the world frame R, D, a) are
+    /// multiplied by this before the network's condition layer, so that at initialisation
+    /// the few motion values weigh in that layer as much as the 1 536 BPS offsets do
+    /// (√(1536 / 10) ≈ 12.4 gives both groups the same summed variance); 1 (the default):
+    /// as standardised.
+    pub motion_scale: f64,
     /// Steps `manidext sample` takes by default (the base schedule respaced to K ≤ T;
     /// K = T samples with the base schedule itself); `--steps` overrides it.
     pub sample_steps: usize,
@@ -108,6 +124,9 @@ impl Default for TrainConfig {
             learning_rate: 1e-4,
             adam_epsilon: 1e-8,
             diffusion_steps: DIFFUSION_STEPS,
+            timestep_power: 1.0,
+            noise_shift: 1.0,
+            motion_scale: 1.0,
             sample_steps: DIFFUSION_STEPS,
             train_split: "train".into(),
             validation_split: "val".into(),
@@ -184,6 +203,15 @@ impl TrainConfig {
             return fail("validation_t must name at least one step".into());
         }
         let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.timestep_power) || self.timestep_power > 1.0 {
+            return fail(format!("timestep_power is {}: expected above 0 and at most 1", self.timestep_power));
+        }
+        if !positive(self.motion_scale) {
+            return fail(format!("motion_scale is {}: expected a positive number", self.motion_scale));
+        }
+        if !positive(self.noise_shift) {
+            return fail(format!("noise_shift is {}: expected a positive number", self.noise_shift));
+        }
         if !positive(self.learning_rate) || !positive(self.adam_epsilon) {
             return fail("learning_rate and adam_epsilon must be positive".into());
         }

@@ -120,8 +120,10 @@ impl Stage for Stage1 {
     const TERMS: &'static [&'static str] = &["contact", "embedding"];
     const COLUMNS: &'static [&'static str] = &stage1::COLUMNS;
 
-    fn open(data: &PrepData, _config: &TrainConfig, device: &Device) -> Result<Self> {
-        Ok(Stage1::new(&data.embedding, data.embedding_dim, device).with_frame(data.identity.frame))
+    fn open(data: &PrepData, config: &TrainConfig, device: &Device) -> Result<Self> {
+        Ok(Stage1::new(&data.embedding, data.embedding_dim, device)
+            .with_frame(data.identity.frame)
+            .with_motion_scale(config.motion_scale))
     }
 
     fn widths(&self) -> (usize, usize) {

@@ -23,6 +23,17 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+/// A training step's diffusion step ([`TrainConfig::timestep_power`]; p = 1: uniform, as
+/// before the key existed, bit for bit).
+pub fn training_step_t(rng: &mut pipeline::geometry::rng::SplitMix64, config: &TrainConfig) -> usize {
+    let max = config.diffusion_steps - 1;
+    if config.timestep_power == 1.0 {
+        return data::uniform(rng, max);
+    }
+    let u = rng.next_53() / (1u64 << 53) as f64;
+    ((u.powf(config.timestep_power) * (max + 1) as f64).floor() as usize).min(max)
+}
+
 /// Progress events for the CLI.
 pub enum Progress<'a> {
     Start { from: u64, to: u64 },
@@ -119,7 +130,7 @@ pub fn train_step<S: Stage>(
 ) -> (Denoiser, Result<StepOutcome>) {
     device.seed(mix(config.seed, step));
     let mut rng = data::counter_rng(&[config.seed, step, 0x7]);
-    let t: Vec<usize> = (0..windows.len()).map(|_| data::uniform(&mut rng, config.diffusion_steps - 1)).collect();
+    let t: Vec<usize> = (0..windows.len()).map(|_| training_step_t(&mut rng, config)).collect();
     let key = [config.seed, step];
     let parts = match config.step_parts {
         1 => None,
@@ -275,7 +286,7 @@ pub fn train<S: Stage>(request: RunRequest<'_>, progress: &mut dyn FnMut(Progres
         )));
     }
     let validation = data.split(&config.validation_split)?;
-    let schedule = Schedule::cosine(config.diffusion_steps);
+    let schedule = Schedule::shifted_cosine(config.diffusion_steps, config.noise_shift);
     config.stage2.pen_start_at = record.pen_start_step;
     let mut stage = S::open(&data, &config, &device)?;
     // the normalisation statistics of the train split: written before run.json names them;

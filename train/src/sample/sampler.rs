@@ -315,7 +315,7 @@ impl Sampler {
         let (stage2, second) = run::open_trained::<Stage2>(stage2_dir, data, device)?;
         let schedule = |r: &TrainedRun| -> Result<Schedule> {
             let c = &r.record.config;
-            let base = Schedule::cosine(c.diffusion_steps);
+            let base = Schedule::shifted_cosine(c.diffusion_steps, c.noise_shift);
             let k = options.steps.unwrap_or(c.sample_steps);
             if k == c.diffusion_steps { Ok(base) } else { base.respaced(k).map_err(RunError::Config) }
         };

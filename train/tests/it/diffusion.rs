@@ -149,3 +149,27 @@ fn ancestral_sampling_keeps_the_spread_that_feeding_x0_back_loses() {
         assert!(collapsed < 0.5 * spread, "K={steps}: feeding x̂0 back keeps std {collapsed}");
     }
 }
+
+/// The shifted cosine schedule (`noise_shift`): shift 1 is MDM's schedule bit for bit, and
+/// shift s gives ᾱ'(x) = ᾱ(x) / (ᾱ(x) + s²(1 − ᾱ(x))) with ᾱ(x) = cos²((x + 0.008)/1.008 · π/2),
+/// the cumulative product starting from ᾱ'(0) as MDM's `betas_for_alpha_bar` does
+/// (cumprod_i = ᾱ'((i + 1)/T) / ᾱ'(0); no β clipped at 0.999 at these steps), so that the
+/// SNR ᾱ/(1 − ᾱ) of a noisy step is divided by about s².
+#[test]
+fn the_shifted_schedule_divides_every_steps_snr_by_the_shift_squared() {
+    use train::learn::diffusion::Schedule;
+    assert_eq!(Schedule::shifted_cosine(1000, 1.0), Schedule::cosine(1000));
+    let (base, shifted) = (Schedule::cosine(1000), Schedule::shifted_cosine(1000, 4.0));
+    let closed = |x: f64| ((x + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+    let moved = |x: f64| closed(x) / (closed(x) + 16.0 * (1.0 - closed(x)));
+    let snr = |a: f64| a / (1.0 - a);
+    for i in [0, 10, 100, 500, 900, 980] {
+        let expected = moved((i + 1) as f64 / 1000.0) / moved(0.0);
+        assert!((shifted.alphas_cumprod[i] - expected).abs() < 1e-9, "step {i}");
+        if i >= 100 {
+            let ratio = snr(base.alphas_cumprod[i]) / snr(shifted.alphas_cumprod[i]);
+            assert!((ratio - 16.0).abs() < 0.16, "step {i}: SNR ratio {ratio}");
+        }
+    }
+    assert!(shifted.betas.iter().all(|&b| b > 0.0 && b <= 0.999));
+}

@@ -533,3 +533,120 @@ fn hoi4d_pools_per_category_into_a_tab4_shaped_table() {
     assert!(line.contains("0.500") && line.contains("0.600±0.100"), "{line}");
     assert!(category_table(&[]).is_empty());
 }
+
+/// Stage 1's maps as a generative model's (`eval::maps`), on hand-made maps of one frame
+/// whose values are derived by hand: grasp B on the right hand's points 0..10, grasp A on
+/// 10..20 (the truth), the left hand absent; the train split saw one sequence of each.
+mod generative_maps {
+    use train::eval::maps::{MapScore, PriorBuilder, SLOTS, Truth, mode_summary, stage1_summary};
+    use train::eval::{Score, SequenceScore};
+
+    const B: std::ops::Range<usize> = 0..10;
+    const A: std::ops::Range<usize> = 10..20;
+
+    fn map(on: std::ops::Range<usize>, value: f32) -> Vec<f32> {
+        let mut c = vec![0.0; SLOTS];
+        c[on].fill(value);
+        c
+    }
+
+    fn setting() -> (Vec<Option<bool>>, train::eval::ObjectPriors) {
+        let present = [true, false];
+        let mut priors = PriorBuilder::default();
+        priors.push("grab", "cube", &map(A, 1.0), &present);
+        priors.push("grab", "cube", &map(B, 1.0), &present);
+        let labels = (0..SLOTS).map(|k| (k < 512).then_some(A.contains(&k))).collect();
+        (labels, priors.finish())
+    }
+
+    fn close(a: Option<f64>, b: f64) -> bool {
+        a.is_some_and(|a| (a - b).abs() < 1e-12)
+    }
+
+    #[test]
+    fn a_perfect_sample_the_other_grasp_and_their_mean() {
+        let (labels, priors) = setting();
+        let prior = &priors[&("grab".to_owned(), "cube".to_owned())];
+        assert_eq!(prior.modes.len(), 2, "two disjoint footprints are two modes");
+        assert_eq!(prior.candidates.iter().filter(|&&c| c).count(), 20);
+        let truth = Truth { labels: &labels, prior: Some(prior) };
+        let present = [true, false];
+        let perfect = map(A, 1.0);
+        let other = map(B, 1.0);
+        let truth_mode = train::eval::maps::mode_of(&prior.modes, &train::eval::maps::footprint(&perfect, &present));
+        assert_eq!(truth_mode, Some(0));
+
+        let p = truth.score(&perfect, &present, truth_mode);
+        assert!(close(truth.histogram(&perfect).auc(), 1.0));
+        assert!(close(p.candidates.auc(), 1.0));
+        assert!(close(p.overlap[0].iou(), 1.0) && close(p.overlap[1].iou(), 1.0));
+        assert_eq!((p.modes.clone(), p.mode_hits, p.mode_checked), (vec![1, 0], 1, 1));
+
+        // the other grasp: A's 10 positives score 0, tied with 492 of the 502 negatives,
+        // below B's 10: AUC = ½·492/502 over all points, 0 on the candidates, no overlap
+        let o = truth.score(&other, &present, truth_mode);
+        assert!(close(truth.histogram(&other).auc(), 0.5 * 492.0 / 502.0));
+        assert!(close(o.candidates.auc(), 0.0));
+        assert!(close(o.overlap[0].iou(), 0.0) && close(o.overlap[1].iou(), 0.0));
+        assert_eq!((o.modes.clone(), o.mode_hits, o.mode_checked), (vec![0, 1], 0, 1));
+
+        // their mean: 0.5 on A and B: A ties B and is above the 492 others
+        let mut gt = MapScore::default();
+        truth.aggregate(&mut gt, &[&perfect, &other]);
+        assert!(close(gt.mean_of_samples[0].auc(), (492.0 + 0.5 * 10.0) / 502.0));
+        assert!(close(gt.mean_of_samples[1].auc(), 0.5));
+        assert!(close(gt.best_of_samples[0].auc(), 1.0) && close(gt.best_of_samples[1].auc(), 1.0));
+        assert_eq!(gt.samples, 2);
+        // the object prior is that same mean (one train sequence per grasp); its top 10
+        // (n: the truth's count) are tied at 0.5 and go to the lower indices, B's: IoU 0
+        assert!(close(gt.object_prior[0].auc(), (492.0 + 0.5 * 10.0) / 502.0));
+        assert!(close(gt.object_prior[1].auc(), 0.5));
+        assert!(close(gt.object_prior_overlap[0].iou(), 0.0));
+        // half of A predicted: IoU 5 / 10
+        let half = map(10..15, 0.9);
+        assert!(close(truth.score(&half, &present, None).overlap[0].iou(), 0.5));
+    }
+
+    #[test]
+    fn the_summary_and_mode_coverage_pool_rows_by_hand() {
+        let (labels, priors) = setting();
+        let prior = &priors[&("grab".to_owned(), "cube".to_owned())];
+        let present = [true, false];
+        // two test sequences, truth A and truth B; each sampled twice, always A
+        let mut rows = Vec::new();
+        for (id, truth_on) in [("s/a", A), ("s/b", B)] {
+            let labels: Vec<Option<bool>> =
+                labels.iter().enumerate().map(|(k, l)| l.map(|_| truth_on.contains(&k))).collect();
+            let truth = Truth { labels: &labels, prior: Some(prior) };
+            let gt_map = map(truth_on.clone(), 1.0);
+            let mode = train::eval::maps::mode_of(&prior.modes, &train::eval::maps::footprint(&gt_map, &present));
+            let row = |method: &str, sample: Option<u32>, c: &[f32], m: Option<usize>| SequenceScore {
+                sequence_id: id.into(),
+                dataset: "grab".into(),
+                object: "cube".into(),
+                method: method.into(),
+                sample,
+                score: Score { stage1: truth.histogram(c), maps: truth.score(c, &present, m), ..Default::default() },
+            };
+            let sample = map(A, 1.0);
+            let mut gt = row("ground truth", None, &gt_map, None);
+            truth.aggregate(&mut gt.score.maps, &[&sample, &sample]);
+            rows.push(gt);
+            rows.push(row("generated", Some(0), &sample, mode));
+            rows.push(row("generated", Some(1), &sample, mode));
+        }
+        let s = &stage1_summary(&rows)[0];
+        assert_eq!((s.sequences, s.samples), (2, 2));
+        let per_sample = &s.rows.iter().find(|r| r.0 == "stage 1, per sample").unwrap().1;
+        // each sample index pools a right and a wrong map: IoU (10 + 0) / (10 + 20) = 1/3
+        assert!(close(per_sample[2], 1.0 / 3.0), "{per_sample:?}");
+        assert!(close(s.mode_accuracy, 0.5));
+        let modes = mode_summary(&rows, &priors);
+        assert_eq!(modes.len(), 1);
+        assert_eq!(modes[0].train, vec![1, 1, 0]);
+        assert_eq!(modes[0].test, vec![1, 1, 0]);
+        assert_eq!(modes[0].sampled, vec![4, 0, 0]);
+        // Σ min(test share, sampled share) = min(½, 1) + min(½, 0)
+        assert!(close(modes[0].coverage, 0.5));
+    }
+}

@@ -313,3 +313,42 @@ fn a_step_split_into_parts_is_the_whole_batch_step() {
         }
     }
 }
+
+/// `timestep_power`: p = 1 is the uniform draw of before, bit for bit; p < 1 puts the share
+/// 1 − 0.9^(1/p) of the steps at t ≥ 0.9 T; values outside (0, 1] are refused by name.
+#[test]
+fn the_timestep_power_skews_the_training_steps_as_documented() {
+    use train::run::train_loop::training_step_t;
+    let mut config = train::run::TrainConfig { diffusion_steps: 1000, ..Default::default() };
+    let (mut a, mut b) = (train::data::counter_rng(&[7, 1]), train::data::counter_rng(&[7, 1]));
+    for _ in 0..1000 {
+        assert_eq!(training_step_t(&mut a, &config), train::data::uniform(&mut b, 999));
+    }
+    for p in [0.5, 0.1] {
+        config.timestep_power = p;
+        let mut rng = train::data::counter_rng(&[7, 2]);
+        let draws: Vec<usize> = (0..20_000).map(|_| training_step_t(&mut rng, &config)).collect();
+        assert!(draws.iter().all(|&t| t < 1000));
+        let high = draws.iter().filter(|&&t| t >= 900).count() as f64 / draws.len() as f64;
+        let expected = 1.0 - 0.9f64.powf(1.0 / p);
+        assert!((high - expected).abs() < 0.015, "p = {p}: {high} of the steps at t ≥ 900, expected {expected}");
+    }
+    for bad in [0.0, -1.0, 1.5, f64::NAN] {
+        config.timestep_power = bad;
+        let err = config.validate().unwrap_err().to_string();
+        assert!(err.contains("timestep_power"), "{err}");
+    }
+    config.timestep_power = 1.0;
+    for bad in [0.0, -2.0, f64::INFINITY] {
+        for key in ["noise_shift", "motion_scale"] {
+            let mut c = config.clone();
+            if key == "noise_shift" {
+                c.noise_shift = bad
+            } else {
+                c.motion_scale = bad
+            }
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(key), "{err}");
+        }
+    }
+}

@@ -333,3 +333,24 @@ fn the_parts_of_a_split_batch_add_up_to_the_whole_batch_and_its_gradient() {
         compare.scale
     );
 }
+
+/// `motion_scale`: the network's condition is the standardised ψ with its motion values
+/// (after the 3·512 BPS offsets: ω, v, α) times the scale, the BPS offsets untouched; 1
+/// leaves it as standardised (here the identity standardisation of a fresh stage).
+#[test]
+fn the_motion_scale_multiplies_only_the_motion_values_of_psi() {
+    let _device = common::device_lock();
+    let device = Device::flex();
+    let embedding = vec![0.5f32; 778 * 2];
+    let values: Vec<f32> = (0..2 * CONDITION).map(|k| (k % 97) as f32 - 48.0).collect();
+    let psi = || Tensor::<3>::from_data(TensorData::new(values.clone(), [1, 2, CONDITION]), &device);
+    let read = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
+    let plain = Stage1::new(&embedding, 2, &device);
+    assert_eq!(read(plain.network_condition(psi())), values);
+    let scaled = Stage1::new(&embedding, 2, &device).with_motion_scale(4.0);
+    let out = read(scaled.network_condition(psi()));
+    for (k, (&o, &v)) in out.iter().zip(&values).enumerate() {
+        let expected = if k % CONDITION < 3 * 512 { v } else { 4.0 * v };
+        assert_eq!(o, expected, "value {k}");
+    }
+}
