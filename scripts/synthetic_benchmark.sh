@@ -268,7 +268,8 @@ for s in report["stage1"]:
     print(f"mode accuracy (a sample's grasp is its sequence's): {fmt(s['mode_accuracy'])}")
     prior, one = p["prior (object)"], p["stage 1, per sample"]
     mean = next(v for k, v in p.items() if k.startswith("stage 1, mean of"))
-    if contacts == "motion" and None not in (prior["auc_candidates"], one["auc_candidates"], mean["auc_candidates"]):
+    if contacts == "motion" and None not in (prior["auc_candidates"], one["auc_candidates"], mean["auc_candidates"],
+                                             prior["iou"], one["iou"]):
         checks = [
             (f"AUC of the mean of {s['samples']} on candidates ≥ the object prior's + 0.10",
              mean["auc_candidates"], prior["auc_candidates"] + 0.10, mean["auc_candidates"] >= prior["auc_candidates"] + 0.10),

@@ -24,7 +24,7 @@ use super::score::{Histogram, SequenceScore};
 use schemas::BPS_POINTS;
 use std::collections::BTreeMap;
 
-/// (hand, point) slots of one frame: 2 × 1024.
+/// (hand, point) slots of one frame: 2 × 512.
 pub const SLOTS: usize = 2 * BPS_POINTS;
 /// A train footprint joins a mode whose first footprint it overlaps at least this much.
 pub const MODE_IOU: f64 = 0.3;
@@ -120,7 +120,7 @@ pub struct PriorBuilder {
 }
 
 impl PriorBuilder {
-    /// One train sequence: C (frames × 2048) and hand presence (frames × 2).
+    /// One train sequence: C (frames × [`SLOTS`]) and hand presence (frames × 2).
     pub fn push(&mut self, dataset: &str, object: &str, contact: &[f32], present: &[bool]) {
         let (sum, count, candidates, modes) = self
             .objects
@@ -187,7 +187,7 @@ pub fn mode_of(modes: &[(Vec<bool>, u64)], print: &[bool]) -> Option<usize> {
     best.filter(|&(_, iou)| iou >= MODE_MATCH).map(|(m, _)| m)
 }
 
-/// One map's scores against the labels (frames × 2048, None where the hand is absent).
+/// One map's scores against the labels (frames × [`SLOTS`], None where the hand is absent).
 pub struct Truth<'a> {
     pub labels: &'a [Option<bool>],
     /// The object's prior, when the object is seen in training.
@@ -316,9 +316,9 @@ impl Truth<'_> {
                     best = Some((k, auc));
                 }
             }
-            if let Some((k, _)) = best {
-                into.best_of_samples[scope] = hists[k].clone();
-            }
+            // no sample with an AUC (one label class in the scope): the first, so that the
+            // best of K pools the same points as the mean of K
+            into.best_of_samples[scope] = hists[best.map_or(0, |(k, _)| k)].clone();
         }
         into.samples = samples.len() as u64;
     }

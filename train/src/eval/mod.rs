@@ -175,9 +175,9 @@ pub fn evaluate(
                 let Values::F32(contact) = &columns[frames::CONTACT].1 else { panic!("contact is f32") };
                 score.stage1 = histogram(contact, labels);
                 score.prior = prior_histogram(prior.get(&sequence.dataset), labels);
-                let maps = maps::Truth { labels, prior: *object_prior };
-                score.maps = maps.score(contact, present, *mode);
                 if contact.len() == labels.len() {
+                    let maps = maps::Truth { labels, prior: *object_prior };
+                    score.maps = maps.score(contact, present, *mode);
                     sampled.push(contact);
                 }
             }

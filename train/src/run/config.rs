@@ -41,6 +41,12 @@ impl Default for Stage1LossConfig {
     }
 }
 
+/// Keys added after runs existed are left out of the serialised config at their default,
+/// so that those runs' hashes (and resumes) stay as they were.
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
+}
+
 /// A training config (TOML). Every key is optional; the defaults are METHOD.md §6's.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -64,16 +70,19 @@ pub struct TrainConfig {
     /// (P(t ≥ 0.9 T) = 1 − 0.9^(1/p)). A high-dimensional target such as stage 1's maps is
     /// still legible in x_t at all but the noisiest steps, so with uniform t the network
     /// learns to read its condition ψ from few of its steps (docs/benchmarks.md, issue 37).
+    #[serde(skip_serializing_if = "is_one")]
     pub timestep_power: f64,
     /// The noise schedule's SNR is divided by `noise_shift²` at every step
     /// ([`crate::learn::diffusion::Schedule::shifted_cosine`]), in training and in sampling
     /// (the run's value); 1 (the default) is MDM's cosine schedule.
+    #[serde(skip_serializing_if = "is_one")]
     pub noise_shift: f64,
     /// Stage 1: ψ's standardised motion values (ω, v, α; in the world frame R, D, a) are
     /// multiplied by this before the network's condition layer, so that at initialisation
     /// the few motion values weigh in that layer as much as the 1 536 BPS offsets do
     /// (√(1536 / 10) ≈ 12.4 gives both groups the same summed variance); 1 (the default):
     /// as standardised.
+    #[serde(skip_serializing_if = "is_one")]
     pub motion_scale: f64,
     /// Steps `manidext sample` takes by default (the base schedule respaced to K ≤ T;
     /// K = T samples with the base schedule itself); `--steps` overrides it.

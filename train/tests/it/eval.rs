@@ -607,6 +607,36 @@ mod generative_maps {
         assert!(close(truth.score(&half, &present, None).overlap[0].iou(), 0.5));
     }
 
+    /// The prior's contact set is its top n points per frame and hand, n the truth's count
+    /// there: here A's prior 2/5 and B's 1/5 (train: A twice, B once, two sequences without
+    /// contact), so no point passes 0.5, yet frame 0 (truth A, n = 10) takes all of A and
+    /// frame 1 (truth B's first 5 points, n = 5) A's first 5: IoU (10 + 0) / (10 + 10).
+    #[test]
+    fn the_priors_contact_set_is_its_top_n_points_per_frame() {
+        let present = [true, false];
+        let mut priors = PriorBuilder::default();
+        for on in [A, A, B, 0..0, 0..0] {
+            priors.push("grab", "cube", &map(on, 1.0), &present);
+        }
+        let priors = priors.finish();
+        let prior = &priors[&("grab".to_owned(), "cube".to_owned())];
+        assert!((prior.mean[A.start] - 0.4).abs() < 1e-6 && (prior.mean[B.start] - 0.2).abs() < 1e-6);
+        let mut labels: Vec<Option<bool>> = Vec::new();
+        for truth in [A, 0..5] {
+            labels.extend((0..SLOTS).map(|k| (k < 512).then_some(truth.contains(&k))));
+        }
+        let truth = Truth { labels: &labels, prior: Some(prior) };
+        let mut gt = MapScore::default();
+        truth.aggregate(&mut gt, &[]);
+        assert!(close(gt.object_prior_overlap[0].iou(), 0.5), "{:?}", gt.object_prior_overlap);
+        assert!(close(gt.object_prior_overlap[1].iou(), 0.5), "the candidates hold A and B");
+        // the same prior thresholded at 0.5 has no point in contact
+        let tiled: Vec<f32> = (0..labels.len()).map(|k| prior.mean[k % SLOTS]).collect();
+        assert!(close(truth.overlap(&tiled)[0].iou(), 0.0));
+        // no sample: no mean or best of K
+        assert_eq!((gt.samples, gt.mean_of_samples[0].auc()), (0, None));
+    }
+
     #[test]
     fn the_summary_and_mode_coverage_pool_rows_by_hand() {
         let (labels, priors) = setting();

@@ -94,16 +94,21 @@ fn the_statistics_are_the_train_splits_and_only_its() {
     // rows of the shards, and not those of all rows
     let names: Vec<&str> = stats.condition.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(names, ["bps", "angular_velocity", "linear_velocity", "articulation_velocity"]);
-    for (column, width) in [("angular_velocity", 6), ("linear_velocity", 3)] {
+    // ω: one σ pooled over its six values; v: one σ per component
+    for (column, width, stds) in [("angular_velocity", 6, 1), ("linear_velocity", 3, 3)] {
         let segment = stats.condition.iter().find(|s| s.name == column).unwrap();
-        assert_eq!((segment.width, segment.mean.len(), segment.std.len()), (width, width, 1), "one σ for the vector");
+        assert_eq!((segment.width, segment.mean.len(), segment.std.len()), (width, width, stds), "{column}'s σ");
         let (sums, squares, rows) = column_sums(&dir, Some("train"), column, width);
         let (all, _, all_rows) = column_sums(&dir, None, column, width);
-        // one σ pooled over the vector, around each value's own mean
+        // each σ pooled over its values (stride width / stds), around each value's own mean
         let n = rows as f64;
-        let pooled = ((0..width).map(|k| squares[k] - sums[k] * sums[k] / n).sum::<f64>() / (width as f64 * n)).sqrt();
-        let mine = f64::from(segment.std[0]);
-        assert!((mine - pooled).abs() <= 1e-5 * pooled, "{column}: σ {mine} against {pooled}");
+        let stride = width / stds;
+        for (g, &mine) in segment.std.iter().enumerate() {
+            let group = g * stride..(g + 1) * stride;
+            let pooled = (group.map(|k| squares[k] - sums[k] * sums[k] / n).sum::<f64>() / (stride as f64 * n)).sqrt();
+            let mine = f64::from(mine);
+            assert!((mine - pooled).abs() <= 1e-5 * pooled, "{column}: σ {g} {mine} against {pooled}");
+        }
         assert_eq!(rows, stats.frames);
         assert!(all_rows > rows, "the sample has other splits");
         let mut leaked = false;
