@@ -263,7 +263,8 @@ for s in report["stage1"]:
     print(f"stage 1's contact maps on the {contacts} set ({s['dataset']}): {s['sequences']} test sequences × {s['samples']} samples")
     print(f"{'predictor':<22} {'AUC all':>8} {'AUC cand':>9} {'IoU all':>8} {'IoU cand':>9}")
     p = s["predictors"]
-    for label, v in p.items():
+    order = ["ground truth", "prior (dataset)", "prior (object)", "stage 1, per sample", "stage 1, mean of", "stage 1, best of"]
+    for label, v in sorted(p.items(), key=lambda kv: next(i for i, o in enumerate(order) if kv[0].startswith(o))):
         print(f"{label:<22} {fmt(v['auc']):>8} {fmt(v['auc_candidates']):>9} {fmt(v['iou']):>8} {fmt(v['iou_candidates']):>9}")
     print(f"mode accuracy (a sample's grasp is its sequence's): {fmt(s['mode_accuracy'])}")
     prior, one = p["prior (object)"], p["stage 1, per sample"]
