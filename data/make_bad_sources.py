@@ -24,7 +24,7 @@ import trimesh
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from numpy_mano import rodrigues  # noqa: E402
-from writers import tensor, torch_save  # noqa: E402
+from writers import mark_stand_in, tensor, torch_save  # noqa: E402
 
 OUT = os.path.join(HERE, "..", "pipeline", "tests", "fixtures", "bad_sources")
 GRAB = os.path.join(HERE, "sample", "grab")
@@ -144,6 +144,8 @@ def main():
     lists = os.path.join(OUT, "..", "hoi4d_lists")
     os.makedirs(lists, exist_ok=True)
     torch_save(meta, os.path.join(lists, "pliers_meta.torch"), storages)
+    for r in (root, os.path.join(OUT, "hoi4d"), lists):
+        mark_stand_in(r, "data/make_bad_sources.py")
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ sys.path.insert(0, HERE)
 import numpy_mano  # noqa: E402
 import standin_hand  # noqa: E402
 from numpy_mano import axis_angle, rodrigues  # noqa: E402
-from writers import mano_py2_layout, py2_dump, tensor, torch_save  # noqa: E402
+from writers import mano_py2_layout, mark_stand_in, py2_dump, tensor, torch_save  # noqa: E402
 
 SAMPLE = os.path.join(HERE, "sample")
 TIPS = [standin_hand.TIP_IDS[k] for k in ("thumb", "index", "middle", "ring", "pinky")]
@@ -547,6 +547,8 @@ def main():
     arctic()
     grab()
     hoi4d()
+    for root in (("arctic_data", "data"), ("grab",), ("hoi4d",)):
+        mark_stand_in(os.path.join(SAMPLE, *root), "data/make_sample.py")
     write_facts()
 
 

@@ -54,6 +54,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import make_sample as ms  # noqa: E402  (builds the stand-in hand model; writes nothing on import)
 from numpy_mano import axis_angle, rodrigues  # noqa: E402
+from writers import mark_stand_in  # noqa: E402
 
 OBJECTS = {
     "cubesmall": (ms.box_mesh([-0.025] * 3, [0.025] * 3, 0.004), ms.box_sdf([-0.025] * 3, [0.025] * 3)),
@@ -232,6 +233,7 @@ def main():
             print(f"make_synthetic: {count + 1}/{len(plan)} sequences", flush=True)
     with open(os.path.join(root, "grasps.json"), "w") as fh:
         json.dump(labels, fh, indent=1, sort_keys=True)
+    mark_stand_in(root, "data/make_synthetic.py")
     if args.trajectories:
         np.savez_compressed(args.trajectories, global_orient=np.concatenate(poses["global_orient"]),
                             transl=np.concatenate(poses["transl"]), offsets=np.array(poses["offsets"], np.int64),

@@ -11,6 +11,7 @@ modules, with stand-in classes where the original library is not installed.
 """
 
 import collections
+import os
 import io
 import pickle
 import struct
@@ -193,3 +194,16 @@ def torch_save(obj, path, storages, prefix="archive"):
         for s in storages:
             write(f"data/{s.key}", s.array.astype(s.array.dtype.newbyteorder("<")).tobytes())
         write("version", "3\n")
+
+
+def mark_stand_in(root, made_by):
+    """Writes STAND_IN_HAND at a dataset root (pipeline::datasets::STAND_IN_MARKER): its
+    sequences were made around the stand-in hand of data/hand_model, so that manidext prep
+    may pose them with it. Real captures have no such file, and prep refuses to pose them
+    with the stand-in (it asks for --hand-model)."""
+    os.makedirs(root, exist_ok=True)
+    with open(os.path.join(root, "STAND_IN_HAND"), "w") as fh:
+        fh.write(f"The sequences below this folder were made by {made_by} around the stand-in hand\n"
+                 "of data/hand_model, which is not MANO. manidext prep poses a dataset with the\n"
+                 "stand-in hand only where this file is at its root; real captures need the MANO\n"
+                 "models (prep --hand-model DIR).\n")

@@ -19,6 +19,7 @@ scripts/replicate_arctic.sh "$root" "$arctic_copies"
 groot="$work/grab"
 rm -rf "$groot" && mkdir -p "$groot/grab"
 ln -s "$sample/grab/tools" "$groot/tools"
+ln -s "$sample/grab/STAND_IN_HAND" "$groot/STAND_IN_HAND"   # made around the stand-in hand, as the sample
 for subject in s1 s10; do
   mkdir -p "$groot/grab/$subject"
   for f in "$sample/grab/grab/$subject"/*.npz; do

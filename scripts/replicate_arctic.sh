@@ -6,6 +6,7 @@ dest="$1"; copies="$2"
 sample="$(cd "$(dirname "$0")/.." && pwd)/data/sample/arctic_data/data"
 rm -rf "$dest" && mkdir -p "$dest/raw_seqs"
 ln -s "$sample/meta" "$dest/meta"
+ln -s "$sample/STAND_IN_HAND" "$dest/STAND_IN_HAND"   # made around the stand-in hand, as the sample
 for subject in s01 s10; do
   mkdir -p "$dest/raw_seqs/$subject"
   for f in "$sample/raw_seqs/$subject"/*.npy; do

@@ -76,10 +76,14 @@ enum Command {
     View(commands::view::ViewArgs),
     /// Print the structure of an .npy, .npz, pickle, torch or mesh file; nothing is executed.
     Inspect(commands::inspect::InspectArgs),
+    /// A prep output against its raw files: the stored hands posed from the output beside
+    /// the raw hands the reader poses, and the ground truth's own Pen, V-Contact and
+    /// penetration rate.
+    Verify(commands::verify::VerifyArgs),
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {
-    if matches!(cli.command, Command::Train { .. } | Command::Sample(_) | Command::Eval(_)) {
+    if matches!(cli.command, Command::Train { .. } | Command::Sample(_) | Command::Eval(_) | Command::Verify(_)) {
         // tensors of hundreds of MB, freed and allocated again every step
         train::run::keep_freed_memory();
     }
@@ -98,6 +102,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Sample(args) => commands::sample::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::View(args) => commands::view::run(args),
+        Command::Verify(args) => commands::verify::run(args),
     }
 }
 

@@ -14,6 +14,7 @@ pub(crate) mod sql;
 #[cfg(feature = "sql")]
 pub(crate) mod stats;
 pub(crate) mod train;
+pub(crate) mod verify;
 pub(crate) mod view;
 
 /// A command-line location: `file://` → a local path, `s3://` kept, bad URLs refused.

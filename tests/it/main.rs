@@ -10,5 +10,7 @@ mod configs;
 mod contract;
 mod object_store;
 mod prep;
+mod real_arctic;
 mod sql;
 mod train;
+mod verify;

@@ -581,3 +581,85 @@ fn grab_without_templates_stops_or_with_allow_mean_shape_says_so() {
     assert_eq!(notes.iter().filter(|n| n.contains("MANO's mean shape")).count(), 3, "{notes:?}");
     assert!(m["hand_templates"].as_object().unwrap().is_empty());
 }
+
+/// Real captures meet the stand-in hand: prep refuses in one line that names --hand-model,
+/// before any work. The sample's own roots say they were made with it (STAND_IN_HAND) and stay
+/// allowed; a copy of the sample without that file is refused like real data. With the real
+/// ARCTIC and MANO present, the same for a real sequence, which the real MANO then preps.
+#[test]
+fn the_stand_in_hand_is_refused_on_real_inputs() {
+    let dir = temp("stand-in");
+    let cfg = config(&dir, &sample_root(), 256.0);
+    let unmarked = dir.join("unmarked");
+    copy_dir(&sample_root(), &unmarked);
+    std::fs::remove_file(unmarked.join("STAND_IN_HAND")).unwrap();
+    let refused = |input: &Path, extra: &[&str]| {
+        let out = dir.join("never");
+        let args =
+            ["prep", "--config", cfg.to_str().unwrap(), "--dataset", "arctic", "--input", input.to_str().unwrap()];
+        let result = run(&[&args[..], &["--out", out.to_str().unwrap()], extra].concat());
+        assert!(!result.status.success());
+        let said = String::from_utf8_lossy(&result.stderr).into_owned();
+        let line = said.lines().find(|l| l.contains("stand-in")).unwrap_or_else(|| panic!("{said}"));
+        assert!(line.contains("--hand-model") && line.contains(input.to_str().unwrap()), "{line}");
+        assert!(!out.exists(), "refused before any work");
+    };
+    refused(&unmarked, &[]);
+    // the sample itself, with its marker: prepped with the stand-in
+    let ok = run(&["prep", "--config", cfg.to_str().unwrap(), "--dataset", "arctic"]);
+    assert!(ok.status.success());
+    let (Some(arctic), Some(mano)) = (common::real_data("arctic"), common::real_data("mano")) else { return };
+    let real = common::arctic_subset(&arctic, &["s01/box_grab_01"], &dir.join("real"));
+    refused(&real, &[]);
+    let out = dir.join("real-out");
+    let prepped = run(&[
+        "prep",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--dataset",
+        "arctic",
+        "--input",
+        real.to_str().unwrap(),
+        "--hand-model",
+        mano.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(prepped.status.success());
+    assert_eq!(manifest(&out)["sequences"].as_u64().unwrap(), 1, "the real sequence kept with the real MANO");
+}
+
+/// data/configs/arctic_real.toml takes its root and hand model from ARCTIC_ROOT and
+/// MANO_DIR; unset, prep names the variable and the flag that replaces it.
+#[test]
+fn the_real_arctic_config_reads_its_paths_from_the_environment() {
+    let dir = temp("env");
+    let cfg = repo().join("data/configs/arctic_real.toml");
+    let go = |env: &[(&str, &Path)], extra: &[&str]| {
+        let mut command = manidext();
+        command.env_remove("ARCTIC_ROOT").env_remove("MANO_DIR");
+        for (k, v) in env {
+            command.env(k, v);
+        }
+        let out = dir.join("never");
+        let args = ["prep", "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()];
+        let result = command.args([&args[..], extra].concat()).output().unwrap();
+        assert!(!result.status.success());
+        assert!(!out.exists());
+        String::from_utf8_lossy(&result.stderr).into_owned()
+    };
+    let said = go(&[], &[]);
+    assert!(
+        said.contains("${MANO_DIR}") && said.contains("MANO_DIR is not set") && said.contains("--hand-model"),
+        "{said}"
+    );
+    let hand = repo().join("data/hand_model");
+    let said = go(&[("MANO_DIR", &hand)], &[]);
+    assert!(said.contains("ARCTIC_ROOT is not set") && said.contains("--input"), "{said}");
+    // a flag replaces the unset variable; a set one is used as the root
+    let missing = Path::new("/nonexistent/arctic-from-env");
+    let said = go(&[], &["--hand-model", hand.to_str().unwrap(), "--input", missing.to_str().unwrap()]);
+    assert!(said.contains("/nonexistent/arctic-from-env"), "{said}");
+    let said = go(&[("MANO_DIR", &hand), ("ARCTIC_ROOT", missing)], &[]);
+    assert!(said.contains("/nonexistent/arctic-from-env") && !said.contains("not set"), "{said}");
+}

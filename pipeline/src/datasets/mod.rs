@@ -14,6 +14,17 @@ use nalgebra::{Matrix3, Vector3};
 use std::path::PathBuf;
 use std::sync::Arc;
 
+/// The file at a dataset root that says its sequences were made around the stand-in hand
+/// of `data/hand_model` (the embedded sample, the synthetic sets of `data/make_synthetic.py`),
+/// so that prep may pose them with it. Real captures have none, and prep refuses to pose
+/// them with the stand-in (`HandModels::is_stand_in`).
+pub const STAND_IN_MARKER: &str = "STAND_IN_HAND";
+
+/// Whether the dataset at `root` says it was made around the stand-in hand ([`STAND_IN_MARKER`]).
+pub fn made_with_stand_in(root: &std::path::Path) -> bool {
+    root.join(STAND_IN_MARKER).is_file()
+}
+
 /// What identifies a sequence and where it came from.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SequenceInfo {

@@ -93,6 +93,40 @@ impl Solid {
     }
 }
 
+impl Solid {
+    /// Whether some point of the surface lies within `d` of `p`: [`surface_distance`](Self::surface_distance)
+    /// `≤ d`, over the triangles binned near `p` only. A point of a triangle within `d` of `p`
+    /// has its (x, y) within `d` of `p`'s, and the triangle is in the bin of that (x, y)
+    /// (every bin its (x, y) bounds touch), so the bins covering `p ± d` hold every candidate;
+    /// their z bounds discard the rest before the exact distance. On real ARCTIC objects
+    /// (thousands of triangles) this is what makes the metrics' per-vertex tests affordable.
+    pub fn within(&self, p: &[f64; 3], d: f64) -> bool {
+        if !d.is_finite() || !p.iter().all(|v| v.is_finite()) {
+            return self.surface_distance(p) <= d; // no bins to bound the search by
+        }
+        if (0..3).any(|a| p[a] < self.lower[a] - d || p[a] > self.upper[a] + d) {
+            return false;
+        }
+        let range = |a: usize| ((p[a] - d) / self.cell).floor() as i64..=((p[a] + d) / self.cell).floor() as i64;
+        for i in range(0) {
+            for j in range(1) {
+                let Some(faces) = self.bins.get(&(i, j)) else { continue };
+                for &k in faces {
+                    let t = self.faces[k as usize].map(|v| self.vertices[v as usize]);
+                    let (z0, z1) = (t[0][2].min(t[1][2]).min(t[2][2]), t[0][2].max(t[1][2]).max(t[2][2]));
+                    if p[2] < z0 - d || p[2] > z1 + d {
+                        continue;
+                    }
+                    if point_triangle_distance2(p, t) <= d * d {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+}
+
 /// Voxels of size `h` whose centres lie inside every one of `all` and inside at least one
 /// of `any` (an object of several parts is the union of its parts' solids).
 pub fn shared_voxels(all: &[&Solid], any: &[&Solid], h: f64) -> u64 {

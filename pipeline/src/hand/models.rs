@@ -5,6 +5,10 @@ use super::{LoadOptions, ManoModel, Side};
 use crate::formats::{Error, Result};
 use std::path::{Path, PathBuf};
 
+/// [`HandModels::fingerprint`] of the stand-in hand `data/standin_hand.py` writes to
+/// `data/hand_model` (a test checks it against the files).
+pub const STAND_IN_FINGERPRINT: &str = "832a239f27ece4cfa539634ec952253afa6e3249da847f7687ef135544649087";
+
 /// Both hands of a model folder.
 #[derive(Clone, Debug)]
 pub struct HandModels {
@@ -30,6 +34,24 @@ impl HandModels {
             (left.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)), right)
         });
         Ok(HandModels { left: left?, right: right? })
+    }
+
+    /// SHA-256 of the right hand's rest template (`v_template`, f64 little-endian): what
+    /// tells the stand-in hand of `data/hand_model` ([`STAND_IN_FINGERPRINT`]) from MANO,
+    /// whatever file it was loaded from and whichever fix was applied.
+    pub fn fingerprint(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut hasher = Sha256::new();
+        for v in self.right.v_template.iter().flatten() {
+            hasher.update(v.to_le_bytes());
+        }
+        hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// Whether this is the stand-in hand of `data/hand_model` (not MANO): real captures
+    /// posed with it lose their contact (prep refuses them, `datasets::made_with_stand_in`).
+    pub fn is_stand_in(&self) -> bool {
+        self.fingerprint() == STAND_IN_FINGERPRINT
     }
 
     /// SHA-256 of everything in both models that shapes a posed hand (templates, faces,

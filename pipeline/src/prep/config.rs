@@ -148,7 +148,11 @@ impl PrepConfig {
         let mut config: PrepConfig = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
         let base = path.parent().unwrap_or(Path::new("."));
         let resolve = |p: &Path| {
-            let p = crate::store::location(p).unwrap_or_else(|_| p.to_owned());
+            let p = expand(p);
+            if variable(&p).is_some() {
+                return p; // unset: left for a flag to replace (`unset_variables` names it)
+            }
+            let p = crate::store::location(&p).unwrap_or_else(|_| p.to_owned());
             if p.is_absolute() || crate::store::is_remote(&p) { p } else { base.join(p) }
         };
         config.hand_model = resolve(&config.hand_model);
@@ -157,6 +161,25 @@ impl PrepConfig {
             d.root = resolve(&d.root);
         }
         Ok(config)
+    }
+
+    /// The paths still written as `${NAME}` (the variable was not set when the config was
+    /// loaded, and no flag replaced them), as (the setting, its flag, NAME).
+    pub fn unset_variables(&self) -> Vec<(String, &'static str, String)> {
+        let mut out = Vec::new();
+        let mut check = |what: String, flag: &'static str, p: &Path| {
+            if let Some((name, _)) = variable(p) {
+                out.push((what, flag, name.to_owned()));
+            }
+        };
+        check("hand_model".into(), "--hand-model DIR", &self.hand_model);
+        if let Some(e) = &self.embedding {
+            check("embedding".into(), "--embedding FILE", e);
+        }
+        for d in &self.datasets {
+            check(format!("dataset {}'s root", d.name), "--input DIR", &d.root);
+        }
+        out
     }
 
     /// The entry of dataset `name`.
@@ -184,5 +207,55 @@ impl PrepConfig {
     pub fn output_hash(&self, hand_model_hash: &str) -> String {
         let both = format!("{}:{hand_model_hash}", self.settings_hash());
         Sha256::digest(both.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// A path that begins with `${NAME}` (`root = "${ARCTIC_ROOT}"`, `"${DATA}/grab"`): NAME
+/// and the rest after it.
+fn variable(p: &Path) -> Option<(&str, &str)> {
+    let (name, rest) = p.to_str()?.strip_prefix("${")?.split_once('}')?;
+    let ok = !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+    // `${NAME}` is a whole first component: `${NAME}x` is not a variable
+    let rest = if rest.is_empty() { Some(rest) } else { rest.strip_prefix('/') };
+    ok.then_some(())?;
+    Some((name, rest?))
+}
+
+/// `${NAME}` at a path's start replaced by the environment variable NAME, when it is set
+/// and not empty; otherwise the path as written. A relative value is taken from the working
+/// directory, as a shell would (not from the config's folder).
+fn expand(p: &Path) -> PathBuf {
+    let Some((name, rest)) = variable(p) else { return p.to_owned() };
+    match std::env::var_os(name) {
+        Some(value) if !value.is_empty() => {
+            let value = PathBuf::from(value);
+            let value = if value.is_relative() {
+                std::env::current_dir().map(|d| d.join(&value)).unwrap_or(value)
+            } else {
+                value
+            };
+            if rest.is_empty() { value } else { value.join(rest) }
+        }
+        _ => p.to_owned(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_variable_is_a_whole_first_component() {
+        let v = |s: &str| variable(Path::new(s)).map(|(n, r)| (n.to_owned(), r.to_owned()));
+        assert_eq!(v("${ARCTIC_ROOT}"), Some(("ARCTIC_ROOT".into(), "".into())));
+        assert_eq!(v("${DATA}/grab/s1"), Some(("DATA".into(), "grab/s1".into())));
+        assert_eq!(v("${DATA}grab"), None);
+        assert_eq!(v("data/${DATA}"), None);
+        assert_eq!(v("${}"), None);
+        assert_eq!(v("${A-B}/x"), None);
+        assert_eq!(v("$DATA/x"), None);
+        // an unset variable stays as written (the name is one no environment sets)
+        let unset = Path::new("${MANIDEXT_TEST_SURELY_UNSET_9F3}/x");
+        assert_eq!(expand(unset), unset);
     }
 }

@@ -257,3 +257,26 @@ fn bad_models_and_parameters() {
     assert_eq!(Side::from_file_name(std::path::Path::new("/m/MANO_LEFT.pkl")), Some(Side::Left));
     assert_eq!(Side::from_file_name(std::path::Path::new("MANO_RIGHT.npz")), Some(Side::Right));
 }
+
+/// The stand-in hand is told from MANO by its right template's hash, whatever fix is applied
+/// (prep refuses to pose real captures with it); the real MANO in `../shared/data/mano` is not
+/// taken for it, and neither is the stand-in with one vertex moved by a micrometre.
+#[test]
+fn the_stand_in_hand_is_recognised_and_mano_is_not() {
+    use pipeline::hand::HandModels;
+    let stand_in = common::sample_hands();
+    assert!(stand_in.is_stand_in(), "fingerprint {}", stand_in.fingerprint());
+    let fixed = HandModels::load_dir(
+        &common::data("hand_model"),
+        &LoadOptions { fix_left_shapedirs: true, ..Default::default() },
+    )
+    .unwrap();
+    assert!(fixed.is_stand_in());
+    let mut moved = stand_in.clone();
+    moved.right.v_template[100][1] += 1e-6;
+    assert!(!moved.is_stand_in());
+    if let Some(mano) = common::real_data("mano") {
+        let real = HandModels::load_dir(&mano, &LoadOptions::default()).unwrap();
+        assert!(!real.is_stand_in(), "the real MANO taken for the stand-in");
+    }
+}

@@ -21,6 +21,8 @@ pub fn replicated(dir: &Path, copies: usize) -> PathBuf {
             std::os::unix::fs::symlink(sample_root().join("meta"), root.join("meta"))
         })
         .unwrap();
+    // made around the stand-in hand, as the sample says (pipeline::datasets::STAND_IN_MARKER)
+    std::os::unix::fs::symlink(sample_root().join("STAND_IN_HAND"), root.join("STAND_IN_HAND")).unwrap();
     for subject in ["s01", "s10"] {
         let target = root.join("raw_seqs").join(subject);
         std::fs::create_dir_all(&target).unwrap();
@@ -107,4 +109,37 @@ pub fn journal_shards(journal: &Path) -> usize {
     let j: serde_json::Value =
         std::fs::read(journal).ok().and_then(|t| serde_json::from_slice(&t).ok()).unwrap_or_default();
     j["shards"].as_array().map_or(0, Vec::len)
+}
+
+/// A folder of the real research data in `../shared/data/` beside the repository
+/// (`MANIDEXT_REAL_DATA` names another place), or `None` with a one-line message saying the
+/// test is skipped. The data is licensed for research and never copied into the project.
+pub fn real_data(name: &str) -> Option<PathBuf> {
+    let base =
+        std::env::var_os("MANIDEXT_REAL_DATA").map(PathBuf::from).unwrap_or_else(|| repo().join("../shared/data"));
+    let dir = base.join(name);
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("skipped: no real data at {} (set MANIDEXT_REAL_DATA)", dir.display());
+        None
+    }
+}
+
+/// An ARCTIC root of symlinks to `sequences` (`sNN/<name>`, both files each) of `arctic` and
+/// its templates: a few real sequences without copying them.
+pub fn arctic_subset(arctic: &Path, sequences: &[&str], into: &Path) -> PathBuf {
+    let root = into.join("arctic");
+    std::fs::create_dir_all(&root).unwrap();
+    std::os::unix::fs::symlink(arctic.join("meta"), root.join("meta")).unwrap();
+    for s in sequences {
+        let (subject, name) = s.split_once('/').unwrap();
+        let dir = root.join("raw_seqs").join(subject);
+        std::fs::create_dir_all(&dir).unwrap();
+        for ext in ["mano.npy", "object.npy"] {
+            let file = format!("{name}.{ext}");
+            std::os::unix::fs::symlink(arctic.join("raw_seqs").join(subject).join(&file), dir.join(&file)).unwrap();
+        }
+    }
+    root
 }

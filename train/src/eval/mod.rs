@@ -202,6 +202,50 @@ pub fn evaluate(
     Ok((manifest, rows))
 }
 
+/// The data's own hands scored as [`evaluate`] scores the ground truth row (Pen, penetration
+/// rate, V-Contact from the data's own C, the physical scores for `physics_datasets`), for
+/// the sequences `indices` of `data`, without a generated folder: how far real captures are
+/// from penetration-free (`manidext verify`).
+pub fn evaluate_truth(
+    data: &PrepData,
+    indices: &[usize],
+    device: &Device,
+    options: &EvalOptions,
+    progress: &mut dyn FnMut(usize, usize, &str),
+) -> Result<Vec<SequenceScore>> {
+    let config = crate::run::TrainConfig { hand_model: options.hand_model.clone(), ..Default::default() };
+    let models = crate::run::hand_model_of(data, &config)?;
+    let hands = Hands::new(&models, device)?;
+    let objects = crate::data::objects::read_objects(&data.dir)?;
+    let sigma = data.manifest.config.contact_sigma;
+    let mut rows = Vec::new();
+    for (k, &index) in indices.iter().enumerate() {
+        let entry = &data.sequences[index];
+        progress(k, indices.len(), &entry.id);
+        let object = objects.get(&(entry.dataset.clone(), entry.object.clone())).ok_or_else(|| DataError::Bad {
+            path: data.dir.join("objects.parquet"),
+            message: format!("no object {}/{} (of {})", entry.dataset, entry.object, entry.id),
+        })?;
+        let input = SequenceInput::from_data(data, index)?;
+        let templates: [Option<&[f32]>; 2] = [0, 1].map(|h| input.templates[h].as_deref());
+        let posed = pose_columns(&hands, &input.columns, templates, data.identity.frame);
+        let mut score = score_frames(&hands, object, &input.columns, &posed, Some(&posed), sigma, options);
+        if options.physics_datasets.contains(&entry.dataset) {
+            add_physics(&mut score, object, &input.columns, &posed, options.seeds);
+        }
+        rows.push(SequenceScore {
+            sequence_id: entry.id.clone(),
+            dataset: entry.dataset.clone(),
+            object: entry.object.clone(),
+            method: "ground truth".into(),
+            sample: None,
+            score,
+        });
+    }
+    progress(indices.len(), indices.len(), "");
+    Ok(rows)
+}
+
 /// Per object point of every frame (frames × 1024): Some(C > 0.5) where the hand is
 /// present, None where it is absent.
 fn contact_labels(input: &SequenceInput) -> Vec<Option<bool>> {

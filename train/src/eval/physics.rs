@@ -184,9 +184,8 @@ impl<'a> Parts<'a> {
             let local: [f64; 3] = (transform.rotation.transpose() * (Vector3::from(*h) - transform.translation)).into();
             let (k, d2) = part.tree.nearest(&local).expect("a part has vertices");
             let near = d2.sqrt();
-            let counts = near <= 0.002
-                || solid.contains(&local)
-                || (near - longest_edge < 0.002 && solid.surface_distance(&local) <= 0.002);
+            let counts =
+                near <= 0.002 || solid.contains(&local) || (near - longest_edge < 0.002 && solid.within(&local, 0.002));
             if counts {
                 out.push(k);
             }

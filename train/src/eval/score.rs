@@ -207,7 +207,7 @@ impl<'a> ObjectFrame<'a> {
         if vertex > distance + self.longest_edge {
             return false;
         }
-        self.solids.iter().any(|s| s.surface_distance(p) <= distance)
+        self.solids.iter().any(|s| s.within(p, distance))
     }
 
     fn inside(&self, p: &[f64; 3]) -> bool {
@@ -244,7 +244,7 @@ pub fn frame_score(
         let inside: Vec<bool> = vertices.iter().map(|v| object.inside(v)).collect();
         for (v, _) in vertices.iter().zip(&inside).filter(|(_, i)| **i) {
             for part in &object.solids {
-                if part.contains(v) && part.surface_distance(v) > options.depth {
+                if part.contains(v) && !part.within(v, options.depth) {
                     score.deep_vertices += 1;
                 }
             }

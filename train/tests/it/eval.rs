@@ -92,6 +92,34 @@ fn inside_tests_and_surface_distances_of_a_box() {
     assert!((a.surface_distance(&[0.043, 0.044, 0.04]) - 0.005).abs() < 1e-12);
 }
 
+/// `within(p, d)` is `surface_distance(p) ≤ d` (the brute force over every triangle), on the
+/// stand-in hand's mesh and a box, for points around and inside them and several distances,
+/// those beyond the bins' reach among them.
+#[test]
+fn the_binned_surface_test_agrees_with_the_brute_force_distance() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/hand_model");
+    let models = pipeline::hand::HandModels::load_dir(&dir, &pipeline::hand::LoadOptions::default()).unwrap();
+    let hand = Solid::new(models.right.v_template.clone(), models.right.faces.clone(), 0.005);
+    let boxed = solid([0.0, 0.0, 0.0], [0.04, 0.04, 0.04]);
+    let mut state = 12345u64;
+    let mut next = || {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (mut near, mut far) = (0, 0);
+    for (mesh, lower, upper) in [(&hand, hand.lower, hand.upper), (&boxed, boxed.lower, boxed.upper)] {
+        for _ in 0..3000 {
+            let p: [f64; 3] = std::array::from_fn(|a| lower[a] - 0.02 + (upper[a] - lower[a] + 0.04) * next());
+            let exact = mesh.surface_distance(&p);
+            for d in [0.0005, 0.002, 0.005, 0.012] {
+                assert_eq!(mesh.within(&p, d), exact <= d, "{p:?}: distance {exact}, d {d}");
+                if exact <= d { near += 1 } else { far += 1 }
+            }
+        }
+    }
+    assert!(near > 1000 && far > 1000, "both outcomes tested: {near} near, {far} far");
+}
+
 #[test]
 fn the_closed_wrist_makes_the_hand_a_closed_surface() {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/hand_model");

@@ -11,6 +11,7 @@ mod execute;
 mod outputs;
 mod plan;
 mod resume;
+pub mod verify;
 
 pub use execute::run;
 pub use plan::id_hash;

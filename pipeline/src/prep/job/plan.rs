@@ -26,7 +26,7 @@ pub(super) enum Source {
 }
 
 impl Source {
-    fn open(d: &DatasetConfig) -> Result<Source> {
+    pub(super) fn open(d: &DatasetConfig) -> Result<Source> {
         let config_error = |m: String| Error::malformed("config", format!("dataset {:?}: {m}", d.name));
         match &d.categories {
             Some(_) if d.name != "hoi4d" => {
@@ -93,7 +93,7 @@ impl Source {
         })
     }
 
-    fn sequences(&self) -> &[SequenceInfo] {
+    pub(super) fn sequences(&self) -> &[SequenceInfo] {
         match self {
             Source::Arctic(_, _, infos, _) => infos,
             Source::Grab(g) => g.sequences(),
@@ -150,6 +150,14 @@ pub(super) struct Plan {
 
 /// Loads the hand models, opens and lists every source, checks the ids are unique.
 pub(super) fn plan(config: &PrepConfig, options: &RunOptions) -> Result<Plan> {
+    let unset = config.unset_variables();
+    if !unset.is_empty() {
+        let each: Vec<String> = unset
+            .iter()
+            .map(|(what, flag, name)| format!("{what} is ${{{name}}}, and {name} is not set: set it or give {flag}"))
+            .collect();
+        return Err(Error::malformed("config", each.join("; ")));
+    }
     let load = LoadOptions { fix_left_shapedirs: config.left_shapedirs_fix, ..LoadOptions::default() };
     let hands = HandModels::load_dir(&config.hand_model, &load)?;
     let hand_model_hash = hands.content_hash();
@@ -162,6 +170,19 @@ pub(super) fn plan(config: &PrepConfig, options: &RunOptions) -> Result<Plan> {
             return Err(Error::malformed("config", format!("dataset {:?} is listed twice", dataset.name)));
         }
         let source = Source::open(dataset)?;
+        if hands.is_stand_in() && !crate::datasets::made_with_stand_in(&dataset.root) {
+            return Err(Error::malformed(
+                "prep",
+                format!(
+                    "{} is the stand-in hand, not MANO, and {} ({}) was not made with it (no {} file): \
+                     give the MANO models' folder with --hand-model DIR (config key hand_model)",
+                    config.hand_model.display(),
+                    dataset.root.display(),
+                    dataset.name,
+                    crate::datasets::STAND_IN_MARKER
+                ),
+            ));
+        }
         for (index, s) in source.sequences().iter().enumerate() {
             all_ids.push(s.id.clone());
             if options.shard.is_none_or(|(i, n)| id_hash(&s.id) % n == i) {
