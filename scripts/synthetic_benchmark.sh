@@ -38,22 +38,24 @@
 # Tab. 3's table (Pen, V-Contact, V-MPVPE) with the verdict on the paper's ordering.
 #
 # Environment: CONTACTS (motion, default, or random), TABLE (2, default, or 3), STEPS1 (stage
-# 1 steps, default 3000), STEPS2 (each stage 2, default 600), SEQUENCES (960), TEST_SHARE
+# 1 steps, default 6000: at 3 000 stage 1 met two of issue 37's three targets with seeds 1
+# and 2 and one with seed 0; at 6 000 seed 0 met all three), STEPS2 (each stage 2, default
+# 600), SEQUENCES (960), TEST_SHARE
 # (0.05: 48 test sequences, so that sampling stays short while training sees 912), SAMPLE_STEPS
 # (20), STAGE1_SAMPLES (4), BUDGET_S (a hard stop per training run: Ctrl-C, so the run writes
-# its checkpoint and sampling uses it; default 600), PYTHON (an interpreter with numpy, scipy,
+# its checkpoint and sampling uses it; default 1200), PYTHON (an interpreter with numpy, scipy,
 # trimesh, pyarrow and matplotlib; default: a venv of its own in target/synth-venv), BIN (a
 # manidext binary to use instead of building target/release/manidext).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CONTACTS=${CONTACTS:-motion}
-STEPS1=${STEPS1:-3000}
+STEPS1=${STEPS1:-6000}
 STEPS2=${STEPS2:-600}
 SEQUENCES=${SEQUENCES:-960}
 TEST_SHARE=${TEST_SHARE:-0.05}
 SAMPLE_STEPS=${SAMPLE_STEPS:-20}
 STAGE1_SAMPLES=${STAGE1_SAMPLES:-4}
-BUDGET_S=${BUDGET_S:-600}
+BUDGET_S=${BUDGET_S:-1200}
 case "$CONTACTS" in
     motion) W=target/synthetic ;;
     random) W=target/synthetic-random ;;
@@ -78,6 +80,9 @@ if [ "$(cat "$W/raw/done" 2>/dev/null)" != "$made" ]; then
     "$PYTHON" data/make_synthetic.py "$W/raw" $made
     echo "$made" > "$W/raw/done"
 fi
+# a set made before prep asked for it: made around the stand-in hand all the same
+[ -f "$W/raw/grab/STAND_IN_HAND" ] || "$PYTHON" -c "import sys; sys.path.insert(0, 'data'); import writers
+writers.mark_stand_in('$W/raw/grab', 'data/make_synthetic.py')"
 stamp "synthetic set written ($made)"
 prep() { # out [settings...]
     local out=$1
