@@ -39,8 +39,8 @@
 #
 # Environment: CONTACTS (motion, default, or random), TABLE (2, default, or 3), STEPS1 (stage
 # 1 steps, default 6000: at 3 000 stage 1 met two of issue 37's three targets with seeds 1
-# and 2 and one with seed 0; at 6 000 seed 0 met all three), STEPS2 (each stage 2, default
-# 600), SEQUENCES (960), TEST_SHARE
+# and 2 and one with seed 0; at 6 000 seed 0 met all three; TABLE=3: 3000), STEPS2 (each
+# stage 2, default 600), SEQUENCES (960), TEST_SHARE
 # (0.05: 48 test sequences, so that sampling stays short while training sees 912), SAMPLE_STEPS
 # (20), STAGE1_SAMPLES (4), BUDGET_S (a hard stop per training run: Ctrl-C, so the run writes
 # its checkpoint and sampling uses it; default 1200), PYTHON (an interpreter with numpy, scipy,
@@ -49,7 +49,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CONTACTS=${CONTACTS:-motion}
-STEPS1=${STEPS1:-6000}
+# Tab. 3 trains four stage 1s: at 6 000 steps each the table would take over an hour, so it
+# keeps the 3 000 it was measured at (docs/benchmarks.md)
+if [ "${TABLE:-2}" = 3 ]; then STEPS1=${STEPS1:-3000}; else STEPS1=${STEPS1:-6000}; fi
 STEPS2=${STEPS2:-600}
 SEQUENCES=${SEQUENCES:-960}
 TEST_SHARE=${TEST_SHARE:-0.05}
