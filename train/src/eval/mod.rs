@@ -134,8 +134,7 @@ pub fn evaluate(
                 .position(|s| s.id == sequence.id)
                 .ok_or_else(|| RunError::Config(format!("{} is not in {}", sequence.id, data.dir.display())))?;
             let input = SequenceInput::from_data(data, index)?;
-            let posed = pose_columns(&hands, &input.columns, templates, data.identity.frame);
-            let mut score = score_frames(&hands, object, &input.columns, &posed, Some(&posed), sigma, options);
+            let (posed, mut score) = truth_score(&hands, object, &input, templates, data, options);
             let labels = contact_labels(&input);
             let contact = input.floats(frames::CONTACT);
             let present = input.present().to_vec();
@@ -149,9 +148,6 @@ pub fn evaluate(
                 score.maps.prior_candidates = maps.candidate_histogram(&tiled);
             }
             let mode = object_prior.and_then(|p| maps::mode_of(&p.modes, &maps::footprint(contact, &present)));
-            if options.physics_datasets.contains(&sequence.dataset) {
-                add_physics(&mut score, object, &input.columns, &posed, options.seeds);
-            }
             rows.push(SequenceScore {
                 sequence_id: sequence.id.clone(),
                 dataset: sequence.dataset.clone(),
@@ -202,6 +198,26 @@ pub fn evaluate(
     Ok((manifest, rows))
 }
 
+/// The data's own hands of one sequence, posed, and their metrics against themselves (the
+/// ground truth row's Pen, V-Contact, penetration rate, and the physical scores where the
+/// dataset has them): what [`evaluate`] and [`evaluate_truth`] share.
+fn truth_score(
+    hands: &Hands,
+    object: &crate::data::objects::Object,
+    input: &SequenceInput,
+    templates: [Option<&[f32]>; 2],
+    data: &PrepData,
+    options: &EvalOptions,
+) -> ([PosedFrames; 2], Score) {
+    let posed = pose_columns(hands, &input.columns, templates, data.identity.frame);
+    let sigma = data.manifest.config.contact_sigma;
+    let mut score = score_frames(hands, object, &input.columns, &posed, Some(&posed), sigma, options);
+    if options.physics_datasets.contains(&input.dataset) {
+        add_physics(&mut score, object, &input.columns, &posed, options.seeds);
+    }
+    (posed, score)
+}
+
 /// The data's own hands scored as [`evaluate`] scores the ground truth row (Pen, penetration
 /// rate, V-Contact from the data's own C, the physical scores for `physics_datasets`), for
 /// the sequences `indices` of `data`, without a generated folder: how far real captures are
@@ -217,7 +233,6 @@ pub fn evaluate_truth(
     let models = crate::run::hand_model_of(data, &config)?;
     let hands = Hands::new(&models, device)?;
     let objects = crate::data::objects::read_objects(&data.dir)?;
-    let sigma = data.manifest.config.contact_sigma;
     let mut rows = Vec::new();
     for (k, &index) in indices.iter().enumerate() {
         let entry = &data.sequences[index];
@@ -228,11 +243,7 @@ pub fn evaluate_truth(
         })?;
         let input = SequenceInput::from_data(data, index)?;
         let templates: [Option<&[f32]>; 2] = [0, 1].map(|h| input.templates[h].as_deref());
-        let posed = pose_columns(&hands, &input.columns, templates, data.identity.frame);
-        let mut score = score_frames(&hands, object, &input.columns, &posed, Some(&posed), sigma, options);
-        if options.physics_datasets.contains(&entry.dataset) {
-            add_physics(&mut score, object, &input.columns, &posed, options.seeds);
-        }
+        let (_, score) = truth_score(&hands, object, &input, templates, data, options);
         rows.push(SequenceScore {
             sequence_id: entry.id.clone(),
             dataset: entry.dataset.clone(),
