@@ -244,7 +244,8 @@ if len(budgets) > 1:
     print(f"WARNING: the stage-2 runs stopped at different steps {sorted(budgets)} (BUDGET_S cut some): unequal budgets")
 print("the paper's ordering (each row better than the one before it; ManiDext best):")
 for dataset, (k, (metric, lower)) in ((d, e) for d in datasets for e in enumerate((("Pen", True), ("V-Contact", False), ("V-MPVPE", True)))):
-    vals = [(label, table[(dataset, label)][k]) for label, _ in methods]
+    # the paper has no V-MPVPE for MDM† (it takes no maps, so its -gt run is MDM† again)
+    vals = [(label, table[(dataset, label)][k]) for label, _ in methods if not (metric == "V-MPVPE" and label == "MDM†")]
     metric = f"{dataset} {metric}" if len(datasets) > 1 else metric
     if any(v is None for _, v in vals):
         print(f"  {metric}: not measured")

@@ -20,6 +20,16 @@ pub(crate) struct SampleArgs {
     sequence: Vec<String>,
     #[arg(long, default_value = "test")]
     split: String,
+    /// Clips of this many frames instead of whole sequences (the paper's test protocol: 120),
+    /// each its own generated sequence `id@start`, scored by eval against its own frames.
+    #[arg(long, conflicts_with_all = ["trajectory"])]
+    clip: Option<usize>,
+    /// Frames from one clip's start to the next's (default: half a clip; the paper's 60).
+    #[arg(long, requires = "clip")]
+    clip_stride: Option<usize>,
+    /// At most this many clips, spread evenly over all of them in order (default: all).
+    #[arg(long, requires = "clip")]
+    clips: Option<usize>,
     /// New object trajectories instead, one file each (docs/cli.md, "Trajectory files").
     #[arg(long, num_args = 1.., conflicts_with_all = ["sequence"])]
     trajectory: Vec<PathBuf>,
@@ -64,10 +74,33 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
     };
     let sampler = Sampler::open(&stage1, &stage2, &data, &device, options)?;
     let inputs: Vec<SequenceInput> = if args.trajectory.is_empty() {
-        train::sample::choose(&data, &args.sequence, &args.split)?
+        let whole: Vec<SequenceInput> = train::sample::choose(&data, &args.sequence, &args.split)?
             .into_iter()
             .map(|i| SequenceInput::from_data(&data, i))
-            .collect::<Result<_, _>>()?
+            .collect::<Result<_, _>>()?;
+        match args.clip {
+            None => whole,
+            Some(length) => {
+                anyhow::ensure!(length > 0, "--clip must be at least one frame");
+                let stride = args.clip_stride.unwrap_or(length.div_ceil(2));
+                anyhow::ensure!(stride > 0, "--clip-stride must be at least one frame");
+                let all: Vec<(usize, usize)> = whole
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(k, s)| {
+                        train::sample::clip_starts(s.frames, length, stride).into_iter().map(move |a| (k, a))
+                    })
+                    .collect();
+                let chosen = train::sample::spread(&all, args.clips.unwrap_or(0));
+                eprintln!(
+                    "sample: {} of {} clips of {length} frames, stride {stride}, from {} sequence(s)",
+                    chosen.len(),
+                    all.len(),
+                    whole.len()
+                );
+                chosen.into_iter().map(|(k, start)| whole[k].clip(start, length)).collect()
+            }
+        }
     } else {
         anyhow::ensure!(!args.gt_contact, "--gt-contact needs the data's sequences, not a trajectory file");
         let mut inputs = Vec::with_capacity(args.trajectory.len());

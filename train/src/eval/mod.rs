@@ -127,13 +127,7 @@ pub fn evaluate(
         let templates: [Option<&[f32]>; 2] =
             [0, 1].map(|h| sequence.hand_template[h].as_ref().and_then(|id| data.templates.get(id)).map(Vec::as_slice));
         // the ground truth, when the sequence is the data's
-        let truth = if sequence.source == "data" {
-            let index = data
-                .sequences
-                .iter()
-                .position(|s| s.id == sequence.id)
-                .ok_or_else(|| RunError::Config(format!("{} is not in {}", sequence.id, data.dir.display())))?;
-            let input = SequenceInput::from_data(data, index)?;
+        let truth = if let Some(input) = SequenceInput::truth_of(data, sequence)? {
             let (posed, mut score) = truth_score(&hands, object, &input, templates, data, options);
             let labels = contact_labels(&input);
             let contact = input.floats(frames::CONTACT);

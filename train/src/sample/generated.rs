@@ -77,6 +77,9 @@ pub struct GeneratedSequence {
     pub source: String,
     /// The hands' template ids (`hand_templates.parquet`; null: the model's v_template).
     pub hand_template: [Option<String>; 2],
+    /// A clip of a data sequence (`sample --clip`): its id is `sequence@start`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip: Option<crate::sample::Clip>,
     pub shard: String,
     pub sha256: String,
     pub samples: usize,

@@ -27,7 +27,8 @@
 //! **Randomness**: sample k of a sequence has seed `seed + k`; its noise at (stage, window,
 //! step) comes from the device generator seeded with a counter hash of (that seed, the
 //! sequence id, stage, window, step, purpose), drawn one sample at a time, so a sample does
-//! not depend on how many are drawn beside it.
+//! not depend on how many are drawn beside it (up to the float rounding of running them as one
+//! batch: a few 1e-6).
 
 pub mod generated;
 pub mod sampler;
@@ -90,6 +91,39 @@ pub struct SequenceInput {
     pub basis: Vec<f32>,
     pub hand_template: [Option<String>; 2],
     pub templates: [Option<Vec<f32>>; 2],
+    /// A clip of a data sequence (`clip`): which sequence, from which frame.
+    pub clip: Option<Clip>,
+}
+
+/// Where a clip's frames come from: frames `start..start + frames` of the data sequence
+/// `sequence` (its id is `sequence@start`).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Clip {
+    pub sequence: String,
+    pub start: usize,
+}
+
+/// The first frames of the clips of `length` frames, `stride` apart, that fit in a sequence
+/// of `frames` (the paper's test protocol: 120 and 60; the frames past the last whole clip
+/// are in no clip); a sequence shorter than `length` is one clip of all its frames, an empty
+/// one none.
+pub fn clip_starts(frames: usize, length: usize, stride: usize) -> Vec<usize> {
+    if frames == 0 {
+        return Vec::new();
+    }
+    if frames <= length {
+        return vec![0];
+    }
+    (0..=(frames - length) / stride.max(1)).map(|k| k * stride.max(1)).collect()
+}
+
+/// `wanted` of `all` spread evenly (the first, then every `all / wanted`-th), in order; all of
+/// them when there are no more than `wanted`.
+pub fn spread<T: Clone>(all: &[T], wanted: usize) -> Vec<T> {
+    if wanted == 0 || all.len() <= wanted {
+        return all.to_vec();
+    }
+    (0..wanted).map(|k| all[k * all.len() / wanted].clone()).collect()
 }
 
 impl SequenceInput {
@@ -109,7 +143,60 @@ impl SequenceInput {
             basis: data.bases[&entry.dataset].clone(),
             hand_template: entry.hand_template.clone(),
             templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].clone())),
+            clip: None,
         })
+    }
+
+    /// Frames `start..start + length` (cut at the end) of this whole sequence as a sequence of
+    /// its own, `id@start`, that remembers where it came from.
+    pub fn clip(&self, start: usize, length: usize) -> SequenceInput {
+        assert!(self.clip.is_none(), "a clip of a clip");
+        let start = start.min(self.frames);
+        let frames = self.frames.saturating_sub(start).min(length);
+        let columns = self
+            .columns
+            .iter()
+            .map(|(name, (width, values))| (name.clone(), (*width, values.window(*width, start, frames, frames))))
+            .collect();
+        SequenceInput {
+            id: format!("{}@{start}", self.id),
+            frames,
+            columns,
+            clip: Some(Clip { sequence: self.id.clone(), start }),
+            ..self.clone()
+        }
+    }
+
+    /// The data's ground truth for a generated sequence that came from the data (a whole
+    /// sequence or a clip of one); None for a trajectory file's.
+    pub fn truth_of(
+        data: &PrepData,
+        sequence: &crate::sample::generated::GeneratedSequence,
+    ) -> Result<Option<SequenceInput>> {
+        if sequence.source != "data" {
+            return Ok(None);
+        }
+        let id = sequence.clip.as_ref().map_or(&sequence.id, |c| &c.sequence);
+        let index = data
+            .sequences
+            .iter()
+            .position(|s| &s.id == id)
+            .ok_or_else(|| RunError::Config(format!("{id} is not in {}", data.dir.display())))?;
+        let whole = SequenceInput::from_data(data, index)?;
+        let input = match &sequence.clip {
+            Some(c) => whole.clip(c.start, sequence.frames),
+            None => whole,
+        };
+        if input.frames != sequence.frames {
+            return Err(RunError::Config(format!(
+                "{} has {} frames generated but {} in {}",
+                sequence.id,
+                sequence.frames,
+                input.frames,
+                data.dir.display()
+            )));
+        }
+        Ok(Some(input))
     }
 
     pub fn floats(&self, name: &str) -> &[f32] {
@@ -284,6 +371,7 @@ pub fn generate(
             fps: input.fps,
             source: input.source.clone(),
             hand_template: input.hand_template.clone(),
+            clip: input.clip.clone(),
             shard: format!("{}/{name}", g::SHARDS),
             sha256: hex(&Sha256::digest(&bytes)),
             samples: options.samples,
@@ -321,4 +409,27 @@ pub fn generate(
     pipeline::store::write_atomic(&path, &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"))
         .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
     Ok(manifest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{clip_starts, spread};
+
+    #[test]
+    fn clips_of_the_papers_protocol() {
+        // 300 frames, 120 a clip, 60 apart: starts 0, 60, 120, 180 (180 + 120 = 300 fits)
+        assert_eq!(clip_starts(300, 120, 60), vec![0, 60, 120, 180]);
+        // one frame short of the next: 299 frames hold 0, 60, 120 only
+        assert_eq!(clip_starts(299, 120, 60), vec![0, 60, 120]);
+        assert_eq!(clip_starts(120, 120, 60), vec![0]);
+        assert_eq!(clip_starts(50, 120, 60), vec![0], "a short sequence is one clip");
+        assert_eq!(clip_starts(0, 120, 60), Vec::<usize>::new(), "an empty one none");
+        // a stride longer than a clip skips frames; stride 1: every start
+        assert_eq!(clip_starts(400, 120, 150), vec![0, 150]);
+        assert_eq!(clip_starts(5, 3, 1), vec![0, 1, 2]);
+        assert_eq!(spread(&[1, 2, 3, 4, 5], 1), vec![1]);
+        assert_eq!(spread(&[1, 2, 3, 4, 5, 6, 7, 8, 9, 10], 4), vec![1, 3, 6, 8]);
+        assert_eq!(spread(&[1, 2, 3], 4), vec![1, 2, 3]);
+        assert_eq!(spread(&[1, 2, 3], 0), vec![1, 2, 3], "0: all");
+    }
 }

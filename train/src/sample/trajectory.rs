@@ -234,5 +234,6 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
         basis: basis_values.clone(),
         hand_template: [None, None],
         templates: [None, None],
+        clip: None,
     })
 }

@@ -378,15 +378,29 @@ pub fn load_scene(data: &PrepData, options: &ViewOptions) -> Result<Scene> {
         }
         None => None,
     };
-    let entry = data.sequences.iter().find(|s| s.id == id);
+    // a clip (`sample --clip`): the data sequence it was cut from, from its first frame
+    let clip = generated.as_ref().and_then(|g| g.2.clip.clone());
+    let data_id = clip.as_ref().map_or(id, |c| c.sequence.as_str());
+    let entry = data.sequences.iter().find(|s| s.id == data_id);
     if entry.is_none() && generated.as_ref().is_none_or(|g| g.2.source == "data") {
         let have: Vec<&str> = data.sequences.iter().map(|s| s.id.as_str()).collect();
         return Err(unknown_sequence(id, &have, &data.dir));
+    }
+    if let (Some(e), Some(c), Some((dir, _, g))) = (entry, &clip, &generated)
+        && e.frames < c.start + g.frames
+    {
+        return Err(bad(
+            dir,
+            format!("{id}: frames {}..{} of {}, which has {} in the data", c.start, c.start + g.frames, e.id, e.frames),
+        ));
     }
     let config = TrainConfig { hand_model: options.hand_model.clone(), ..Default::default() };
     let models = crate::run::hand_model_of(data, &config)?;
     let objects = crate::data::objects::read_objects(&data.dir)?;
     let (dataset, object_id, fps, n, templates) = match (entry, &generated) {
+        (Some(e), Some((_, _, g))) if clip.is_some() => {
+            (e.dataset.clone(), e.object.clone(), e.fps, g.frames, e.hand_template.clone())
+        }
         (Some(e), _) => (e.dataset.clone(), e.object.clone(), e.fps, e.frames, e.hand_template.clone()),
         (None, Some((_, _, g))) => (g.dataset.clone(), g.object.clone(), g.fps, g.frames, g.hand_template.clone()),
         (None, None) => unreachable!("refused above"),
@@ -431,7 +445,14 @@ pub fn load_scene(data: &PrepData, options: &ViewOptions) -> Result<Scene> {
                     frames::ARTICULATION,
                 ],
             )?
-            .columns,
+            .columns
+            .into_iter()
+            .map(|(name, (width, values))| match &clip {
+                // the clip's own frames (one past the data's end is refused above)
+                Some(c) => (name, (width, values.window(width, c.start, n, n))),
+                None => (name, (width, values)),
+            })
+            .collect(),
         )),
         None => None,
     };
@@ -503,6 +524,11 @@ pub fn load_scene(data: &PrepData, options: &ViewOptions) -> Result<Scene> {
     put("object", object_id.clone());
     put("fps", format!("{fps}"));
     put("frames", format!("{}..{}", rows.start, rows.end));
+    if let Some(c) = &clip {
+        // a clip's frames count from its first frame in the data sequence
+        put("clip_sequence", c.sequence.clone());
+        put("clip_start", c.start.to_string());
+    }
     put("schema_version", data.identity.schema_version.clone());
     put("data_frame", data.identity.frame.to_string());
     put("data_dir", data.dir.display().to_string());

@@ -252,8 +252,21 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(dir.join(generated::SHARDS)).unwrap();
     let mut sequences = Vec::new();
-    for index in data.split("test").unwrap() {
-        let input = SequenceInput::from_data(&data, index).unwrap();
+    // every test sequence whole, a clip of each (frames 5..15, as `sample --clip` cuts them)
+    // and one cut short at its end: eval must find each clip's own frames of the ground truth
+    let inputs = data.split("test").unwrap().into_iter().flat_map(|index| {
+        let whole = SequenceInput::from_data(&data, index).unwrap();
+        let clip = whole.clip(5, 10);
+        assert_eq!((clip.id.clone(), clip.frames), (format!("{}@5", whole.id), 10.min(whole.frames.saturating_sub(5))));
+        let hand = schemas::tables::frames::HAND;
+        let w = whole.columns[hand].0;
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let own = &whole.floats(hand)[5 * w..(5 + clip.frames) * w];
+        assert_eq!(bits(clip.floats(hand)), bits(own), "the clip's own frames (NaN where a hand is absent)");
+        let tail = whole.clip(whole.frames.saturating_sub(3), 10);
+        [whole, clip, tail]
+    });
+    for input in inputs {
         let u16s = |name: &str| match &input.columns[name].1 {
             train::data::Values::U16(v) => v.clone(),
             _ => unreachable!(),
@@ -291,6 +304,7 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
             fps: input.fps,
             source: "data".into(),
             hand_template: input.hand_template.clone(),
+            clip: input.clip.clone(),
             shard: format!("{}/{name}", generated::SHARDS),
             sha256: String::new(),
             samples: 1,
@@ -319,9 +333,12 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
         samples: 1,
         seed: 0,
         gt_contact: true,
-        sequences,
+        sequences: Vec::new(),
         speed: Default::default(),
     };
+    // first the whole sequences alone (the clips come after the checks of the whole ones)
+    let (clips, wholes): (Vec<_>, Vec<_>) = sequences.into_iter().partition(|s| s.clip.is_some());
+    let manifest = GeneratedManifest { sequences: wholes, ..manifest };
     std::fs::write(dir.join(generated::MANIFEST), serde_json::to_vec(&manifest).unwrap()).unwrap();
     let device = train::learn::device::open("flex").unwrap();
     let (_, rows) = train::eval::evaluate(&dir, &data, &device, &EvalOptions::default(), &mut |_, _, _| {}).unwrap();
@@ -419,6 +436,57 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
             assert_eq!(mpvpe[i], r.score.v_mpvpe(), "{}: V-MPVPE, null where none was measured", r.sequence_id);
         }
     }
+    // the clips: each generated clip is its own truth's frames (no vertex error, the same Pen)
+    std::fs::write(
+        dir.join(generated::MANIFEST),
+        serde_json::to_vec(&GeneratedManifest { sequences: clips, ..manifest.clone() }).unwrap(),
+    )
+    .unwrap();
+    let (_, rows) = train::eval::evaluate(&dir, &data, &device, &EvalOptions::default(), &mut |_, _, _| {}).unwrap();
+    assert!(rows.iter().all(|r| r.sequence_id.contains('@')));
+    for pair in rows.chunks(2) {
+        let [truth, generated] = pair else { panic!("pairs") };
+        assert_eq!((truth.method.as_str(), generated.method.as_str()), ("ground truth", "generated"));
+        assert_eq!(truth.sequence_id, generated.sequence_id);
+        assert_eq!(truth.score.frames, generated.score.frames);
+        assert_eq!(generated.score.pen(), truth.score.pen(), "{}", truth.sequence_id);
+        assert_eq!(generated.score.v_contact(), truth.score.v_contact(), "{}", truth.sequence_id);
+        if generated.score.mpvpe_vertices > 0 {
+            assert_eq!(generated.score.v_mpvpe(), Some(0.0), "{}", truth.sequence_id);
+        }
+    }
+    assert!(rows.iter().any(|r| r.sequence_id.ends_with("@5") && r.score.mpvpe_vertices > 0));
+    // a clip recorded one frame later than it was cut: its hands no longer match the truth's
+    let at = |start: usize| {
+        let mut m = GeneratedManifest::read(&dir).unwrap();
+        for s in &mut m.sequences {
+            if let Some(c) = &mut s.clip
+                && s.id.ends_with("@5")
+            {
+                c.start = start;
+            }
+        }
+        std::fs::write(dir.join(generated::MANIFEST), serde_json::to_vec(&m).unwrap()).unwrap();
+    };
+    at(6);
+    let (_, shifted) = train::eval::evaluate(&dir, &data, &device, &EvalOptions::default(), &mut |_, _, _| {}).unwrap();
+    let moved: Vec<_> = shifted
+        .iter()
+        .filter(|r| r.method == "generated" && r.sequence_id.ends_with("@5") && r.score.mpvpe_vertices > 0)
+        .collect();
+    assert!(!moved.is_empty());
+    assert!(moved.iter().all(|r| r.score.v_mpvpe().unwrap() > 0.0), "scored against frames 6..16, not 5..15");
+    // a clip that runs past its sequence's end is refused by name
+    let mut m = GeneratedManifest::read(&dir).unwrap();
+    let last = m.sequences.iter_mut().rev().find(|s| s.clip.is_some()).unwrap();
+    last.clip.as_mut().unwrap().start += 1;
+    let id = last.id.clone();
+    std::fs::write(dir.join(generated::MANIFEST), serde_json::to_vec(&m).unwrap()).unwrap();
+    let e = train::eval::evaluate(&dir, &data, &device, &EvalOptions::default(), &mut |_, _, _| {})
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&id) && e.contains("frames generated"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -438,6 +438,75 @@ fn generated_hands_are_shown_beside_the_data_on_their_own_topics_and_foreign_fol
     assert!(e.contains(&"0".repeat(64)) && e.contains(&data.identity.manifest_sha256), "{e}");
 }
 
+#[test]
+fn a_clip_is_sampled_as_its_own_sequence_and_shown_beside_its_own_frames_of_the_data() {
+    let _device = common::device_lock();
+    let (r1, r2) = common::runs();
+    let data = data();
+    let id = id_of(&data, "grab/s10");
+    let device = train::learn::device::open("flex").unwrap().autodiff();
+    let sample_options =
+        train::sample::SampleOptions { steps: None, samples: 1, seed: 3, overlap: None, gt_contact: false };
+    let sampler = train::sample::Sampler::open(r1, r2, &data, &device, sample_options).unwrap();
+    let index = data.sequences.iter().position(|s| s.id == id).unwrap();
+    let whole = train::sample::SequenceInput::from_data(&data, index).unwrap();
+    assert!(whole.frames >= 12, "{id}: {} frames", whole.frames);
+    let clip = whole.clip(3, 8);
+    // the clip's columns are the whole sequence's frames 3..11, nothing else
+    assert_eq!((clip.id.clone(), clip.frames), (format!("{id}@3"), 8));
+    for (name, (width, values)) in &clip.columns {
+        let (w, all) = &whole.columns[name];
+        assert_eq!(width, w);
+        assert_eq!(values, &all.window(*w, 3, 8, 8), "{name}");
+        assert_eq!(values.len(), 8 * width, "{name}");
+    }
+    // one cut at the end: frames start.. only
+    let tail = whole.clip(whole.frames - 2, 8);
+    assert_eq!(tail.frames, 2);
+    let dir = temp("clip").join("gen");
+    let manifest = train::sample::generate(&sampler, &data, std::slice::from_ref(&clip), &dir, &mut |_| {}).unwrap();
+    let g = &manifest.sequences[0];
+    assert_eq!((g.id.as_str(), g.frames), (clip.id.as_str(), 8));
+    assert_eq!(g.clip, Some(train::sample::Clip { sequence: id.clone(), start: 3 }));
+    // a second call keeps the shard
+    let mut kept = Vec::new();
+    train::sample::generate(&sampler, &data, std::slice::from_ref(&clip), &dir, &mut |e| {
+        let train::sample::SampleProgress::Sequence { kept: k, .. } = e;
+        kept.push(k);
+    })
+    .unwrap();
+    assert_eq!(kept, [true]);
+
+    // the clip's view: the data's hands are those of its frames 3..11
+    let scene = load_scene(&data, &ViewOptions { generated: Some(dir.clone()), ..options(&clip.id) }).unwrap();
+    assert_eq!((scene.first, scene.frames), (0, 8));
+    let clip_bytes = write(&scene, Frame::World, "clip-view");
+    let whole_scene = load_scene(&data, &ViewOptions { frames: Some((3, Some(11))), ..options(&id) }).unwrap();
+    let whole_bytes = write(&whole_scene, Frame::World, "clip-whole");
+    let (a, b) = (messages(&clip_bytes), messages(&whole_bytes));
+    // (the messages' own times differ: a clip's frame 0 is at time 0)
+    assert_eq!((a["/hands"].len(), a["/tf"].len()), (8, 8));
+    for f in 0..8 {
+        for side in ["left_hand", "right_hand"] {
+            let (x, y) = (mesh(&a["/hands"][f].2, side), mesh(&b["/hands"][f].2, side));
+            assert!(x.is_some() || y.is_none(), "clip frame {f}: {side}");
+            assert_eq!(x, y, "clip frame {f}'s {side} is the data's frame {}", f + 3);
+        }
+        assert_eq!(world_pose(&a["/tf"][f].2), world_pose(&b["/tf"][f].2), "clip frame {f}'s object pose");
+    }
+    assert!(mesh(&a["/hands"][0].2, "right_hand").is_some(), "a hand to compare");
+    let summary = mcap::Summary::read(&clip_bytes).unwrap().unwrap();
+    let meta = mcap::read::metadata(&clip_bytes, &summary.metadata_indexes[0]).unwrap().metadata;
+    assert_eq!((meta["clip_sequence"].as_str(), meta["clip_start"].as_str()), (id.as_str(), "3"));
+
+    // a clip that would run past the data's end is refused, by name
+    let mut moved = train::sample::generated::GeneratedManifest::read(&dir).unwrap();
+    moved.sequences[0].clip.as_mut().unwrap().start = whole.frames - 4;
+    std::fs::write(dir.join("generated.json"), serde_json::to_vec(&moved).unwrap()).unwrap();
+    let e = load_scene(&data, &ViewOptions { generated: Some(dir), ..options(&clip.id) }).unwrap_err().to_string();
+    assert!(e.contains(&id) && e.contains(&format!("has {} in the data", whole.frames)), "{e}");
+}
+
 fn data_models(data: &PrepData) -> pipeline::hand::HandModels {
     pipeline::hand::HandModels::load_dir(
         &data.manifest.config.hand_model,
