@@ -34,7 +34,8 @@
 # Environment: W (the work folder, default target/arctic_bench), PREP (an existing prep of the
 # same data and config to use instead of $W/prep), EMBEDDING (a hand_embedding.parquet made
 # with this MANO, to skip its computation), STEPS1, STEPS2, CLIP, CLIP_STRIDE, CLIPS,
-# SAMPLE_STEPS, STAGE1_SAMPLES, BUDGET_S (a hard stop per training run: Ctrl-C, so the run
+# SAMPLE_STEPS, STAGE1_SAMPLES, KEEP_RUNS (1: keep the runs already trained to their steps in
+# $W/runs and sample and evaluate again, e.g. with more CLIPS), BUDGET_S (a hard stop per training run: Ctrl-C, so the run
 # writes its checkpoint and sampling uses it; default 1500), UP (the still's up axis, -y:
 # ARCTIC's world has y down), PYTHON (an interpreter with pyarrow and matplotlib; default: the
 # synthetic benchmark's venv target/synth-venv), BIN (a manidext binary; default: cargo build
@@ -82,12 +83,17 @@ stamp "prepped into $prep"
 "$BIN" stats --data "$prep" > "$W/stats.txt" && stamp "stats in $W/stats.txt"
 train() { # stage config run steps
     local code=0
+    if [ "${KEEP_RUNS:-0}" = 1 ] && [ -d "$W/runs/$3/checkpoints/step-$(printf %07d "$4")" ]; then
+        stamp "kept $3 (KEEP_RUNS=1: trained to step $4 before)"
+        return
+    fi
     timeout -s INT "$BUDGET_S" "$BIN" train "$1" --config "scripts/arctic/$2.toml" --run "$W/runs/$3" --steps "$4" \
         --data "$prep" || code=$?
     [ "$code" = 0 ] || [ "$code" = 130 ] || [ "$code" = 124 ] || exit "$code"
     stamp "trained $3"
 }
-rm -rf "$W/runs" "$W/gen" "$W/plots" "$W/view"
+[ "${KEEP_RUNS:-0}" = 1 ] || rm -rf "$W/runs"
+rm -rf "$W/gen" "$W/plots" "$W/view"
 train stage1 stage1 stage1 "$STEPS1"
 METHODS="mdm cmap cemap cemap_star manidext"
 for m in $METHODS; do
