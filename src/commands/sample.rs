@@ -74,31 +74,39 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
     };
     let sampler = Sampler::open(&stage1, &stage2, &data, &device, options)?;
     let inputs: Vec<SequenceInput> = if args.trajectory.is_empty() {
-        let whole: Vec<SequenceInput> = train::sample::choose(&data, &args.sequence, &args.split)?
-            .into_iter()
-            .map(|i| SequenceInput::from_data(&data, i))
-            .collect::<Result<_, _>>()?;
+        let chosen = train::sample::choose(&data, &args.sequence, &args.split)?;
         match args.clip {
-            None => whole,
+            None => chosen.into_iter().map(|i| SequenceInput::from_data(&data, i)).collect::<Result<_, _>>()?,
             Some(length) => {
                 anyhow::ensure!(length > 0, "--clip must be at least one frame");
                 let stride = args.clip_stride.unwrap_or(length.div_ceil(2));
                 anyhow::ensure!(stride > 0, "--clip-stride must be at least one frame");
-                let all: Vec<(usize, usize)> = whole
+                // the clips from the sequences' frame counts; only the sequences that give a
+                // chosen clip are decoded, each once (the clips come in sequence order)
+                let all: Vec<(usize, usize)> = chosen
                     .iter()
-                    .enumerate()
-                    .flat_map(|(k, s)| {
-                        train::sample::clip_starts(s.frames, length, stride).into_iter().map(move |a| (k, a))
+                    .flat_map(|&i| {
+                        train::sample::clip_starts(data.sequences[i].frames, length, stride)
+                            .into_iter()
+                            .map(move |a| (i, a))
                     })
                     .collect();
-                let chosen = train::sample::spread(&all, args.clips.unwrap_or(0));
+                let picked = train::sample::spread(&all, args.clips.unwrap_or(0));
                 eprintln!(
                     "sample: {} of {} clips of {length} frames, stride {stride}, from {} sequence(s)",
-                    chosen.len(),
+                    picked.len(),
                     all.len(),
-                    whole.len()
+                    chosen.len()
                 );
-                chosen.into_iter().map(|(k, start)| whole[k].clip(start, length)).collect()
+                let mut clips = Vec::with_capacity(picked.len());
+                let mut whole: Option<SequenceInput> = None;
+                for (i, start) in picked {
+                    if whole.as_ref().is_none_or(|w| w.id != data.sequences[i].id) {
+                        whole = Some(SequenceInput::from_data(&data, i)?);
+                    }
+                    clips.extend(whole.as_ref().map(|w| w.clip(start, length)));
+                }
+                clips
             }
         }
     } else {

@@ -335,18 +335,28 @@ fn the_object_frame_mode_holds_the_inverse_transform() {
     }
 }
 
+/// A sampler of the test runs (`samples`, `seed`) and the first grab/s10 sequence: its id,
+/// index and input.
+fn grab_sampler(
+    data: &PrepData,
+    samples: usize,
+    seed: u64,
+) -> (train::sample::Sampler, String, usize, train::sample::SequenceInput) {
+    let (r1, r2) = common::runs();
+    let id = id_of(data, "grab/s10");
+    let device = train::learn::device::open("flex").unwrap().autodiff();
+    let options = train::sample::SampleOptions { steps: None, samples, seed, overlap: None, gt_contact: false };
+    let sampler = train::sample::Sampler::open(r1, r2, data, &device, options).unwrap();
+    let index = data.sequences.iter().position(|s| s.id == id).unwrap();
+    let input = train::sample::SequenceInput::from_data(data, index).unwrap();
+    (sampler, id, index, input)
+}
+
 #[test]
 fn generated_hands_are_shown_beside_the_data_on_their_own_topics_and_foreign_folders_are_refused() {
     let _device = common::device_lock();
-    let (r1, r2) = common::runs();
     let data = data();
-    let id = id_of(&data, "grab/s10");
-    let device = train::learn::device::open("flex").unwrap().autodiff();
-    let sample_options =
-        train::sample::SampleOptions { steps: None, samples: 2, seed: 7, overlap: None, gt_contact: false };
-    let sampler = train::sample::Sampler::open(r1, r2, &data, &device, sample_options).unwrap();
-    let index = data.sequences.iter().position(|s| s.id == id).unwrap();
-    let input = train::sample::SequenceInput::from_data(&data, index).unwrap();
+    let (sampler, id, index, input) = grab_sampler(&data, 2, 7);
     let dir = temp("generated").join("gen");
     let manifest = train::sample::generate(&sampler, &data, &[input], &dir, &mut |_| {}).unwrap();
     let view =
@@ -441,15 +451,8 @@ fn generated_hands_are_shown_beside_the_data_on_their_own_topics_and_foreign_fol
 #[test]
 fn a_clip_is_sampled_as_its_own_sequence_and_shown_beside_its_own_frames_of_the_data() {
     let _device = common::device_lock();
-    let (r1, r2) = common::runs();
     let data = data();
-    let id = id_of(&data, "grab/s10");
-    let device = train::learn::device::open("flex").unwrap().autodiff();
-    let sample_options =
-        train::sample::SampleOptions { steps: None, samples: 1, seed: 3, overlap: None, gt_contact: false };
-    let sampler = train::sample::Sampler::open(r1, r2, &data, &device, sample_options).unwrap();
-    let index = data.sequences.iter().position(|s| s.id == id).unwrap();
-    let whole = train::sample::SequenceInput::from_data(&data, index).unwrap();
+    let (sampler, id, _, whole) = grab_sampler(&data, 1, 3);
     assert!(whole.frames >= 12, "{id}: {} frames", whole.frames);
     let clip = whole.clip(3, 8);
     // the clip's columns are the whole sequence's frames 3..11, nothing else
