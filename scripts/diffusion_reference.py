@@ -12,6 +12,10 @@ here in numpy float64 from MDM's formulas, for train/tests/it/diffusion.rs:
 - posterior_mean_coef1 = beta sqrt(ac_prev) / (1 - ac); coef2 = (1 - ac_prev) sqrt(alpha) / (1 - ac)
 - space_timesteps(T, [K]): frac_stride = (T - 1) / (K - 1), steps round(i * frac_stride) (Python's
   round: ties to even); respaced betas 1 - ac[s_k] / ac[s_{k-1}] (ac before the first: 1)
+- DDIM (MDM's ddim_sample, guided-diffusion's): eps = (sqrt(1/ac) x_t - x0) / sqrt(1/ac - 1),
+  sigma = eta sqrt((1 - ac_prev) / (1 - ac)) sqrt(1 - ac / ac_prev),
+  x_prev = x0 sqrt(ac_prev) + sqrt(1 - ac_prev - sigma^2) eps + [t != 0] sigma noise; the chain
+  over the schedule respaced to 10 steps with the denoiser x0(x_t, t) = 0.5 x_t + 0.001 t
 """
 
 import json
@@ -65,6 +69,27 @@ def respace(base_ac, keep):
     return np.array(betas)
 
 
+def ddim_chains(base_ac, T, K=10):
+    keep = space_timesteps(T, K)
+    c = coefficients(respace(base_ac, set(keep)))
+    ac, ac_prev = c["alphas_cumprod"], c["alphas_cumprod_prev"]
+    rng = np.random.default_rng(7)
+    x_T = rng.normal(size=(4, 3))
+    noises = rng.normal(size=(K, 4, 3))  # noises[k]: the noise of step k
+    chains = {}
+    for eta in (0.0, 0.5, 1.0):
+        x, xs = x_T, []
+        for k in reversed(range(K)):
+            x0 = 0.5 * x + 0.001 * keep[k]
+            eps = (np.sqrt(1.0 / ac[k]) * x - x0) / np.sqrt(1.0 / ac[k] - 1.0)
+            sigma = eta * np.sqrt((1 - ac_prev[k]) / (1 - ac[k])) * np.sqrt(1 - ac[k] / ac_prev[k])
+            mean = x0 * np.sqrt(ac_prev[k]) + np.sqrt(1 - ac_prev[k] - sigma ** 2) * eps
+            x = mean + (sigma * noises[k] if k != 0 else 0.0)
+            xs.append(x.tolist())
+        chains[str(eta)] = xs
+    return {"steps": K, "timesteps": keep, "x_T": x_T.tolist(), "noise": noises.tolist(), "chains": chains}
+
+
 def main():
     T = 1000
     base = coefficients(cosine_betas(T))
@@ -83,6 +108,7 @@ def main():
     xt = np.stack([base["sqrt_alphas_cumprod"][t] * x0[i] + base["sqrt_one_minus_alphas_cumprod"][t] * noise[i]
                    for i, t in enumerate(ts)])
     out["q_sample"] = {"x0": x0.tolist(), "noise": noise.tolist(), "t": ts, "x_t": xt.tolist()}
+    out["ddim"] = ddim_chains(base["alphas_cumprod"], T)
     os.makedirs(os.path.dirname(OUT), exist_ok=True)
     with open(OUT, "w") as fh:
         json.dump(out, fh)

@@ -36,6 +36,13 @@ pub(crate) struct SampleArgs {
     /// Respaced diffusion steps of both stages (default: each run's sample_steps).
     #[arg(long)]
     steps: Option<usize>,
+    /// The denoising step of both stages: ddpm (the ancestral posterior step, as trained
+    /// and as in the paper) or ddim (deterministic at --eta 0: few steps, e.g. --steps 10).
+    #[arg(long, default_value = "ddpm", value_parser = ["ddpm", "ddim"])]
+    sampler: String,
+    /// DDIM's noise scale η (0: deterministic; 1: DDPM's posterior variance).
+    #[arg(long, default_value_t = 0.0)]
+    eta: f64,
     /// Samples per sequence; sample k uses seed --seed + k.
     #[arg(long, default_value_t = 1)]
     samples: usize,
@@ -65,7 +72,22 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
     let output = super::Output::open(&args.out, false, &["generated.json"])?;
     let out = output.local.clone();
     let device = train::learn::device::open(&args.device).map_err(anyhow::Error::msg)?.autodiff();
+    let update = match args.sampler.as_str() {
+        "ddim" => {
+            anyhow::ensure!(
+                args.eta.is_finite() && args.eta >= 0.0,
+                "--eta must be a finite number of at least 0, not {}",
+                args.eta
+            );
+            train::learn::diffusion::Update::Ddim { eta: args.eta }
+        }
+        _ => {
+            anyhow::ensure!(args.eta == 0.0, "--eta is DDIM's: give --sampler ddim with it");
+            train::learn::diffusion::Update::Ddpm
+        }
+    };
     let options = SampleOptions {
+        update,
         steps: args.steps,
         samples: args.samples,
         seed: args.seed,
@@ -128,7 +150,7 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
     };
     let [r1, r2] = sampler.run_refs();
     eprintln!(
-        "sample: {} sequence(s) × {} sample(s); stage 1 {} (step {}, {} steps), stage 2 {} (step {}, {} steps){}",
+        "sample: {} sequence(s) × {} sample(s), {update}; stage 1 {} (step {}, {} steps), stage 2 {} (step {}, {} steps){}",
         inputs.len(),
         args.samples,
         r1.dir.display(),

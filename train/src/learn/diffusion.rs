@@ -11,11 +11,45 @@
 //!   `x_{t−1} = μ + 1[t≠0] σ_t ε`.
 //! - Respacing keeps steps S and rebuilds `β'_k = 1 − ᾱ_{S_k}/ᾱ_{S_{k−1}}`; the network
 //!   is called with the original step `S_k`.
+//! - DDIM (Song et al. 2021, eq. 12; MDM's `ddim_sample`) over the same (respaced) schedule:
+//!   `ε̂ = (x_t − √ᾱ_t x̂0)/√(1−ᾱ_t)`, `σ_t = η √((1−ᾱ_prev)/(1−ᾱ_t)) √(1−ᾱ_t/ᾱ_prev)`,
+//!   `x_{t−1} = √ᾱ_prev x̂0 + √(1−ᾱ_prev−σ_t²) ε̂ + 1[t≠0] σ_t ε`; η = 0 is deterministic,
+//!   η = 1 has DDPM's posterior variance β̃_t (not its clipped log at t = 0, where σ is 0).
 
 use burn::tensor::{Tensor, TensorData};
 
 /// Steps of the base schedule (MDM, the paper).
 pub const DIFFUSION_STEPS: usize = 1000;
+
+/// How each denoising step draws x_{t−1} from the prediction x̂0 and x_t.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Update {
+    /// The ancestral step from the posterior `q(x_{t−1} | x_t, x̂0)` (MDM's `p_sample`).
+    #[default]
+    Ddpm,
+    /// DDIM's step with noise scale η (0: deterministic).
+    Ddim { eta: f64 },
+}
+
+impl Update {
+    /// Whether a step other than the last draws noise.
+    pub fn draws_noise(&self) -> bool {
+        match self {
+            Update::Ddpm => true,
+            Update::Ddim { eta } => *eta != 0.0,
+        }
+    }
+}
+
+impl std::fmt::Display for Update {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Update::Ddpm => write!(f, "ddpm"),
+            Update::Ddim { eta } => write!(f, "ddim (eta {eta})"),
+        }
+    }
+}
 
 /// A noise schedule with every coefficient the training and sampling steps use (f64).
 #[derive(Clone, Debug, PartialEq)]
@@ -177,11 +211,56 @@ impl Schedule {
         if k == 0 { mean } else { mean + noise * sigma }
     }
 
+    /// DDIM's step at step `k` of this schedule as `a x̂0 + b x_t + σ ε` (f64): with
+    /// `c = √(1−ᾱ_prev−σ²)`, `b = c/√(1−ᾱ_k)` and `a = √ᾱ_prev − b √ᾱ_k` (the ε̂ of x̂0 folded
+    /// in, so no division by the small √(1−ᾱ) of the last steps reaches the values).
+    pub fn ddim_coefficients(&self, k: usize, eta: f64) -> (f64, f64, f64) {
+        let (ac, prev) = (self.alphas_cumprod[k], self.alphas_cumprod_prev[k]);
+        let sigma = eta * ((1.0 - prev) / (1.0 - ac)).sqrt() * (1.0 - ac / prev).sqrt();
+        let c = (1.0 - prev - sigma * sigma).max(0.0).sqrt();
+        let b = c / (1.0 - ac).sqrt();
+        (prev.sqrt() - b * ac.sqrt(), b, sigma)
+    }
+
+    /// One step from `x_t` at step `k` of this schedule with `update`; `noise` is called
+    /// only when the step draws noise (not at k = 0, not for DDIM with η = 0).
+    pub fn step<const D: usize>(
+        &self,
+        update: Update,
+        x0_hat: Tensor<D>,
+        x_t: Tensor<D>,
+        k: usize,
+        noise: impl FnOnce() -> Tensor<D>,
+    ) -> Tensor<D> {
+        match update {
+            Update::Ddpm => {
+                let eps = if k == 0 { x_t.zeros_like() } else { noise() };
+                self.p_sample(x0_hat, x_t, k, eps)
+            }
+            Update::Ddim { eta } => {
+                let (a, b, sigma) = self.ddim_coefficients(k, eta);
+                let mean = x0_hat * (a as f32) + x_t * (b as f32);
+                if k == 0 || sigma == 0.0 { mean } else { mean + noise() * (sigma as f32) }
+            }
+        }
+    }
+
     /// The ancestral sampling loop from `x_T`: for k = K−1 … 0 the denoiser predicts x̂0
     /// from `(x_k, base step timesteps[k])`, and x_{k−1} is drawn from the posterior with
     /// `noise(k)`. Returns x_0.
     pub fn sample<const D: usize>(
         &self,
+        x_start: Tensor<D>,
+        denoise: impl FnMut(Tensor<D>, usize) -> Tensor<D>,
+        noise: impl FnMut(usize) -> Tensor<D>,
+    ) -> Tensor<D> {
+        self.sample_with(Update::Ddpm, x_start, denoise, noise)
+    }
+
+    /// [`Schedule::sample`] with any [`Update`].
+    pub fn sample_with<const D: usize>(
+        &self,
+        update: Update,
         x_start: Tensor<D>,
         mut denoise: impl FnMut(Tensor<D>, usize) -> Tensor<D>,
         mut noise: impl FnMut(usize) -> Tensor<D>,
@@ -189,8 +268,7 @@ impl Schedule {
         let mut x = x_start;
         for k in (0..self.len()).rev() {
             let x0_hat = denoise(x.clone(), self.timesteps[k]);
-            let eps = if k == 0 { x.zeros_like() } else { noise(k) };
-            x = self.p_sample(x0_hat, x, k, eps);
+            x = self.step(update, x0_hat, x, k, || noise(k));
         }
         x
     }

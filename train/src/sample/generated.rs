@@ -119,6 +119,10 @@ pub struct GeneratedManifest {
     /// Stage 2 was given the ground truth's contact information (`--gt-contact`), not
     /// stage 1's samples: the setting of V-MPVPE.
     pub gt_contact: bool,
+    /// The denoising step both stages were sampled with (absent in folders made before
+    /// there was a choice: DDPM).
+    #[serde(default)]
+    pub update: crate::learn::diffusion::Update,
     pub sequences: Vec<GeneratedSequence>,
     pub speed: Speed,
 }

@@ -59,6 +59,8 @@ pub struct SampleOptions {
     pub overlap: Option<usize>,
     /// Stage 2 from the ground truth's C and E_map instead of stage 1's samples.
     pub gt_contact: bool,
+    /// How each denoising step is drawn (both stages): DDPM's ancestral step or DDIM's.
+    pub update: crate::learn::diffusion::Update,
 }
 
 /// The columns an input sequence carries (every frame): stage 2's, and the object's pose.
@@ -326,6 +328,10 @@ pub fn generate(
             )
             .as_bytes(),
         );
+        if options.update != crate::learn::diffusion::Update::Ddpm {
+            // (DDPM's keys stay those of the folders made before there was a choice)
+            key.update(format!("update {:?}", options.update).as_bytes());
+        }
         for (name, (_, values)) in &input.columns {
             key.update(name.as_bytes());
             match values {
@@ -402,6 +408,7 @@ pub fn generate(
         samples: options.samples,
         seed: options.seed,
         gt_contact: options.gt_contact,
+        update: options.update,
         sequences,
         speed,
     };

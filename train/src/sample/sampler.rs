@@ -4,7 +4,7 @@
 
 use super::{ABSENT, POINTS, SampleOptions, SequenceInput, V};
 use crate::data::{Columns, PrepData, Values, Window};
-use crate::learn::diffusion::Schedule;
+use crate::learn::diffusion::{Schedule, Update};
 use crate::learn::noise;
 use crate::learn::stage1::Stage1;
 use crate::learn::stage2::{self, Stage2, WindowContext};
@@ -51,12 +51,14 @@ pub type Predict<'a> = dyn Fn(Tensor<3>, &[usize], Tensor<3>) -> Tensor<3> + 'a;
 /// The ancestral sampling loop over one batch of windows `[S, L, W]`: from
 /// `x_K = noise(K, 0)`, for k = K−1 … 0, the first `known` frames replaced by
 /// `q_sample(known_x0, k, noise(k, 1))` (inpainting), `c = condition(x_k)`,
-/// `x̂0 = post(predict(x_k, timesteps[k], c))` and `x_{k−1} = μ(x̂0, x_k) + 1[k≠0] σ_k
-/// noise(k, 2)`; every x zero on the frames `valid` marks padded.
+/// `x̂0 = post(predict(x_k, timesteps[k], c))` and x_{k−1} from them by `update`
+/// ([`Schedule::step`]; DDPM: `μ(x̂0, x_k) + 1[k≠0] σ_k noise(k, 2)`); every x zero on the
+/// frames `valid` marks padded.
 #[allow(clippy::too_many_arguments)]
 pub fn denoise(
     predict: &Predict<'_>,
     schedule: &Schedule,
+    update: Update,
     shape: [usize; 3],
     valid: &Tensor<2, Bool>,
     known: Option<(Tensor<3>, Tensor<3>)>,
@@ -74,8 +76,7 @@ pub fn denoise(
         }
         let c = condition(&x);
         let x0_hat = post(predict(x.clone(), &vec![schedule.timesteps[k]; s], c));
-        let eps = if k == 0 { x.zeros_like() } else { noise(k, 2) };
-        x = schedule.p_sample(x0_hat, x, k, eps) * frame_mask.clone();
+        x = schedule.step(update, x0_hat, x, k, || noise(k, 2)) * frame_mask.clone();
     }
     x
 }
@@ -136,6 +137,7 @@ pub fn stage1_window(
     stage: &Stage1,
     predict: &Predict<'_>,
     schedule: &Schedule,
+    update: Update,
     batch: &crate::learn::stage1::Stage1Batch,
     known: Option<(Tensor<3>, Tensor<3>)>,
     noise: &dyn Fn(usize, u64) -> Tensor<3>,
@@ -145,6 +147,7 @@ pub fn stage1_window(
     to_vec(stage.natural(denoise(
         predict,
         schedule,
+        update,
         batch.x0.dims(),
         &batch.valid,
         known,
@@ -162,6 +165,7 @@ pub fn stage2_window(
     stage: &Stage2,
     predict: &Predict<'_>,
     schedule: &Schedule,
+    update: Update,
     batch: &crate::learn::stage2::Stage2Batch,
     known: Option<(Tensor<3>, Tensor<3>)>,
     noise: &dyn Fn(usize, u64) -> Tensor<3>,
@@ -172,6 +176,7 @@ pub fn stage2_window(
     to_vec(stage.natural(denoise(
         predict,
         schedule,
+        update,
         shape,
         &batch.valid,
         known,
@@ -384,6 +389,7 @@ impl Sampler {
                 &self.first,
                 &|x, t, c| self.stage1.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[0],
+                self.options.update,
                 &batch,
                 known,
                 &|step, purpose| self.noise(sequence, 1, k as u64, [length, width], step, purpose),
@@ -440,6 +446,7 @@ impl Sampler {
                 &self.second,
                 &|x, t, c| self.stage2.model.forward(x, t, c, batch.valid.clone()),
                 &self.schedules[1],
+                self.options.update,
                 &batch,
                 known,
                 &|step, purpose| self.noise(sequence, 2, k as u64, [length, width], step, purpose),

@@ -4,7 +4,7 @@
 use crate::common;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use serde_json::Value as Json;
-use train::learn::diffusion::{DIFFUSION_STEPS, Schedule};
+use train::learn::diffusion::{DIFFUSION_STEPS, Schedule, Update};
 
 fn reference() -> Json {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/diffusion_reference.json");
@@ -84,6 +84,46 @@ fn q_sample_equals_numpy() {
     }
 }
 
+/// DDIM's chain over the schedule respaced to 10 steps, step by step, against numpy's
+/// literal transcription of MDM's `ddim_sample` (ε from x̂0, σ from η), with the denoiser
+/// x̂0 = 0.5 x_t + 0.001 t and fixed noise, for η = 0, 0.5 and 1; η = 0 never asks for noise.
+#[test]
+fn ddim_steps_equal_numpy_for_every_eta() {
+    let _device = common::device_lock();
+    let r = &reference()["ddim"];
+    let device = Device::flex();
+    let k = r["steps"].as_u64().unwrap() as usize;
+    let s = Schedule::cosine(DIFFUSION_STEPS).respaced(k).unwrap();
+    let kept: Vec<usize> = r["timesteps"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+    assert_eq!(s.timesteps, kept);
+    let rows = |v: &Json| -> Vec<Vec<f64>> { v.as_array().unwrap().iter().map(floats).collect() };
+    let noise: Vec<Vec<Vec<f64>>> = r["noise"].as_array().unwrap().iter().map(rows).collect();
+    for eta in [0.0, 0.5, 1.0] {
+        let want: Vec<Vec<Vec<f64>>> =
+            r["chains"][format!("{eta:?}")].as_array().unwrap().iter().map(rows).collect();
+        let mut x = tensor2(&rows(&r["x_T"]), &device);
+        let mut drawn = 0;
+        for (n, step) in (0..k).rev().enumerate() {
+            let x0_hat = x.clone() * 0.5 + 0.001 * s.timesteps[step] as f32;
+            x = s.step(Update::Ddim { eta }, x0_hat, x, step, || {
+                drawn += 1;
+                tensor2(&noise[step], &device)
+            });
+            let w: Vec<f64> = want[n].iter().flatten().copied().collect();
+            for (g, w) in values(x.clone()).iter().zip(&w) {
+                assert!((g - w).abs() < 2e-6 * w.abs().max(1.0), "eta {eta}, step {step}: {g} vs numpy's {w}");
+            }
+        }
+        assert_eq!(drawn, if eta == 0.0 { 0 } else { k - 1 }, "eta {eta}: noise drawn at every step but the last");
+    }
+    // η = 1 is DDPM's posterior variance (σ² = β̃) at every step but the last, where σ = 0
+    for step in 1..k {
+        let (_, _, sigma) = s.ddim_coefficients(step, 1.0);
+        assert!((sigma * sigma / s.posterior_variance[step] - 1.0).abs() < 1e-9, "step {step}");
+    }
+    assert_eq!(s.ddim_coefficients(0, 1.0).2, 0.0);
+}
+
 /// The sampler with an oracle that returns the true x0 ends at x0: at k = 0 the posterior
 /// mean is x̂0 exactly (coef1 = 1, coef2 = 0) and no noise is added.
 #[test]
@@ -148,6 +188,35 @@ fn ancestral_sampling_keeps_the_spread_that_feeding_x0_back_loses() {
         println!("K={steps}: ancestral mean {mean:.4} std {std:.4}; fed back std {collapsed:.4}");
         assert!(collapsed < 0.5 * spread, "K={steps}: feeding x̂0 back keeps std {collapsed}");
     }
+    // DDIM (η = 0) with this denoiser is an affine map x_0 = A x_T + B, worked out here in f64
+    // from the ε form: the samples' mean and spread must be B and |A| (x_T ~ N(0, 1)), and A
+    // tends to s as K grows (the probability-flow ODE carries N(0, 1) onto N(μ, s²)); at
+    // few steps DDIM's A falls short of s: the figures say by how much
+    let mut shortfall = Vec::new();
+    for steps in [100, 50, 20, 10, 5] {
+        let s = base.respaced(steps).unwrap();
+        let (mut a, mut b) = (1.0f64, 0.0f64);
+        for k in (0..s.len()).rev() {
+            let (ac, prev) = (s.alphas_cumprod[k], s.alphas_cumprod_prev[k]);
+            let t = s.timesteps[k];
+            let at = base.alphas_cumprod[t];
+            let gain = at.sqrt() * spread * spread / (at * spread * spread + 1.0 - at);
+            // x̂0 = gain x + (μ − gain √ᾱ μ); ε̂ = (x − √ᾱ x̂0)/√(1−ᾱ); x' = √ᾱ_prev x̂0 + √(1−ᾱ_prev) ε̂
+            let (x0a, x0b) = (gain * a, gain * b + mu - gain * at.sqrt() * mu);
+            let (ea, eb) = ((a - ac.sqrt() * x0a) / (1.0 - ac).sqrt(), (b - ac.sqrt() * x0b) / (1.0 - ac).sqrt());
+            (a, b) = (prev.sqrt() * x0a + (1.0 - prev).sqrt() * ea, prev.sqrt() * x0b + (1.0 - prev).sqrt() * eb);
+        }
+        let start = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 1.0), &device);
+        let out = s.sample_with(Update::Ddim { eta: 0.0 }, start.clone(), ideal, |_| unreachable!("η = 0"));
+        let (x_t, x_0) = (values(start), values(out));
+        let worst = x_t.iter().zip(&x_0).map(|(x, y)| (a * x + b - y).abs()).fold(0.0, f64::max);
+        let (mean, std) = stats(x_0);
+        println!("DDIM K={steps}: mean {mean:.4} std {std:.4}; affine map A {a:.4} B {b:.4}; worst {worst:.2e}");
+        assert!(worst < 1e-4, "DDIM K={steps}: each sample is A x_T + B to {worst}");
+        shortfall.push((steps, 1.0 - a / spread));
+    }
+    assert!(shortfall[0].1.abs() < 0.03 && shortfall[1].1.abs() < 0.05, "K = 100, 50 keep the spread: {shortfall:?}");
+    assert!(shortfall.windows(2).all(|w| w[0].1 <= w[1].1 + 1e-9), "fewer steps never widen it: {shortfall:?}");
 }
 
 /// The shifted cosine schedule (`noise_shift`): shift 1 is MDM's schedule bit for bit, and

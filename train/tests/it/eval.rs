@@ -333,6 +333,7 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
         samples: 1,
         seed: 0,
         gt_contact: true,
+        update: Default::default(),
         sequences: Vec::new(),
         speed: Default::default(),
     };

@@ -169,7 +169,7 @@ fn world_data_trains_both_stages_samples_evaluates_and_a_run_refuses_the_other_f
         train(2, data_dir, &r2, false).unwrap();
         let record: serde_json::Value = serde_json::from_slice(&std::fs::read(r2.join("run.json")).unwrap()).unwrap();
         assert_eq!(record["data"]["frame"], frame.name());
-        let options = SampleOptions { steps: None, samples: 1, seed: 3, overlap: None, gt_contact: false };
+        let options = SampleOptions { steps: None, samples: 1, seed: 3, overlap: None, gt_contact: false, update: Default::default() };
         let sampler = Sampler::open(&r1, &r2, data, &device(), options).unwrap();
         let inputs: Vec<SequenceInput> = (0..data.sequences.len())
             .filter(|&i| data.sequences[i].split == "test")
@@ -202,7 +202,7 @@ fn world_data_trains_both_stages_samples_evaluates_and_a_run_refuses_the_other_f
         }
     }
     // a world run refuses object-frame data, naming both frames; and so does its resume
-    let options = SampleOptions { steps: None, samples: 1, seed: 0, overlap: None, gt_contact: false };
+    let options = SampleOptions { steps: None, samples: 1, seed: 0, overlap: None, gt_contact: false, update: Default::default() };
     let text = Sampler::open(&base.join("world-stage1"), &base.join("world-stage2"), &object, &device(), options)
         .err()
         .unwrap()

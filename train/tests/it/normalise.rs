@@ -203,6 +203,7 @@ fn the_samplers_windows_standardise_what_the_network_sees_and_give_the_target_ba
             target.clone()
         },
         &schedule,
+        train::learn::diffusion::Update::Ddpm,
         &batch,
         Some((batch.z.clone(), known_mask(shape))),
         &|k, p| noise(k, p, shape, &device),
@@ -258,6 +259,7 @@ fn the_samplers_windows_standardise_what_the_network_sees_and_give_the_target_ba
             output.clone()
         },
         &schedule,
+        train::learn::diffusion::Update::Ddpm,
         &batch,
         Some((batch.x0.clone(), known_mask([b, l, width]))),
         &|k, p| noise(k, p, [b, l, width], &device),

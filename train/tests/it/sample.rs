@@ -18,7 +18,7 @@ fn data() -> PrepData {
 }
 
 fn options(samples: usize, seed: u64, gt_contact: bool) -> SampleOptions {
-    SampleOptions { steps: None, samples, seed, overlap: None, gt_contact }
+    SampleOptions { steps: None, samples, seed, overlap: None, gt_contact, update: Default::default() }
 }
 
 fn input(data: &PrepData, prefix: &str) -> SequenceInput {
@@ -269,6 +269,7 @@ fn one_denoising_chain_is_the_posterior_of_the_prediction_with_inpainting_and_pa
             tensor(oracle.clone())
         },
         &schedule,
+        train::learn::diffusion::Update::Ddpm,
         [s, l, w],
         &valid,
         Some((tensor(known_x0.clone()), tensor(mask.clone()))),
