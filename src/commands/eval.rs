@@ -81,7 +81,7 @@ pub(crate) fn run(args: EvalArgs) -> Result<ExitCode> {
                 .map(|(dataset, category, method, count, s)| {
                     serde_json::json!({
                         "dataset": dataset, "category": category, "method": method, "rows": count,
-                        "pen_percent": 100.0 * s.penetration_rate(),
+                        "pen_percent": s.penetration_rate().map(|r| 100.0 * r),
                         "mov": s.contact_movement().map(|v| v.0), "mov_std": s.contact_movement().map(|v| v.1),
                         "art": s.articulation_consistency().map(|v| v.0),
                         "art_std": s.articulation_consistency().map(|v| v.1),

@@ -136,6 +136,9 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
         let mut inputs = Vec::with_capacity(args.trajectory.len());
         for file in &args.trajectory {
             let input = train::sample::trajectory::read(file, &data)?;
+            for problem in input.mesh.iter().flat_map(|m| &m.1) {
+                eprintln!("sample: warning: {problem}: {}", train::sample::mesh::SKIPPED);
+            }
             if let Some(other) = inputs.iter().position(|i: &SequenceInput| i.id == input.id) {
                 anyhow::bail!(
                     "{} and {} both give the sequence id {:?}: set `id = ...` in one of them",

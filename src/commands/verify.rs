@@ -160,9 +160,9 @@ pub(crate) fn run(args: VerifyArgs) -> Result<ExitCode> {
                     dataset,
                     count,
                     s.frames,
-                    f(Some(s.pen()), 3),
+                    f(s.pen(), 3),
                     f(s.v_contact(), 3),
-                    f(Some(s.penetration_rate()), 4)
+                    f(s.penetration_rate(), 4)
                 );
             }
         }

@@ -119,11 +119,7 @@ pub fn evaluate(
     let mut rows = Vec::new();
     for (k, sequence) in manifest.sequences.iter().enumerate() {
         progress(k, manifest.sequences.len(), &sequence.id);
-        let object =
-            objects.get(&(sequence.dataset.clone(), sequence.object.clone())).ok_or_else(|| DataError::Bad {
-                path: data.dir.join("objects.parquet"),
-                message: format!("no object {}/{} (of {})", sequence.dataset, sequence.object, sequence.id),
-            })?;
+        let object = &crate::sample::mesh::object_of(generated_dir, sequence, &objects, &data.dir)?;
         let templates: [Option<&[f32]>; 2] =
             [0, 1].map(|h| sequence.hand_template[h].as_ref().and_then(|id| data.templates.get(id)).map(Vec::as_slice));
         // the ground truth, when the sequence is the data's
@@ -375,7 +371,7 @@ pub fn category_table(summary: &[(String, String, String, usize, Score)]) -> Str
             category,
             method,
             &count.to_string(),
-            &format!("{:.3}", 100.0 * s.penetration_rate()),
+            &s.penetration_rate().map_or("-".to_owned(), |r| format!("{:.3}", 100.0 * r)),
             &spread(s.contact_movement()),
             &spread(s.articulation_consistency()),
         ]));
@@ -413,10 +409,10 @@ pub fn table(summary: &[(String, String, usize, Score)], gt_contact: bool) -> St
             method,
             &count.to_string(),
             &s.frames.to_string(),
-            &format!("{:.3}", s.pen()),
+            &cell(s.pen(), 3),
             &cell(s.v_contact(), 3),
             &cell(s.v_mpvpe(), 3),
-            &format!("{:.4}", s.penetration_rate()),
+            &cell(s.penetration_rate(), 4),
             &cell(s.stage1.auc(), 3),
             &cell(s.prior.auc(), 3),
             &spread(s.contact_movement()),
@@ -449,10 +445,10 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         f("method", DataType::Utf8, false),
         f("sample", DataType::UInt32, true),
         f("frames", DataType::UInt64, false),
-        f("pen_cm3", DataType::Float64, false),
+        f("pen_cm3", DataType::Float64, true),
         f("v_contact", DataType::Float64, true),
         f("v_mpvpe_cm", DataType::Float64, true),
-        f("penetration_rate", DataType::Float64, false),
+        f("penetration_rate", DataType::Float64, true),
         f("contact_pairs", DataType::UInt64, false),
         f("contact_hits", DataType::UInt64, false),
         f("mpvpe_vertices", DataType::UInt64, false),
@@ -494,10 +490,10 @@ pub fn write_scores(path: &Path, rows: &[SequenceScore]) -> Result<()> {
         s(&|r| r.method.clone()),
         std::sync::Arc::new(UInt32Array::from_iter(rows.iter().map(|r| r.sample))),
         u(&|s| s.frames),
-        x(&|s| Some(s.pen())),
+        x(&Score::pen),
         x(&Score::v_contact),
         x(&Score::v_mpvpe),
-        x(&|s| Some(s.penetration_rate())),
+        x(&Score::penetration_rate),
         u(&|s| s.contact_pairs),
         u(&|s| s.contact_hits),
         u(&|s| s.mpvpe_vertices),

@@ -67,6 +67,9 @@ impl Histogram {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Score {
     pub frames: u64,
+    /// Frames whose object has no closed surface ([`Object::solid`]): no Pen, no deep
+    /// vertices measured.
+    pub unmeasured_frames: u64,
     /// Σ over frames of the shared volume of every present hand with the object (cm³).
     pub pen_cm3: f64,
     /// (frame, hand) pairs with max C > 0.8, and those of them in contact.
@@ -75,7 +78,7 @@ pub struct Score {
     /// Σ of the vertex errors (cm) and the vertices counted (V-MPVPE).
     pub mpvpe_cm: f64,
     pub mpvpe_vertices: u64,
-    /// Vertices deeper than `depth`, and the vertices of present hands.
+    /// Vertices deeper than `depth`, and the vertices of present hands (of the measured frames).
     pub deep_vertices: u64,
     pub hand_vertices: u64,
     /// Stage 1's contact against the ground truth's label (C > 0.5) per object point of the
@@ -96,6 +99,7 @@ pub struct Score {
 impl Score {
     pub fn add(&mut self, o: &Score) {
         self.frames += o.frames;
+        self.unmeasured_frames += o.unmeasured_frames;
         self.pen_cm3 += o.pen_cm3;
         self.contact_pairs += o.contact_pairs;
         self.contact_hits += o.contact_hits;
@@ -139,9 +143,10 @@ impl Score {
         Self::over_seeds(&self.articulation, self.articulation_sequences)
     }
 
-    /// Pen (cm³, mean per frame).
-    pub fn pen(&self) -> f64 {
-        self.pen_cm3 / self.frames.max(1) as f64
+    /// Pen (cm³, mean per measured frame); None when no frame's object is solid.
+    pub fn pen(&self) -> Option<f64> {
+        let measured = self.frames - self.unmeasured_frames.min(self.frames);
+        (measured > 0 || self.frames == 0).then(|| self.pen_cm3 / measured.max(1) as f64)
     }
 
     pub fn v_contact(&self) -> Option<f64> {
@@ -152,8 +157,9 @@ impl Score {
         (self.mpvpe_vertices > 0).then(|| self.mpvpe_cm / self.mpvpe_vertices as f64)
     }
 
-    pub fn penetration_rate(&self) -> f64 {
-        self.deep_vertices as f64 / self.hand_vertices.max(1) as f64
+    /// Share of the measured hand vertices deeper than `depth`; None as [`Score::pen`].
+    pub fn penetration_rate(&self) -> Option<f64> {
+        self.pen().map(|_| self.deep_vertices as f64 / self.hand_vertices.max(1) as f64)
     }
 }
 
@@ -231,21 +237,26 @@ pub fn frame_score(
     sigma: f64,
     options: &EvalOptions,
 ) -> Score {
-    let mut score = Score { frames: 1, ..Default::default() };
+    let solid = object.object.solid;
+    let mut score = Score { frames: 1, unmeasured_frames: u64::from(!solid), ..Default::default() };
     for (h, closure) in closures.iter().enumerate() {
         let Some(vertices) = hands.hands[h] else { continue };
-        score.hand_vertices += vertices.len() as u64;
-        // Pen: the closed hand against the object's parts
-        let closed = Solid::new(closure.close(vertices), closure.faces.clone(), 0.005);
-        let any: Vec<&Solid> = object.solids.iter().collect();
-        let voxels = shared_voxels(&[&closed], &any, options.voxel);
-        score.pen_cm3 += voxels as f64 * (options.voxel * 100.0).powi(3);
-        // inside vertices; per part (as CAMS counts), those deeper than `depth` in it
-        let inside: Vec<bool> = vertices.iter().map(|v| object.inside(v)).collect();
-        for (v, _) in vertices.iter().zip(&inside).filter(|(_, i)| **i) {
-            for part in &object.solids {
-                if part.contains(v) && !part.within(v, options.depth) {
-                    score.deep_vertices += 1;
+        // inside vertices (only a closed surface has an inside)
+        let inside: Vec<bool> =
+            if solid { vertices.iter().map(|v| object.inside(v)).collect() } else { vec![false; vertices.len()] };
+        if solid {
+            score.hand_vertices += vertices.len() as u64;
+            // Pen: the closed hand against the object's parts
+            let closed = Solid::new(closure.close(vertices), closure.faces.clone(), 0.005);
+            let any: Vec<&Solid> = object.solids.iter().collect();
+            let voxels = shared_voxels(&[&closed], &any, options.voxel);
+            score.pen_cm3 += voxels as f64 * (options.voxel * 100.0).powi(3);
+            // per part (as CAMS counts), the inside vertices deeper than `depth` in it
+            for (v, _) in vertices.iter().zip(&inside).filter(|(_, i)| **i) {
+                for part in &object.solids {
+                    if part.contains(v) && !part.within(v, options.depth) {
+                        score.deep_vertices += 1;
+                    }
                 }
             }
         }

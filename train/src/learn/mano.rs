@@ -20,6 +20,10 @@
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use pipeline::hand::{ManoModel, NUM_JOINTS, POSE_BASIS, Side};
 
+/// gemm (0.19) takes its small-matrix path, with its own K blocks, when both sides of a
+/// product are at most 64 wide: products that must not depend on the batch stay wider.
+const GEMM_GENERAL_COLUMNS: usize = 65;
+
 /// Values per hand of the pose vector.
 pub const HAND: usize = 99;
 /// Joints of the output: 16 tree joints and 5 fingertips.
@@ -239,13 +243,19 @@ impl Mano {
         let v = self.vertices;
         let template = template.unwrap_or_else(|| self.v_template.clone().unsqueeze_dim::<3>(0).expand([n, v, 3]));
         let vertices = template + betas.matmul(self.shapedirs.clone()).reshape([n, v, 3]);
-        // J = J_regressor · v for every hand: [16, V] · [V, N·3]
-        let joints = self
-            .j_regressor
-            .clone()
-            .matmul(vertices.clone().swap_dims(0, 1).reshape([v, n * 3]))
-            .reshape([NUM_JOINTS, n, 3])
-            .swap_dims(0, 1);
+        // J = J_regressor · v for every hand: [16, V] · [V, N·3], at least
+        // `GEMM_GENERAL_COLUMNS` columns (zeros after the hands'), so that a hand's joints
+        // are the same bits however many hands are shaped beside it: gemm sums the V = 778
+        // products in other blocks when both sides are at most 64 wide (K split 512 + 266)
+        // than otherwise (389 + 389), and sampling must not depend on its batch
+        let columns = vertices.clone().swap_dims(0, 1).reshape([v, n * 3]);
+        let columns = if n * 3 < GEMM_GENERAL_COLUMNS {
+            Tensor::cat(vec![columns, Tensor::zeros([v, GEMM_GENERAL_COLUMNS - n * 3], &vertices.device())], 1)
+        } else {
+            columns
+        };
+        let joints =
+            self.j_regressor.clone().matmul(columns).narrow(1, 0, n * 3).reshape([NUM_JOINTS, n, 3]).swap_dims(0, 1);
         Shaped { vertices, joints }
     }
 

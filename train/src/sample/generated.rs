@@ -80,6 +80,9 @@ pub struct GeneratedSequence {
     /// A clip of a data sequence (`sample --clip`): its id is `sequence@start`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clip: Option<crate::sample::Clip>,
+    /// A trajectory file's own mesh (`mesh = PATH`): its copies in this folder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<crate::sample::mesh::MeshRecord>,
     pub shard: String,
     pub sha256: String,
     pub samples: usize,

@@ -31,6 +31,7 @@
 //! batch: a few 1e-6).
 
 pub mod generated;
+pub mod mesh;
 pub mod sampler;
 pub mod trajectory;
 
@@ -95,6 +96,8 @@ pub struct SequenceInput {
     pub templates: [Option<Vec<f32>>; 2],
     /// A clip of a data sequence (`clip`): which sequence, from which frame.
     pub clip: Option<Clip>,
+    /// A trajectory file's own mesh, with what is open about its surface (empty: closed).
+    pub mesh: Option<(mesh::OwnMesh, Vec<String>)>,
 }
 
 /// Where a clip's frames come from: frames `start..start + frames` of the data sequence
@@ -146,6 +149,7 @@ impl SequenceInput {
             hand_template: entry.hand_template.clone(),
             templates: [0, 1].map(|h| entry.hand_template[h].as_ref().map(|id| data.templates[id].clone())),
             clip: None,
+            mesh: None,
         })
     }
 
@@ -368,6 +372,10 @@ pub fn generate(
                 .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
         }
         let bytes = std::fs::read(&path).map_err(io(&path))?;
+        let mesh = match &input.mesh {
+            Some((own, problems)) => Some(mesh::record(out, own, problems)?),
+            None => None,
+        };
         sequences.push(GeneratedSequence {
             id: input.id.clone(),
             dataset: input.dataset.clone(),
@@ -378,6 +386,7 @@ pub fn generate(
             source: input.source.clone(),
             hand_template: input.hand_template.clone(),
             clip: input.clip.clone(),
+            mesh,
             shard: format!("{}/{name}", g::SHARDS),
             sha256: hex(&Sha256::digest(&bytes)),
             samples: options.samples,

@@ -3,7 +3,12 @@
 //!
 //! ```text
 //! # comments and blank lines are skipped
-//! object = arctic/box          # dataset/object_id of the data's objects.parquet
+//! object = arctic/box          # dataset/object_id of the data's objects.parquet, or:
+//! # mesh = my_mug.obj          # a mesh of one's own (OBJ or PLY, metres; relative to this file)
+//! # part = lid.obj             # with mesh: the part that turns, about
+//! # axis = 0 0 -1              #   this axis through
+//! # pivot = 0 0 0              #   this point, both in the mesh's (the base part's) frame
+//! # dataset = arctic           # with mesh: whose BPS basis (needed when the data has several)
 //! fps = 30                     # optional (default 30)
 //! hands = both                 # optional: both (default), left or right
 //! id = my/box/lift             # optional: the sequence id of the output (default: the file name)
@@ -18,10 +23,12 @@
 //! frame's articulation against the dataset's basis (for data prepped in the world frame,
 //! the BPS in world axes; ψ then takes the poses themselves). A rotation that is not orthonormal
 //! with determinant 1 (within 1e-4), a value that is not a finite number, a row of another
-//! length or an unknown object is refused with the line and the field.
+//! length or an unknown object is refused with the line and the field; a bad mesh with the
+//! mesh file and what is wrong ([`crate::sample::mesh`]).
 
 use crate::data::objects::Object;
 use crate::data::{Columns, DataError, PrepData, Values};
+use crate::sample::mesh::{Hinge, OwnMesh};
 use crate::sample::{SequenceInput, input_columns};
 use nalgebra::{Matrix3, Vector3};
 use pipeline::stages::bps::{self, Basis};
@@ -43,8 +50,13 @@ fn bad(path: &Path, line: usize, message: impl std::fmt::Display) -> DataError {
 /// A parsed trajectory file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Trajectory {
+    /// The dataset whose basis ψ takes (for an own mesh without `dataset =`: empty, the
+    /// data's one dataset).
     pub dataset: String,
+    /// The data's object id, or an own mesh's name (its base file's stem).
     pub object: String,
+    /// An own mesh (`mesh = ...`), its paths resolved against the file's folder.
+    pub mesh: Option<OwnMesh>,
     pub fps: f64,
     pub hands: [bool; 2],
     pub id: String,
@@ -55,6 +67,7 @@ pub struct Trajectory {
 /// (dataset, object id) pairs.
 pub fn parse(path: &Path, text: &str, objects: &[(String, String)]) -> Result<Trajectory, DataError> {
     let mut object: Option<(String, String)> = None;
+    let mut own: [Option<(usize, String)>; 5] = Default::default(); // mesh, part, axis, pivot, dataset
     let mut fps = 30.0;
     let mut hands = [true, true];
     let mut id = path.file_stem().map(|s| format!("trajectory/{}", s.to_string_lossy())).unwrap_or_default();
@@ -101,7 +114,18 @@ pub fn parse(path: &Path, text: &str, objects: &[(String, String)]) -> Result<Tr
                     }
                 }
                 "id" if !value.is_empty() => id = value.to_owned(),
-                other => return Err(bad(path, line, format!("unknown setting {other:?} (object, fps, hands, id)"))),
+                key @ ("mesh" | "part" | "axis" | "pivot" | "dataset") if !value.is_empty() => {
+                    let k =
+                        ["mesh", "part", "axis", "pivot", "dataset"].iter().position(|&n| n == key).expect("listed");
+                    own[k] = Some((line, value.to_owned()));
+                }
+                other => {
+                    return Err(bad(
+                        path,
+                        line,
+                        format!("unknown setting {other:?} (object, mesh, part, axis, pivot, dataset, fps, hands, id)"),
+                    ));
+                }
             }
             continue;
         }
@@ -132,11 +156,56 @@ pub fn parse(path: &Path, text: &str, objects: &[(String, String)]) -> Result<Tr
         }
         poses.push(ObjectPose { rotation: r, translation: Vector3::new(x[9], x[10], x[11]), articulation: x[12] });
     }
-    let (dataset, object) = object.ok_or_else(|| bad(path, 1, "no `object = dataset/object_id` line"))?;
+    let [mesh, part, axis, pivot, dataset] = own;
+    let (dataset, object, mesh) = match (object, mesh) {
+        (Some(_), Some((line, _))) => {
+            return Err(bad(path, line, "mesh: give either `object = dataset/object_id` or `mesh = PATH`, not both"));
+        }
+        (None, None) => return Err(bad(path, 1, "no `object = dataset/object_id` or `mesh = PATH` line")),
+        (Some((d, o)), None) => {
+            if let Some((line, _)) = part.as_ref().or(axis.as_ref()).or(pivot.as_ref()).or(dataset.as_ref()) {
+                return Err(bad(path, *line, "part, axis, pivot and dataset go with `mesh = PATH`, not with `object`"));
+            }
+            (d, o, None)
+        }
+        (None, Some((line, file))) => {
+            let folder = path.parent().unwrap_or(Path::new(""));
+            let mut files = vec![folder.join(&file)];
+            let vector = |v: &Option<(usize, String)>, name: &str| -> Result<Option<[f64; 3]>, DataError> {
+                let Some((line, text)) = v else { return Ok(None) };
+                let x: Vec<f64> = text.split_whitespace().filter_map(|s| s.parse().ok()).collect();
+                if x.len() != 3 || text.split_whitespace().count() != 3 || x.iter().any(|c| !c.is_finite()) {
+                    return Err(bad(path, *line, format!("{name}: {text:?} is not three finite numbers")));
+                }
+                Ok(Some([x[0], x[1], x[2]]))
+            };
+            let (a, p) = (vector(&axis, "axis")?, vector(&pivot, "pivot")?);
+            let hinge = match (&part, a, p) {
+                (None, None, None) => None,
+                (Some((_, second)), Some(axis), Some(pivot)) => {
+                    files.push(folder.join(second));
+                    Some(Hinge { axis, pivot })
+                }
+                (Some((l, _)), _, _) => {
+                    return Err(bad(
+                        path,
+                        *l,
+                        "part: a moving part needs its hinge, `axis = x y z` and `pivot = x y z`",
+                    ));
+                }
+                (None, ..) => {
+                    let l = axis.as_ref().or(pivot.as_ref()).map_or(line, |v| v.0);
+                    return Err(bad(path, l, "axis and pivot are the hinge of a moving part: give `part = PATH` too"));
+                }
+            };
+            let name = Path::new(&file).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or(file.clone());
+            (dataset.map(|d| d.1).unwrap_or_default(), name, Some(OwnMesh { files, hinge }))
+        }
+    };
     if poses.is_empty() {
         return Err(bad(path, text.lines().count().max(1), "no frames"));
     }
-    Ok(Trajectory { dataset, object, fps, hands, id, poses })
+    Ok(Trajectory { dataset, object, mesh, fps, hands, id, poses })
 }
 
 /// A basis as the data stores it (512 × 3 f32) in prep's type.
@@ -182,12 +251,50 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
         .map_err(|e| DataError::Bad { path: path.to_owned(), message: format!("not UTF-8 text: {e}") })?;
     let objects = crate::data::objects::read_objects(&data.dir)?;
     let names: Vec<(String, String)> = objects.keys().cloned().collect();
-    let t = parse(path, &text, &names)?;
-    let object = &objects[&(t.dataset.clone(), t.object.clone())];
+    let mut t = parse(path, &text, &names)?;
+    let own = match &t.mesh {
+        Some(m) => {
+            if t.dataset.is_empty() {
+                let all: Vec<&String> = data.bases.keys().collect();
+                let [one] = all.as_slice() else {
+                    return Err(DataError::Bad {
+                        path: path.to_owned(),
+                        message: format!(
+                            "the data has the BPS bases of {}: say whose with `dataset = NAME`",
+                            all.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+                        ),
+                    });
+                };
+                t.dataset = (*one).clone();
+            }
+            Some(crate::sample::mesh::load(&t.object, m)?)
+        }
+        None => None,
+    };
+    let object = match &own {
+        Some((o, _)) => o,
+        None => &objects[&(t.dataset.clone(), t.object.clone())],
+    };
     let basis_values = data.bases.get(&t.dataset).ok_or_else(|| DataError::Bad {
         path: path.to_owned(),
-        message: format!("the data has no BPS basis for {}", t.dataset),
+        message: format!(
+            "the data has no BPS basis for {} (it has {})",
+            t.dataset,
+            data.bases.keys().cloned().collect::<Vec<_>>().join(", ")
+        ),
     })?;
+    if let (Some(Object { articulation: pipeline::datasets::Articulation::Rigid, .. }), Some(p)) =
+        (own.as_ref().map(|o| &o.0), t.poses.iter().position(|p| p.articulation != 0.0))
+    {
+        return Err(DataError::Bad {
+            path: path.to_owned(),
+            message: format!(
+                "frame {} has articulation {} but the mesh has one part: give `part`, `axis` and `pivot`, or 0",
+                p + 1,
+                t.poses[p].articulation
+            ),
+        });
+    }
     let n = t.poses.len();
     let motion = canon::object_motion(&t.poses);
     let mut columns: Columns = BTreeMap::new();
@@ -235,5 +342,6 @@ pub fn read(path: &Path, data: &PrepData) -> Result<SequenceInput, DataError> {
         hand_template: [None, None],
         templates: [None, None],
         clip: None,
+        mesh: t.mesh.clone().map(|m| (m, own.map(|o| o.1).unwrap_or_default())),
     })
 }

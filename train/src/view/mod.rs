@@ -408,10 +408,16 @@ pub fn load_scene(data: &PrepData, options: &ViewOptions) -> Result<Scene> {
     if !(fps.is_finite() && fps > 0.0) {
         return Err(bad(&data.dir, format!("{id}: fps {fps} is not positive")));
     }
-    let object = objects
-        .get(&(dataset.clone(), object_id.clone()))
-        .ok_or_else(|| bad(&data.dir.join("objects.parquet"), format!("no object {dataset}/{object_id} (of {id})")))?
-        .clone();
+    let object = match &generated {
+        // a trajectory file's own mesh, from the generated folder's copy
+        Some((dir, _, g)) if g.mesh.is_some() => crate::sample::mesh::object_of(dir, g, &objects, &data.dir)?,
+        _ => objects
+            .get(&(dataset.clone(), object_id.clone()))
+            .ok_or_else(|| {
+                bad(&data.dir.join("objects.parquet"), format!("no object {dataset}/{object_id} (of {id})"))
+            })?
+            .clone(),
+    };
     let rows = match options.frames {
         None => 0..n,
         Some((a, b)) => {

@@ -54,7 +54,14 @@ fn parts_and_vertex_data_train_both_stages_and_sample() {
         // stage 1 predicts [C | E_map] of the data's width
         let (_, stage1) = train::run::open_trained::<train::learn::stage1::Stage1>(&r1, &data, &device()).unwrap();
         assert_eq!(train::run::Stage::widths(&stage1).0, 1024 * (1 + dim), "{correspondence}");
-        let options = SampleOptions { steps: None, samples: 1, seed: 3, overlap: None, gt_contact: false, update: Default::default() };
+        let options = SampleOptions {
+            steps: None,
+            samples: 1,
+            seed: 3,
+            overlap: None,
+            gt_contact: false,
+            update: Default::default(),
+        };
         let sampler = Sampler::open(&r1, &r2, &data, &device(), options).unwrap();
         let index = data.sequences.iter().position(|s| s.split == "test").unwrap();
         let input = SequenceInput::from_data(&data, index).unwrap();
@@ -75,7 +82,14 @@ fn parts_and_vertex_data_train_both_stages_and_sample() {
     // a parts run refuses vertex data, naming both; and so does its resume
     let (parts, vertex) = (base.join("parts"), base.join("vertex"));
     let vertex_data = PrepData::open(&vertex.join("data")).unwrap();
-    let options = SampleOptions { steps: None, samples: 1, seed: 0, overlap: None, gt_contact: false, update: Default::default() };
+    let options = SampleOptions {
+        steps: None,
+        samples: 1,
+        seed: 0,
+        overlap: None,
+        gt_contact: false,
+        update: Default::default(),
+    };
     let text = Sampler::open(&parts.join("stage1"), &parts.join("stage2"), &vertex_data, &device(), options)
         .err()
         .unwrap()

@@ -99,8 +99,7 @@ fn ddim_steps_equal_numpy_for_every_eta() {
     let rows = |v: &Json| -> Vec<Vec<f64>> { v.as_array().unwrap().iter().map(floats).collect() };
     let noise: Vec<Vec<Vec<f64>>> = r["noise"].as_array().unwrap().iter().map(rows).collect();
     for eta in [0.0, 0.5, 1.0] {
-        let want: Vec<Vec<Vec<f64>>> =
-            r["chains"][format!("{eta:?}")].as_array().unwrap().iter().map(rows).collect();
+        let want: Vec<Vec<Vec<f64>>> = r["chains"][format!("{eta:?}")].as_array().unwrap().iter().map(rows).collect();
         let mut x = tensor2(&rows(&r["x_T"]), &device);
         let mut drawn = 0;
         for (n, step) in (0..k).rev().enumerate() {

@@ -178,7 +178,7 @@ fn box_object() -> Object {
         }
     }
     let labels = vec![0u8; v.len()];
-    Object { model: ObjectModel::new("cube", v, f, labels, None), articulation: Articulation::Rigid }
+    Object { model: ObjectModel::new("cube", v, f, labels, None), articulation: Articulation::Rigid, solid: true }
 }
 
 #[test]
@@ -198,7 +198,7 @@ fn v_contact_and_v_mpvpe_on_constructed_hands() {
     let s = frame_score(&frame, &hands, &closures, sigma, &options);
     assert_eq!((s.contact_pairs, s.contact_hits), (2, 1));
     assert_eq!(s.v_contact(), Some(0.5));
-    assert_eq!(s.pen(), 0.0, "no overlap");
+    assert_eq!(s.pen(), Some(0.0), "no overlap");
     assert_eq!(s.v_mpvpe(), None, "no ground truth given");
     // max C at 0.8 or below: not counted
     let hands = FrameHands { hands: [Some(&near_v), Some(&far_v)], max_contact: [0.8, 0.1], truth: [None, None] };
@@ -223,6 +223,7 @@ fn v_contact_and_v_mpvpe_on_constructed_hands() {
             None,
         ),
         articulation: Articulation::Rigid,
+        solid: true,
     };
     let plate_frame = ObjectFrame::new(&plate, 0.0);
     for (height, counts) in [(0.003, true), (0.008, false)] {
@@ -236,7 +237,7 @@ fn v_contact_and_v_mpvpe_on_constructed_hands() {
     let (sunk, _) = cuboid([0.010, 0.010, 0.020], [0.020, 0.020, 0.030]);
     let hands = FrameHands { hands: [Some(&sunk), None], max_contact: [0.9, 0.0], truth: [None, None] };
     let s = frame_score(&frame, &hands, &closures, sigma, &options);
-    assert!((s.pen() - 1.0).abs() < 1e-9, "1 cm³ inside, on the grid: {}", s.pen());
+    assert!((s.pen().unwrap() - 1.0).abs() < 1e-9, "1 cm³ inside, on the grid: {:?}", s.pen());
     assert_eq!((s.contact_pairs, s.contact_hits), (1, 1), "inside counts as contact");
     // corners 10 mm or more from every face: all 8 deeper than 5 mm
     assert_eq!((s.deep_vertices, s.hand_vertices), (8, 8));
@@ -305,6 +306,7 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
             source: "data".into(),
             hand_template: input.hand_template.clone(),
             clip: input.clip.clone(),
+            mesh: None,
             shard: format!("{}/{name}", generated::SHARDS),
             sha256: String::new(),
             samples: 1,
@@ -433,7 +435,7 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
         for (i, r) in rows.iter().enumerate() {
             assert_eq!((ids[i].as_str(), methods[i].as_str()), (r.sequence_id.as_str(), r.method.as_str()));
             assert_eq!(frames[i], r.score.frames);
-            assert_eq!(pen[i], r.score.pen(), "{}", r.sequence_id);
+            assert_eq!(Some(pen[i]), r.score.pen(), "{}", r.sequence_id);
             assert_eq!(mpvpe[i], r.score.v_mpvpe(), "{}: V-MPVPE, null where none was measured", r.sequence_id);
         }
     }
@@ -570,17 +572,17 @@ fn a_dataset_pools_its_sequences_counts_and_spreads_the_physics_over_seeds() {
     let b = &summary[2].3;
     // pooled over frames, pairs and vertices, not the mean of the sequences' means
     assert_eq!(b.frames, 40);
-    assert_eq!(b.pen(), 60.0 / 40.0, "(5 + 55) cm³ over 40 frames (the mean of means would be 1.17)");
+    assert_eq!(b.pen(), Some(60.0 / 40.0), "(5 + 55) cm³ over 40 frames (the mean of means would be 1.17)");
     assert_eq!(b.v_contact(), Some(0.25), "1 of 4 pairs (b/2 has none)");
     assert_eq!(b.v_mpvpe(), Some(12.0 / 5.0), "12 cm over 5 vertices (the mean of means would be 2.25)");
-    assert_eq!(b.penetration_rate(), 3.0 / 400.0);
+    assert_eq!(b.penetration_rate(), Some(3.0 / 400.0));
     // physics: per seed the mean over sequences, [0.5, 0.6]; their mean and population std
     let (mean, std) = b.contact_movement().unwrap();
     assert!((mean - 0.55).abs() < 1e-12 && (std - 0.05).abs() < 1e-12, "{mean} ± {std}");
     assert_eq!(b.articulation_consistency(), None, "no sequence scored");
     assert_eq!(summary[1].3, truth);
     assert_eq!(summary[0].3.v_contact(), None);
-    assert_eq!(summary[0].3.pen(), 0.2);
+    assert_eq!(summary[0].3.pen(), Some(0.2));
 }
 
 #[test]
@@ -620,7 +622,7 @@ fn hoi4d_pools_per_category_into_a_tab4_shaped_table() {
     let keys: Vec<(&str, &str, usize)> = summary.iter().map(|(_, c, m, n, _)| (c.as_str(), m.as_str(), *n)).collect();
     assert_eq!(keys, [("pliers", "ground truth", 1), ("pliers", "generated", 2), ("scissors", "generated", 2)]);
     let pliers = &summary[1].4;
-    assert_eq!(100.0 * pliers.penetration_rate(), 0.2, "4 of 2000 vertices: 0.2 %");
+    assert_eq!(100.0 * pliers.penetration_rate().unwrap(), 0.2, "4 of 2000 vertices: 0.2 %");
     let (mov, std) = pliers.contact_movement().unwrap();
     assert!((mov - 0.8).abs() < 1e-12 && std.abs() < 1e-12);
     let text = category_table(&summary);

@@ -169,7 +169,14 @@ fn world_data_trains_both_stages_samples_evaluates_and_a_run_refuses_the_other_f
         train(2, data_dir, &r2, false).unwrap();
         let record: serde_json::Value = serde_json::from_slice(&std::fs::read(r2.join("run.json")).unwrap()).unwrap();
         assert_eq!(record["data"]["frame"], frame.name());
-        let options = SampleOptions { steps: None, samples: 1, seed: 3, overlap: None, gt_contact: false, update: Default::default() };
+        let options = SampleOptions {
+            steps: None,
+            samples: 1,
+            seed: 3,
+            overlap: None,
+            gt_contact: false,
+            update: Default::default(),
+        };
         let sampler = Sampler::open(&r1, &r2, data, &device(), options).unwrap();
         let inputs: Vec<SequenceInput> = (0..data.sequences.len())
             .filter(|&i| data.sequences[i].split == "test")
@@ -182,7 +189,7 @@ fn world_data_trains_both_stages_samples_evaluates_and_a_run_refuses_the_other_f
         let (_, rows) =
             train::eval::evaluate(&generated, data, &flex, &EvalOptions::default(), &mut |_, _, _| {}).unwrap();
         for r in rows.iter().filter(|r| r.method == "generated") {
-            assert!(r.score.frames > 0 && r.score.pen().is_finite(), "{frame}: {}", r.sequence_id);
+            assert!(r.score.frames > 0 && r.score.pen().is_some_and(f64::is_finite), "{frame}: {}", r.sequence_id);
         }
         truth_rows.push(rows.into_iter().filter(|r| r.method == "ground truth").collect::<Vec<_>>());
     }
@@ -193,16 +200,23 @@ fn world_data_trains_both_stages_samples_evaluates_and_a_run_refuses_the_other_f
     for (a, b) in w.iter().zip(o) {
         assert_eq!(a.sequence_id, b.sequence_id);
         let (sa, sb) = (&a.score, &b.score);
-        let (pa, pb) = (sa.pen(), sb.pen());
+        let (pa, pb) = (sa.pen().unwrap(), sb.pen().unwrap());
         assert!((pa - pb).abs() <= 0.02 * pb.max(0.1), "{}: Pen {pa} vs {pb}", a.sequence_id);
-        assert!((sa.penetration_rate() - sb.penetration_rate()).abs() < 1e-3, "{}", a.sequence_id);
+        assert!((sa.penetration_rate().unwrap() - sb.penetration_rate().unwrap()).abs() < 1e-3, "{}", a.sequence_id);
         assert_eq!(sa.v_contact().is_some(), sb.v_contact().is_some());
         if let (Some(x), Some(y)) = (sa.v_contact(), sb.v_contact()) {
             assert!((x - y).abs() < 0.02, "{}: V-Contact {x} vs {y}", a.sequence_id);
         }
     }
     // a world run refuses object-frame data, naming both frames; and so does its resume
-    let options = SampleOptions { steps: None, samples: 1, seed: 0, overlap: None, gt_contact: false, update: Default::default() };
+    let options = SampleOptions {
+        steps: None,
+        samples: 1,
+        seed: 0,
+        overlap: None,
+        gt_contact: false,
+        update: Default::default(),
+    };
     let text = Sampler::open(&base.join("world-stage1"), &base.join("world-stage2"), &object, &device(), options)
         .err()
         .unwrap()

@@ -481,3 +481,216 @@ fn the_stage2_condition_from_the_ground_truths_maps_is_the_one_training_builds_b
         assert!(touching > 0 && gated > 0, "{prefix}: {touching} points in contact, {gated} not");
     }
 }
+
+fn own_mesh_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("manidext-own-mesh-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/own_mesh"), &dir);
+    dir
+}
+
+/// A trajectory file of a data sequence's own poses, its `object = ...` line replaced by
+/// `settings`.
+fn with_mesh(input: &SequenceInput, settings: &str) -> String {
+    let text = common::trajectory_of(input);
+    let object = format!("object = {}/{}\n", input.dataset, input.object);
+    assert!(text.contains(&object));
+    text.replace(&object, settings)
+}
+
+/// Issue 39: a dataset's object exported by trimesh (ARCTIC's box as two OBJ parts with the
+/// hinge prep uses, GRAB's cube as PLY), moved by a data sequence's own poses, gives the
+/// shards' ψ; the generated folder keeps a copy of the mesh, which eval and view then use.
+#[test]
+fn an_own_mesh_gives_the_condition_prep_gives_its_object() {
+    let _device = common::device_lock();
+    let data = data();
+    let cases = [
+        ("arctic", "box", "mesh = box_base.obj\npart = box_lid.obj\naxis = 0 0 -1\npivot = 0 0 0\ndataset = arctic\n"),
+        ("grab", "cubesmall", "mesh = cubesmall.ply\ndataset = grab\n"),
+    ];
+    for (dataset, object, settings) in cases {
+        let index = data.sequences.iter().position(|s| s.dataset == dataset && s.object == object).unwrap();
+        let input = SequenceInput::from_data(&data, index).unwrap();
+        let dir = own_mesh_dir(dataset);
+        let file = dir.join("motion.txt");
+        std::fs::write(&file, with_mesh(&input, settings)).unwrap();
+        let read = train::sample::trajectory::read(&file, &data).unwrap();
+        assert_eq!((read.frames, read.dataset.as_str()), (input.frames, dataset));
+        let (own, problems) = read.mesh.as_ref().expect("an own mesh");
+        assert!(problems.is_empty(), "trimesh's export of a closed mesh is closed: {problems:?}");
+        assert_eq!(own.files.len(), if dataset == "arctic" { 2 } else { 1 });
+        if dataset == "arctic" {
+            let a = read.floats(frames::ARTICULATION);
+            assert!(a.iter().any(|x| x.abs() > 0.05), "the box opens in this sequence: the lid's hinge is exercised");
+        }
+        for (name, tolerance) in [
+            (frames::ANGULAR_VELOCITY, 1e-4),
+            (frames::LINEAR_VELOCITY, 1e-5),
+            (frames::ARTICULATION_VELOCITY, 1e-5),
+            (frames::BPS_CENTER, 1e-5),
+            (frames::BPS, 1e-4),
+        ] {
+            let d = max_difference(read.floats(name), input.floats(name));
+            assert!(d < tolerance, "{dataset} {name}: {d}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    // sampled, the folder holds the mesh's copies, and eval scores the hands against them
+    let (r1, r2) = common::runs();
+    let index = data.sequences.iter().position(|s| s.dataset == "grab" && s.object == "cubesmall").unwrap();
+    let input = SequenceInput::from_data(&data, index).unwrap();
+    let dir = own_mesh_dir("sampled");
+    let file = dir.join("cube.txt");
+    std::fs::write(&file, with_mesh(&input, "mesh = cubesmall.ply\ndataset = grab\n")).unwrap();
+    let own = train::sample::trajectory::read(&file, &data).unwrap();
+    let sampler = Sampler::open(r1, r2, &data, &device(), options(1, 0, false)).unwrap();
+    let out = dir.join("generated");
+    let manifest = train::sample::generate(&sampler, &data, &[own], &out, &mut |_| {}).unwrap();
+    let record = manifest.sequences[0].mesh.as_ref().expect("recorded");
+    assert!(record.closed && record.files.len() == 1);
+    let copy = std::fs::read(out.join(&record.files[0])).unwrap();
+    assert_eq!(copy, std::fs::read(dir.join("cubesmall.ply")).unwrap(), "the copy is the file's bytes");
+    // the same hands scored against the copy and against the data's own cube (the record
+    // taken out of generated.json): the same metrics
+    let device = train::learn::device::open("flex").unwrap();
+    let evaluate = || train::eval::evaluate(&out, &data, &device, &Default::default(), &mut |_, _, _| {});
+    let (_, mine) = evaluate().unwrap();
+    let mut without = manifest.clone();
+    without.sequences[0].mesh = None;
+    without.sequences[0].object = "cubesmall".into();
+    std::fs::write(out.join("generated.json"), serde_json::to_vec(&without).unwrap()).unwrap();
+    let (_, theirs) = evaluate().unwrap();
+    let (a, b) = (&mine[0].score, &theirs[0].score);
+    assert_eq!((a.frames, a.unmeasured_frames), (input.frames as u64, 0));
+    assert!(a.contact_pairs > 0, "stage 1 asks for contact in some frames");
+    assert_eq!((a.v_contact(), a.contact_pairs), (b.v_contact(), b.contact_pairs));
+    let (pa, pb) = (a.pen().unwrap(), b.pen().unwrap());
+    assert!((pa - pb).abs() <= 0.01 * pb.max(1e-3), "Pen {pa} against the data's cube's {pb}");
+    std::fs::write(out.join("generated.json"), serde_json::to_vec(&manifest).unwrap()).unwrap();
+    // a copy changed behind the folder's back is refused
+    std::fs::write(out.join(&record.files[0]), b"ply\n").unwrap();
+    let e =
+        train::eval::evaluate(&out, &data, &device, &Default::default(), &mut |_, _, _| {}).unwrap_err().to_string();
+    assert!(e.contains("changed since it was sampled"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Issue 39: every bad mesh is refused with its file and what is wrong; an open or
+/// non-manifold surface is named with the metrics it costs, and eval skips them.
+#[test]
+fn bad_own_meshes_are_refused_by_file_and_open_ones_skip_pen() {
+    use train::sample::mesh::{OwnMesh, load, surface_problems};
+    let dir = own_mesh_dir("bad");
+    let base = std::fs::read_to_string(dir.join("box_base.obj")).unwrap();
+    let write = |name: &str, text: &str| {
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let err =
+        |path: &Path| load("x", &OwnMesh { files: vec![path.to_owned()], hinge: None }).err().unwrap().to_string();
+    // no faces
+    let vertices: String = base.lines().filter(|l| l.starts_with("v ")).map(|l| format!("{l}\n")).collect();
+    let e = err(&write("points.obj", &vertices));
+    assert!(e.contains("points.obj") && e.contains("no faces"), "{e}");
+    // NaN
+    let e = err(&write("nan.obj", &base.replacen("v -0.12000000", "v nan", 1)));
+    assert!(e.contains("nan.obj") && e.contains("not finite"), "{e}");
+    // millimetres: every coordinate ×1000
+    let mm: String = base
+        .lines()
+        .map(|l| match l.strip_prefix("v ") {
+            Some(xyz) => {
+                let c: Vec<String> =
+                    xyz.split_whitespace().map(|x| (x.parse::<f64>().unwrap() * 1000.0).to_string()).collect();
+                format!("v {}\n", c.join(" "))
+            }
+            None => format!("{l}\n"),
+        })
+        .collect();
+    let e = err(&write("mm.obj", &mm));
+    assert!(e.contains("mm.obj") && e.contains("millimetres") && e.contains("0.001"), "{e}");
+    // a file that is not a mesh, and one of an unknown kind
+    let e = err(&write("text.obj", "v 1 2\n"));
+    assert!(e.contains("text.obj") && e.contains("three numbers"), "{e}");
+    let e = err(&write("mesh.stl", "solid x\n"));
+    assert!(e.contains("mesh.stl") && e.contains(".obj or .ply"), "{e}");
+    // open: one face fewer; not manifold: a third face on an edge; flipped: a face turned
+    let faces: Vec<usize> = base.lines().enumerate().filter(|(_, l)| l.starts_with("f ")).map(|(k, _)| k).collect();
+    let lines: Vec<&str> = base.lines().collect();
+    let without = |k: usize| -> String {
+        lines.iter().enumerate().filter(|(i, _)| *i != k).map(|(_, l)| format!("{l}\n")).collect()
+    };
+    let open = write("open.obj", &without(faces[0]));
+    let (object, problems) = load("open", &OwnMesh { files: vec![open.clone()], hinge: None }).unwrap();
+    assert!(!object.solid && problems.len() == 1, "{problems:?}");
+    assert!(problems[0].contains("open.obj") && problems[0].contains("3 edge(s) open"), "{problems:?}");
+    assert_eq!(
+        surface_problems(&[[0, 1, 2], [0, 2, 1], [0, 1, 3]]).unwrap(),
+        "2 edge(s) open (in one face only), 1 edge(s) in more than two faces (not manifold)"
+    );
+    assert_eq!(surface_problems(&[[0, 1, 2], [0, 2, 1]]), None, "two faces back to back: closed");
+    assert_eq!(
+        surface_problems(&[[0, 1, 2], [0, 1, 2]]).unwrap(),
+        "3 edge(s) in two faces that turn the same way (inconsistent orientation)"
+    );
+    // a trajectory naming an open part: sampling goes on, eval has no Pen for it
+    let data = data();
+    let index = data.sequences.iter().position(|s| s.dataset == "arctic" && s.object == "box").unwrap();
+    let input = SequenceInput::from_data(&data, index).unwrap();
+    let lid = std::fs::read_to_string(dir.join("box_lid.obj")).unwrap();
+    let first_face = lid.lines().position(|l| l.starts_with("f ")).unwrap();
+    let open_lid: String =
+        lid.lines().enumerate().filter(|(i, _)| *i != first_face).map(|(_, l)| format!("{l}\n")).collect();
+    write("lid_open.obj", &open_lid);
+    let file = write(
+        "open.txt",
+        &with_mesh(
+            &input,
+            "mesh = box_base.obj\npart = lid_open.obj\naxis = 0 0 -1\npivot = 0 0 0\ndataset = arctic\n",
+        ),
+    );
+    let read = train::sample::trajectory::read(&file, &data).unwrap();
+    let problems = &read.mesh.as_ref().unwrap().1;
+    assert!(problems.len() == 1 && problems[0].contains("lid_open.obj"), "{problems:?}");
+    let _device = common::device_lock();
+    let (r1, r2) = common::runs();
+    let sampler = Sampler::open(r1, r2, &data, &device(), options(1, 0, false)).unwrap();
+    let out = dir.join("generated");
+    let manifest = train::sample::generate(&sampler, &data, &[read], &out, &mut |_| {}).unwrap();
+    assert!(!manifest.sequences[0].mesh.as_ref().unwrap().closed);
+    let cpu = train::learn::device::open("flex").unwrap();
+    let (_, rows) = train::eval::evaluate(&out, &data, &cpu, &Default::default(), &mut |_, _, _| {}).unwrap();
+    assert!(rows.iter().all(|r| r.score.pen().is_none() && r.score.penetration_rate().is_none()), "Pen skipped");
+    assert!(rows.iter().all(|r| r.score.frames == input.frames as u64));
+    // trajectory settings that do not fit together
+    let objects = vec![("arctic".to_owned(), "box".to_owned())];
+    let parse = |text: &str| {
+        train::sample::trajectory::parse(&dir.join("t.txt"), text, &objects)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default()
+    };
+    let good = "1 0 0 0 1 0 0 0 1 0 0 0.5 0";
+    let e = parse(&format!("object = arctic/box\nmesh = a.obj\n{good}\n"));
+    assert!(e.contains("line 2") && e.contains("not both"), "{e}");
+    let e = parse(&format!("mesh = a.obj\npart = b.obj\n{good}\n"));
+    assert!(e.contains("line 2") && e.contains("axis"), "{e}");
+    let e = parse(&format!("mesh = a.obj\naxis = 0 0 1\n{good}\n"));
+    assert!(e.contains("line 2") && e.contains("part = PATH"), "{e}");
+    let e = parse(&format!("mesh = a.obj\npart = b.obj\naxis = 0 0\npivot = 0 0 0\n{good}\n"));
+    assert!(e.contains("line 3") && e.contains("three finite numbers"), "{e}");
+    let e = parse(&format!("object = arctic/box\npart = b.obj\n{good}\n"));
+    assert!(e.contains("line 2") && e.contains("go with `mesh"), "{e}");
+    let ok =
+        train::sample::trajectory::parse(&dir.join("t.txt"), &format!("mesh = sub/a.obj\n{good}\n"), &objects).unwrap();
+    assert_eq!(ok.mesh.unwrap().files, vec![dir.join("sub/a.obj")], "relative to the file's folder");
+    assert_eq!(ok.object, "a");
+    // a rigid mesh given an articulation
+    let file =
+        write("rigid.txt", &format!("mesh = box_base.obj\ndataset = arctic\n{good}\n1 0 0 0 1 0 0 0 1 0 0 0.5 0.3\n"));
+    let e = train::sample::trajectory::read(&file, &data).err().unwrap().to_string();
+    assert!(e.contains("frame 2") && e.contains("one part"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

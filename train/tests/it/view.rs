@@ -345,7 +345,14 @@ fn grab_sampler(
     let (r1, r2) = common::runs();
     let id = id_of(data, "grab/s10");
     let device = train::learn::device::open("flex").unwrap().autodiff();
-    let options = train::sample::SampleOptions { steps: None, samples, seed, overlap: None, gt_contact: false, update: Default::default() };
+    let options = train::sample::SampleOptions {
+        steps: None,
+        samples,
+        seed,
+        overlap: None,
+        gt_contact: false,
+        update: Default::default(),
+    };
     let sampler = train::sample::Sampler::open(r1, r2, data, &device, options).unwrap();
     let index = data.sequences.iter().position(|s| s.id == id).unwrap();
     let input = train::sample::SequenceInput::from_data(data, index).unwrap();
