@@ -4,6 +4,7 @@
 # for K respaced steps each (the paper reports 17 FPS on one RTX 3090).
 #
 #   scripts/bench_sample.sh [K ...]        # default: 50 100; needs `manidext prep` first
+#   SAMPLERS="ddpm ddim" scripts/bench_sample.sh 50 10 5   # each K with each sampler (ddim at eta 0)
 #
 # The two runs are trained for one step only (their weights do not change the cost);
 # DEVICE=vulkan runs on a GPU (a build with --features vulkan).
@@ -26,7 +27,10 @@ for stage in 1 2; do
         "data/configs/stage$stage.toml" > "$W/configs/stage$stage.toml"
     "$BIN" train "stage$stage" --config "$W/configs/stage$stage.toml" --data out/sample --run "$W/run$stage" --device "$DEVICE" >/dev/null 2>"$W/train$stage.log" || { cat "$W/train$stage.log"; exit 1; }
 done
-for k in "${STEPS[@]}"; do
-    "$BIN" sample --stage1 "$W/run1" --stage2 "$W/run2" --data out/sample --sequence arctic/s10/box_grab_01 \
-        --steps "$k" --out "$W/gen-$k" --device "$DEVICE" 2>&1 | grep -E "frames/s|s \(stage 1"
+for s in ${SAMPLERS:-ddpm}; do
+    for k in "${STEPS[@]}"; do
+        echo "$s, K = $k:"
+        "$BIN" sample --stage1 "$W/run1" --stage2 "$W/run2" --data out/sample --sequence arctic/s10/box_grab_01 \
+            --sampler "$s" --steps "$k" --out "$W/gen-$s-$k" --device "$DEVICE" 2>&1 | grep -E "frames/s|s \(stage 1"
+    done
 done

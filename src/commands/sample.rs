@@ -43,6 +43,10 @@ pub(crate) struct SampleArgs {
     /// DDIM's noise scale η (0: deterministic; 1: DDPM's posterior variance).
     #[arg(long, default_value_t = 0.0)]
     eta: f64,
+    /// At most this many windows per denoiser call: the windows of several sequences run
+    /// together (faster for many short sequences; the values do not depend on it).
+    #[arg(long, default_value_t = train::sample::BATCH)]
+    batch: usize,
     /// Samples per sequence; sample k uses seed --seed + k.
     #[arg(long, default_value_t = 1)]
     samples: usize,
@@ -86,7 +90,9 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
             train::learn::diffusion::Update::Ddpm
         }
     };
+    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
     let options = SampleOptions {
+        batch: args.batch,
         update,
         steps: args.steps,
         samples: args.samples,

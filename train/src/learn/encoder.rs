@@ -20,6 +20,23 @@ use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{gelu, softmax};
 use burn::tensor::{Bool, Device, Tensor};
 
+/// The fewest rows a Linear runs on ([`linear_rows`]).
+pub const GENERAL_ROWS: usize = 65;
+
+/// `linear` on the rows of `x` `[N, in]`, run on at least [`GENERAL_ROWS`] rows (zeros after
+/// `x`'s, cut off again): gemm (0.19) takes its small-matrix path, whose blocks over the
+/// `in` products differ from its general path's, when both sides are at most 64 wide, so
+/// without this a row's bits would depend on how many rows (windows, sequences, samples)
+/// run beside it. A no-op at the paper's sizes (L + 1 = 121 rows a window).
+pub fn linear_rows(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
+    let [n, width] = x.dims();
+    if n >= GENERAL_ROWS {
+        return linear.forward(x);
+    }
+    let padded = Tensor::cat(vec![x.clone(), Tensor::zeros([GENERAL_ROWS - n, width], &x.device())], 0);
+    linear.forward(padded).narrow(0, 0, n)
+}
+
 /// The value the padded keys' scores are filled with (burn-nn's `min_float`).
 const MASKED: f32 = -1.0e4;
 
@@ -112,8 +129,8 @@ impl EncoderLayer {
     fn forward(&self, x: Tensor<2>, pass: &Pass) -> Tensor<2> {
         let attended = self.mha.forward(x.clone(), pass);
         let x = self.norm_1.forward(x + pass.drop(attended));
-        let inner = pass.drop(gelu(self.pwff.linear_inner.forward(x.clone())));
-        let fed = self.pwff.linear_outer.forward(inner);
+        let inner = pass.drop(gelu(linear_rows(&self.pwff.linear_inner, x.clone())));
+        let fed = linear_rows(&self.pwff.linear_outer, inner);
         self.norm_2.forward(x + pass.drop(fed))
     }
 }
@@ -124,12 +141,12 @@ impl Attention {
         let [b, s] = pass.sequences;
         let d = x.dims()[1];
         let (h, dk) = (self.heads, d / self.heads);
-        let heads = |linear: &Linear| linear.forward(x.clone()).reshape([b, s, h, dk]).swap_dims(1, 2);
+        let heads = |linear: &Linear| linear_rows(linear, x.clone()).reshape([b, s, h, dk]).swap_dims(1, 2);
         let (q, k, v) = (heads(&self.query), heads(&self.key), heads(&self.value));
         let scores = q.matmul(k.transpose()).div_scalar((dk as f32).sqrt()).mask_fill(pass.padded.clone(), MASKED);
         let weights = pass.drop(softmax(scores, 3));
         let context = weights.matmul(v).swap_dims(1, 2).reshape([b * s, d]);
-        self.output.forward(context)
+        linear_rows(&self.output, context)
     }
 }
 

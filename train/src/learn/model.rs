@@ -8,7 +8,7 @@
 //! [`Denoiser::forward_train`] on the autodiff device, with masks from
 //! [`DropoutMasks`] of the step's key.
 
-use crate::learn::encoder::Encoder;
+use crate::learn::encoder::{Encoder, linear_rows};
 use crate::learn::noise::DropoutMasks;
 use burn::config::Config;
 use burn::module::Module;
@@ -189,7 +189,8 @@ impl Denoiser {
         // timestep token: pe[t] → Linear → SiLU → Linear
         let steps: Vec<i64> = t.iter().map(|&s| s as i64).collect();
         let steps = Tensor::<1, Int>::from_data(TensorData::new(steps, [batch]), &device);
-        let token = self.time_out.forward(silu(self.time_in.forward(self.sinusoids.clone().select(0, steps))));
+        let token =
+            linear_rows(&self.time_out, silu(linear_rows(&self.time_in, self.sinusoids.clone().select(0, steps))));
         // frame tokens: input projection + condition MLP
         let condition = rows(&self.condition_out, silu(rows(&self.condition_in, condition)));
         let frames_latent = rows(&self.input, x_t) + condition;
@@ -211,7 +212,7 @@ impl Denoiser {
 /// matrix the gradient is one `[in, out]` product.
 pub fn rows(linear: &Linear, x: Tensor<3>) -> Tensor<3> {
     let [b, l, width] = x.dims();
-    let y = linear.forward(x.reshape([b * l, width]));
+    let y = linear_rows(linear, x.reshape([b * l, width]));
     let out = y.dims()[1];
     y.reshape([b, l, out])
 }

@@ -27,8 +27,12 @@
 //! **Randomness**: sample k of a sequence has seed `seed + k`; its noise at (stage, window,
 //! step) comes from the device generator seeded with a counter hash of (that seed, the
 //! sequence id, stage, window, step, purpose), drawn one sample at a time, so a sample does
-//! not depend on how many are drawn beside it (up to the float rounding of running them as one
-//! batch: a few 1e-6).
+//! not depend on what is drawn beside it: the same bits with other samples or other
+//! sequences in the batch (every product runs on at least 65 rows,
+//! [`crate::learn::encoder::linear_rows`]).
+//!
+//! **Batching**: [`generate`] runs the windows of `batch / samples` sequences through each
+//! denoiser call together ([`Sampler::sample_many`], [`sampler::over_windows_many`]).
 
 pub mod generated;
 pub mod mesh;
@@ -42,6 +46,7 @@ use crate::learn::stage2::{self};
 use crate::run::{Result, RunError};
 use schemas::tables::frames;
 use schemas::{BPS_POINTS, HAND_VERTICES};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 const POINTS: usize = 2 * BPS_POINTS;
@@ -62,7 +67,13 @@ pub struct SampleOptions {
     pub gt_contact: bool,
     /// How each denoising step is drawn (both stages): DDPM's ancestral step or DDIM's.
     pub update: crate::learn::diffusion::Update,
+    /// At most this many windows run through a denoiser call: the windows of several
+    /// sequences (`batch / samples` of them) go together. The values do not depend on it.
+    pub batch: usize,
 }
+
+/// [`SampleOptions::batch`]'s default.
+pub const BATCH: usize = 32;
 
 /// The columns an input sequence carries (every frame): stage 2's, and the object's pose.
 pub fn input_columns() -> Vec<&'static str> {
@@ -308,97 +319,126 @@ pub fn generate(
     let options = &sampler.options;
     let mut sequences = Vec::new();
     let mut speed = g::Speed { device: format!("{:?}", sampler.device), ..Default::default() };
-    for (index, input) in inputs.iter().enumerate() {
-        let name = g::shard_name(&input.id);
-        let path = shards.join(&name);
-        // everything the rows depend on
-        let mut key = Sha256::new();
-        for part in
-            [&stage1.model_sha256, &stage2.model_sha256, &data.identity.manifest_sha256, &input.id, &input.source]
-        {
-            key.update(part.as_bytes());
-            key.update([0]);
-        }
-        key.update(
-            format!(
-                "{:?} {:?} {} {} {} {} {}",
-                stage1,
-                stage2,
-                options.samples,
-                options.seed,
-                options.gt_contact,
-                input.frames,
-                g::META_KEY
-            )
-            .as_bytes(),
-        );
-        if options.update != crate::learn::diffusion::Update::Ddpm {
-            // (DDPM's keys stay those of the folders made before there was a choice)
-            key.update(format!("update {:?}", options.update).as_bytes());
-        }
-        for (name, (_, values)) in &input.columns {
-            key.update(name.as_bytes());
-            match values {
-                Values::F32(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
-                Values::U16(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
-                Values::Bool(v) => v.iter().for_each(|x| key.update([u8::from(*x)])),
+    // everything each shard's rows depend on, and whether it is there already
+    let keys: Vec<String> = inputs
+        .iter()
+        .map(|input| {
+            let mut key = Sha256::new();
+            for part in
+                [&stage1.model_sha256, &stage2.model_sha256, &data.identity.manifest_sha256, &input.id, &input.source]
+            {
+                key.update(part.as_bytes());
+                key.update([0]);
+            }
+            key.update(
+                format!(
+                    "{:?} {:?} {} {} {} {} {}",
+                    stage1,
+                    stage2,
+                    options.samples,
+                    options.seed,
+                    options.gt_contact,
+                    input.frames,
+                    g::META_KEY
+                )
+                .as_bytes(),
+            );
+            if options.update != crate::learn::diffusion::Update::Ddpm {
+                // (DDPM's keys stay those of the folders made before there was a choice)
+                key.update(format!("update {:?}", options.update).as_bytes());
+            }
+            for (name, (_, values)) in &input.columns {
+                key.update(name.as_bytes());
+                match values {
+                    Values::F32(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
+                    Values::U16(v) => v.iter().for_each(|x| key.update(x.to_le_bytes())),
+                    Values::Bool(v) => v.iter().for_each(|x| key.update([u8::from(*x)])),
+                }
+            }
+            hex(&key.finalize())
+        })
+        .collect();
+    let paths: Vec<std::path::PathBuf> = inputs.iter().map(|i| shards.join(g::shard_name(&i.id))).collect();
+    let kept: Vec<bool> =
+        paths.iter().zip(&keys).map(|(p, k)| g::shard_key(p).as_deref() == Some(k.as_str())).collect();
+    // the sequences still to sample, in groups of consecutive ones that run together: at
+    // most `batch` windows a denoiser call (each sequence gives `samples` a round)
+    let per_call = (options.batch / options.samples.max(1)).max(1);
+    let mut index = 0;
+    while index < inputs.len() {
+        let mut group = Vec::new();
+        let mut next = index;
+        while next < inputs.len() && (kept[next] || group.len() < per_call) {
+            if !kept[next] {
+                group.push(next);
+            }
+            next += 1;
+            if group.len() == per_call {
+                break;
             }
         }
-        let key = hex(&key.finalize());
-        let kept = g::shard_key(&path).as_deref() == Some(key.as_str());
-        let mut seconds = [0.0; 3];
-        if !kept {
-            let (samples, s) = sampler.sample(input)?;
-            seconds = s;
-            speed.frames += (input.frames * samples.len()) as u64;
-            speed.stage1_seconds += s[0];
-            speed.maps_seconds += s[1];
-            speed.stage2_seconds += s[2];
-            let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
-            let keys = g::FrameKeys {
-                id: &input.id,
-                dataset: &input.dataset,
-                split: &input.split,
-                object: &input.object,
-                frames: input.frames,
-                articulation: input.floats(frames::ARTICULATION),
-                rotation: input.floats(frames::OBJECT_ROTATION),
-                translation: input.floats(frames::OBJECT_TRANSLATION),
-                betas: input.floats(frames::BETAS),
-                present,
-            };
-            let bytes = g::shard_bytes(&keys, &samples, &key)?;
-            pipeline::store::write_atomic(&path, &bytes)
-                .map_err(|e| RunError::Bad { path: path.clone(), message: e.to_string() })?;
+        let members: Vec<&SequenceInput> = group.iter().map(|&i| &inputs[i]).collect();
+        let mut drawn: BTreeMap<usize, [f64; 3]> = BTreeMap::new();
+        if !members.is_empty() {
+            for (&i, (samples, s)) in group.iter().zip(sampler.sample_many(&members)?) {
+                let input = &inputs[i];
+                speed.frames += (input.frames * samples.len()) as u64;
+                speed.stage1_seconds += s[0];
+                speed.maps_seconds += s[1];
+                speed.stage2_seconds += s[2];
+                let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
+                let frame_keys = g::FrameKeys {
+                    id: &input.id,
+                    dataset: &input.dataset,
+                    split: &input.split,
+                    object: &input.object,
+                    frames: input.frames,
+                    articulation: input.floats(frames::ARTICULATION),
+                    rotation: input.floats(frames::OBJECT_ROTATION),
+                    translation: input.floats(frames::OBJECT_TRANSLATION),
+                    betas: input.floats(frames::BETAS),
+                    present,
+                };
+                let bytes = g::shard_bytes(&frame_keys, &samples, &keys[i])?;
+                pipeline::store::write_atomic(&paths[i], &bytes)
+                    .map_err(|e| RunError::Bad { path: paths[i].clone(), message: e.to_string() })?;
+                drawn.insert(i, s);
+            }
         }
-        let bytes = std::fs::read(&path).map_err(io(&path))?;
-        let mesh = match &input.mesh {
-            Some((own, problems)) => Some(mesh::record(out, own, problems)?),
-            None => None,
-        };
-        sequences.push(GeneratedSequence {
-            id: input.id.clone(),
-            dataset: input.dataset.clone(),
-            split: input.split.clone(),
-            object: input.object.clone(),
-            frames: input.frames,
-            fps: input.fps,
-            source: input.source.clone(),
-            hand_template: input.hand_template.clone(),
-            clip: input.clip.clone(),
-            mesh,
-            shard: format!("{}/{name}", g::SHARDS),
-            sha256: hex(&Sha256::digest(&bytes)),
-            samples: options.samples,
-        });
-        progress(SampleProgress::Sequence {
-            index,
-            total: inputs.len(),
-            id: &input.id,
-            frames: input.frames,
-            kept,
-            seconds,
-        });
+        for (index, input) in inputs.iter().enumerate().take(next).skip(index) {
+            let (path, name) = (&paths[index], g::shard_name(&input.id));
+            let seconds = drawn.get(&index).copied().unwrap_or([0.0; 3]);
+            let kept = !drawn.contains_key(&index);
+            let bytes = std::fs::read(path).map_err(io(path))?;
+            let mesh = match &input.mesh {
+                Some((own, problems)) => Some(mesh::record(out, own, problems)?),
+                None => None,
+            };
+            sequences.push(GeneratedSequence {
+                id: input.id.clone(),
+                dataset: input.dataset.clone(),
+                split: input.split.clone(),
+                object: input.object.clone(),
+                frames: input.frames,
+                fps: input.fps,
+                source: input.source.clone(),
+                hand_template: input.hand_template.clone(),
+                clip: input.clip.clone(),
+                mesh,
+                shard: format!("{}/{name}", g::SHARDS),
+                sha256: hex(&Sha256::digest(&bytes)),
+                samples: options.samples,
+            });
+            progress(SampleProgress::Sequence {
+                index,
+                total: inputs.len(),
+                id: &input.id,
+                frames: input.frames,
+                kept,
+                seconds,
+            });
+        }
+        index = next;
     }
     let manifest = GeneratedManifest {
         kind: "generated".into(),

@@ -81,25 +81,29 @@ pub fn denoise(
     x
 }
 
-/// The first `known` frames of each sample's stitched values from `start`, as a
-/// `[S, L, W]` tensor and its frame mask: what a window inpaints.
+/// The frames each slot of a round shares with the windows before, as a `[slots·S, L, W]`
+/// tensor and its frame mask: slot j's samples are rows j·S … j·S + S − 1, their first
+/// `known_j` frames from `start_j` of the stitched values (none when `known_j` is 0).
 fn known_frames(
-    stitched: &[Vec<f32>],
+    stitched: &[&[Vec<f32>]],
+    slots: &[(usize, usize)],
     width: usize,
     length: usize,
-    start: usize,
-    known: usize,
     device: &Device,
 ) -> (Tensor<3>, Tensor<3>) {
-    let s = stitched.len();
-    let mut x0 = vec![0f32; s * length * width];
-    let mut mask = vec![0f32; s * length * width];
-    for (k, values) in stitched.iter().enumerate() {
-        let at = k * length * width;
-        x0[at..at + known * width].copy_from_slice(&values[start * width..(start + known) * width]);
-        mask[at..at + known * width].fill(1.0);
+    let rows = stitched.iter().map(|s| s.len()).sum::<usize>();
+    let mut x0 = vec![0f32; rows * length * width];
+    let mut mask = vec![0f32; rows * length * width];
+    let mut row = 0;
+    for (samples, &(start, known)) in stitched.iter().zip(slots) {
+        for values in samples.iter() {
+            let at = row * length * width;
+            x0[at..at + known * width].copy_from_slice(&values[start * width..(start + known) * width]);
+            mask[at..at + known * width].fill(1.0);
+            row += 1;
+        }
     }
-    let t = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [s, length, width]), device);
+    let t = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [rows, length, width]), device);
     (t(x0), t(mask))
 }
 
@@ -117,13 +121,49 @@ pub fn over_windows(
     device: &Device,
     window: &mut dyn FnMut(usize, usize, Option<(Tensor<3>, Tensor<3>)>) -> Vec<f32>,
 ) -> Vec<Vec<f32>> {
-    let mut stitched = vec![vec![0f32; frames * width]; samples];
-    for (k, &(start, known)) in window_plan(frames, length, overlap).iter().enumerate() {
-        let known_x0 = (known > 0).then(|| known_frames(&stitched, width, length, start, known, device));
-        let values = window(k, start, known_x0);
-        let valid_frames = (frames - start).min(length);
-        for (j, out) in stitched.iter_mut().enumerate() {
-            stitch(out, width, &values[j * length * width..(j + 1) * length * width], start, known, valid_frames);
+    let mut out = over_windows_many(&[frames], length, overlap, samples, width, device, &mut |k, slots, known| {
+        window(k, slots[0].1, known)
+    });
+    out.pop().expect("one sequence")
+}
+
+/// One round of [`over_windows_many`]: (round, its slots (sequence, first frame), the
+/// shared frames) → the slots' values.
+pub type RoundFn<'a> = dyn FnMut(usize, &[(usize, usize)], Option<(Tensor<3>, Tensor<3>)>) -> Vec<f32> + 'a;
+
+/// [`over_windows`] of several sequences at once (`frames[i]` frames each): round k runs
+/// window k of every sequence that has one as one batch. `window(k, slots, known)` gets
+/// the round's slots (sequence, first frame), in order, and returns `slots·S·L·W` values
+/// (slot-major, then sample); `known` holds every slot's shared frames (a zero mask where a
+/// slot shares none) when any slot shares some. Returns `[sequence][sample]` values.
+pub fn over_windows_many(
+    frames: &[usize],
+    length: usize,
+    overlap: usize,
+    samples: usize,
+    width: usize,
+    device: &Device,
+    window: &mut RoundFn<'_>,
+) -> Vec<Vec<Vec<f32>>> {
+    let plans: Vec<Vec<(usize, usize)>> = frames.iter().map(|&n| window_plan(n, length, overlap)).collect();
+    let mut stitched: Vec<Vec<Vec<f32>>> = frames.iter().map(|&n| vec![vec![0f32; n * width]; samples]).collect();
+    let rounds = plans.iter().map(Vec::len).max().unwrap_or(0);
+    for k in 0..rounds {
+        let members: Vec<usize> = (0..frames.len()).filter(|&i| k < plans[i].len()).collect();
+        let slots: Vec<(usize, usize)> = members.iter().map(|&i| (i, plans[i][k].0)).collect();
+        let shared: Vec<(usize, usize)> = members.iter().map(|&i| plans[i][k]).collect();
+        let known_x0 = shared.iter().any(|s| s.1 > 0).then(|| {
+            let views: Vec<&[Vec<f32>]> = members.iter().map(|&i| stitched[i].as_slice()).collect();
+            known_frames(&views, &shared, width, length, device)
+        });
+        let values = window(k, &slots, known_x0);
+        for (j, &i) in members.iter().enumerate() {
+            let (start, known) = plans[i][k];
+            let valid_frames = (frames[i] - start).min(length);
+            for (s, out) in stitched[i].iter_mut().enumerate() {
+                let at = (j * samples + s) * length * width;
+                stitch(out, width, &values[at..at + length * width], start, known, valid_frames);
+            }
         }
     }
     stitched
@@ -378,28 +418,50 @@ impl Sampler {
         Tensor::from_data(TensorData::new(values, [self.options.samples, shape[0], shape[1]]), &self.device)
     }
 
-    /// Stage 1's maps `[C | E_map]` of every frame, per sample (frames × 1024·(1+d)).
-    fn sample_maps(&self, input: &SequenceInput, sequence: u64) -> Vec<Vec<f32>> {
-        let (n, length, width) = (input.frames, self.stage1.record.config.window, self.first.target_width());
+    /// The noise of a round's slots `[slots·S, L, W]` (slot-major, then sample).
+    #[allow(clippy::too_many_arguments)]
+    fn round_noise(
+        &self,
+        sequences: &[u64],
+        slots: &[(usize, usize)],
+        stage: u64,
+        round: usize,
+        shape: [usize; 2],
+        step: usize,
+        purpose: u64,
+    ) -> Tensor<3> {
+        let parts: Vec<Tensor<3>> =
+            slots.iter().map(|&(i, _)| self.noise(sequences[i], stage, round as u64, shape, step, purpose)).collect();
+        Tensor::cat(parts, 0)
+    }
+
+    /// Stage 1's maps `[C | E_map]` of every frame of each input, per sample (frames ×
+    /// 1024·(1+d)).
+    fn sample_maps(&self, inputs: &[&SequenceInput], sequences: &[u64]) -> Vec<Vec<Vec<f32>>> {
+        let (length, width) = (self.stage1.record.config.window, self.first.target_width());
         let s = self.options.samples;
-        let mut stitched = over_windows(n, length, self.overlaps[0], s, width, &self.device, &mut |k, start, known| {
-            let window = input.window(start, length, &BTreeMap::new());
-            let batch = self.first.batch(&vec![window; s], &self.device);
-            stage1_window(
-                &self.first,
-                &|x, t, c| self.stage1.model.forward(x, t, c, batch.valid.clone()),
-                &self.schedules[0],
-                self.options.update,
-                &batch,
-                known,
-                &|step, purpose| self.noise(sequence, 1, k as u64, [length, width], step, purpose),
-            )
-        });
+        let frames: Vec<usize> = inputs.iter().map(|i| i.frames).collect();
+        let mut stitched =
+            over_windows_many(&frames, length, self.overlaps[0], s, width, &self.device, &mut |k, slots, known| {
+                let windows: Vec<Window> = slots
+                    .iter()
+                    .flat_map(|&(i, start)| vec![inputs[i].window(start, length, &BTreeMap::new()); s])
+                    .collect();
+                let batch = self.first.batch(&windows, &self.device);
+                stage1_window(
+                    &self.first,
+                    &|x, t, c| self.stage1.model.forward(x, t, c, batch.valid.clone()),
+                    &self.schedules[0],
+                    self.options.update,
+                    &batch,
+                    known,
+                    &|step, purpose| self.round_noise(sequences, slots, 1, k, [length, width], step, purpose),
+                )
+            });
         // C clamped to [0, 1], and E_map gated again by it: the crossfade blends gated maps
         let d = self.dim;
-        for out in &mut stitched {
-            for f in 0..n {
-                let row = &mut out[f * width..(f + 1) * width];
+        for out in stitched.iter_mut().flatten() {
+            for row in out.chunks_exact_mut(width) {
                 for q in 0..POINTS {
                     row[q] = row[q].clamp(0.0, 1.0);
                     if row[q] <= 0.5 {
@@ -414,47 +476,83 @@ impl Sampler {
     /// Every sample of one sequence, with the seconds of stage 1, the derivation of the
     /// correspondences, and stage 2.
     pub fn sample(&self, input: &SequenceInput) -> Result<(Vec<Sample>, [f64; 3])> {
-        if input.frames == 0 {
-            return Err(RunError::Config(format!("{}: no frames to sample", input.id)));
+        Ok(self.sample_many(&[input])?.pop().expect("one sequence"))
+    }
+
+    /// Every sample of each input, the windows of all of them run through each stage
+    /// together ([`over_windows_many`]): the same values, bit for bit, as each drawn alone
+    /// (every sample's noise is its own, and no product depends on the rows beside it). The
+    /// seconds of each stage are shared out over the inputs by their frames.
+    pub fn sample_many(&self, inputs: &[&SequenceInput]) -> Result<Vec<(Vec<Sample>, [f64; 3])>> {
+        if let Some(empty) = inputs.iter().find(|i| i.frames == 0) {
+            return Err(RunError::Config(format!("{}: no frames to sample", empty.id)));
         }
-        let sequence = crate::sample::generated::fnv(input.id.as_bytes());
+        let sequences: Vec<u64> = inputs.iter().map(|i| crate::sample::generated::fnv(i.id.as_bytes())).collect();
         let clock = std::time::Instant::now();
-        let maps = if self.options.gt_contact {
-            vec![ground_truth_maps(input, &self.embedding, self.dim); self.options.samples]
+        let maps: Vec<Vec<Vec<f32>>> = if self.options.gt_contact {
+            inputs.iter().map(|i| vec![ground_truth_maps(i, &self.embedding, self.dim); self.options.samples]).collect()
         } else {
-            self.sample_maps(input, sequence)
+            self.sample_maps(inputs, &sequences)
         };
         let stage1_seconds = clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
-        let replaced: Vec<Columns> = maps.iter().map(|m| stage2_inputs(input, &self.embedding, self.dim, m)).collect();
+        let replaced: Vec<Vec<Columns>> = inputs
+            .iter()
+            .zip(&maps)
+            .map(|(input, m)| m.iter().map(|m| stage2_inputs(input, &self.embedding, self.dim, m)).collect())
+            .collect();
         let maps_seconds = clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
-        let (n, length, width) = (input.frames, self.stage2.record.config.window, stage2::TARGET);
+        let (length, width) = (self.stage2.record.config.window, stage2::TARGET);
         let s = self.options.samples;
-        let context = WindowContext {
-            basis: &input.basis,
-            templates: [0, 1].map(|h| input.templates[h].as_deref()),
-            object: None, // no penetration term in sampling
-        };
-        let hands = over_windows(n, length, self.overlaps[1], s, width, &self.device, &mut |k, start, known| {
-            let windows: Vec<Window> = replaced.iter().map(|r| input.window(start, length, r)).collect();
-            let contexts: Vec<WindowContext<'_>> = (0..s)
-                .map(|_| WindowContext { basis: context.basis, templates: context.templates, object: None })
-                .collect();
-            let batch = self.second.batch(&windows, &contexts, &self.device);
-            stage2_window(
-                &self.second,
-                &|x, t, c| self.stage2.model.forward(x, t, c, batch.valid.clone()),
-                &self.schedules[1],
-                self.options.update,
-                &batch,
-                known,
-                &|step, purpose| self.noise(sequence, 2, k as u64, [length, width], step, purpose),
-            )
-        });
+        let frames: Vec<usize> = inputs.iter().map(|i| i.frames).collect();
+        let hands =
+            over_windows_many(&frames, length, self.overlaps[1], s, width, &self.device, &mut |k, slots, known| {
+                let windows: Vec<Window> = slots
+                    .iter()
+                    .flat_map(|&(i, start)| replaced[i].iter().map(move |r| inputs[i].window(start, length, r)))
+                    .collect();
+                // no penetration term in sampling
+                let contexts: Vec<WindowContext<'_>> = slots
+                    .iter()
+                    .flat_map(|&(i, _)| {
+                        (0..s).map(move |_| WindowContext {
+                            basis: &inputs[i].basis,
+                            templates: [0, 1].map(|h| inputs[i].templates[h].as_deref()),
+                            object: None,
+                        })
+                    })
+                    .collect();
+                let batch = self.second.batch(&windows, &contexts, &self.device);
+                stage2_window(
+                    &self.second,
+                    &|x, t, c| self.stage2.model.forward(x, t, c, batch.valid.clone()),
+                    &self.schedules[1],
+                    self.options.update,
+                    &batch,
+                    known,
+                    &|step, purpose| self.round_noise(&sequences, slots, 2, k, [length, width], step, purpose),
+                )
+            });
         let stage2_seconds = clock.elapsed().as_secs_f64();
+        let total = frames.iter().sum::<usize>().max(1) as f64;
+        Ok(inputs
+            .iter()
+            .zip(hands)
+            .zip(replaced)
+            .map(|((input, hands), replaced)| {
+                let share = input.frames as f64 / total;
+                let seconds = [stage1_seconds, maps_seconds, stage2_seconds].map(|x| x * share);
+                (self.samples_of(input, hands, replaced), seconds)
+            })
+            .collect())
+    }
+
+    /// One input's samples from its stitched hands and its stage-2 inputs.
+    fn samples_of(&self, input: &SequenceInput, hands: Vec<Vec<f32>>, replaced: Vec<Columns>) -> Vec<Sample> {
+        let n = input.frames;
         let present = input.present();
-        let samples = hands
+        hands
             .into_iter()
             .zip(replaced)
             .zip(self.seeds())
@@ -493,7 +591,6 @@ impl Sampler {
                     correspondence_weight: weight,
                 }
             })
-            .collect();
-        Ok((samples, [stage1_seconds, maps_seconds, stage2_seconds]))
+            .collect()
     }
 }

@@ -61,6 +61,7 @@ fn parts_and_vertex_data_train_both_stages_and_sample() {
             overlap: None,
             gt_contact: false,
             update: Default::default(),
+            batch: 1,
         };
         let sampler = Sampler::open(&r1, &r2, &data, &device(), options).unwrap();
         let index = data.sequences.iter().position(|s| s.split == "test").unwrap();
@@ -89,6 +90,7 @@ fn parts_and_vertex_data_train_both_stages_and_sample() {
         overlap: None,
         gt_contact: false,
         update: Default::default(),
+        batch: 1,
     };
     let text = Sampler::open(&parts.join("stage1"), &parts.join("stage2"), &vertex_data, &device(), options)
         .err()

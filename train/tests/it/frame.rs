@@ -176,6 +176,7 @@ fn world_data_trains_both_stages_samples_evaluates_and_a_run_refuses_the_other_f
             overlap: None,
             gt_contact: false,
             update: Default::default(),
+            batch: 1,
         };
         let sampler = Sampler::open(&r1, &r2, data, &device(), options).unwrap();
         let inputs: Vec<SequenceInput> = (0..data.sequences.len())
@@ -216,6 +217,7 @@ fn world_data_trains_both_stages_samples_evaluates_and_a_run_refuses_the_other_f
         overlap: None,
         gt_contact: false,
         update: Default::default(),
+        batch: 1,
     };
     let text = Sampler::open(&base.join("world-stage1"), &base.join("world-stage2"), &object, &device(), options)
         .err()

@@ -18,7 +18,7 @@ fn data() -> PrepData {
 }
 
 fn options(samples: usize, seed: u64, gt_contact: bool) -> SampleOptions {
-    SampleOptions { steps: None, samples, seed, overlap: None, gt_contact, update: Default::default() }
+    SampleOptions { steps: None, samples, seed, overlap: None, gt_contact, update: Default::default(), batch: 1 }
 }
 
 fn input(data: &PrepData, prefix: &str) -> SequenceInput {
@@ -59,15 +59,11 @@ fn sampling_is_deterministic_for_a_seed_and_differs_across_seeds() {
         }
         assert!(s.contact.iter().all(|c| (0.0..=1.0).contains(c)));
     }
-    // sample 1 of seed 5 is sample 0 of seed 6, drawn alone
+    // sample 1 of seed 5 is sample 0 of seed 6, drawn alone: the same bits
     let alone = Sampler::open(r1, r2, &data, &device(), options(1, 6, false)).unwrap();
     let (single, _) = alone.sample(&input).unwrap();
-    assert!(
-        max_difference(&single[0].hand, &first[1].hand) < 1e-4,
-        "{}",
-        max_difference(&single[0].hand, &first[1].hand)
-    );
-    assert!(max_difference(&single[0].contact, &first[1].contact) < 1e-4);
+    assert_eq!(max_difference(&single[0].hand, &first[1].hand), 0.0);
+    assert_eq!(single[0].contact, first[1].contact);
 }
 
 #[test]
@@ -692,5 +688,62 @@ fn bad_own_meshes_are_refused_by_file_and_open_ones_skip_pen() {
         write("rigid.txt", &format!("mesh = box_base.obj\ndataset = arctic\n{good}\n1 0 0 0 1 0 0 0 1 0 0 0.5 0.3\n"));
     let e = train::sample::trajectory::read(&file, &data).err().unwrap().to_string();
     assert!(e.contains("frame 2") && e.contains("one part"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Issue 39: the windows of many sequences run through the denoisers together, and every
+/// sample is the same bits as drawn alone (with the samples beside it, or with none:
+/// `--samples 1` and `--seed` moved on), stage 1's maps and stage 2's hands, from sampled
+/// maps and from the ground truth's; `generate` with any `batch` writes the same shards.
+#[test]
+fn sequences_sampled_together_are_the_bits_of_each_drawn_alone() {
+    let _device = common::device_lock();
+    let (r1, r2) = common::runs();
+    let data = data();
+    // one sequence of each dataset (of different lengths and window counts)
+    let mut inputs: Vec<SequenceInput> = ["arctic", "grab", "hoi4d"]
+        .iter()
+        .map(|d| SequenceInput::from_data(&data, data.sequences.iter().position(|s| &s.dataset == d).unwrap()).unwrap())
+        .collect();
+    // a clip too: its windows end in another round than its sequence's
+    let long = inputs.iter().max_by_key(|i| i.frames).unwrap().clone();
+    assert!(long.frames > 40, "a sequence of several windows: {}", long.frames);
+    inputs.push(long.clip(5, 21));
+    let refs: Vec<&SequenceInput> = inputs.iter().collect();
+    let bits = |s: &train::sample::generated::Sample| -> Vec<u32> {
+        s.hand.iter().chain(&s.contact).chain(&s.correspondence_weight).map(|x| x.to_bits()).collect()
+    };
+    for gt in [false, true] {
+        let sampler = Sampler::open(r1, r2, &data, &device(), options(2, 7, gt)).unwrap();
+        let together = sampler.sample_many(&refs).unwrap();
+        assert_eq!(together.len(), inputs.len());
+        for (input, (samples, _)) in inputs.iter().zip(&together) {
+            let (alone, _) = sampler.sample(input).unwrap();
+            for (a, b) in alone.iter().zip(samples) {
+                assert!(
+                    bits(a) == bits(b) && a.correspondence == b.correspondence,
+                    "{} sample {}: batched",
+                    input.id,
+                    a.sample
+                );
+            }
+        }
+        // sample 1 of seed 7 is sample 0 of seed 8 drawn alone
+        let single = Sampler::open(r1, r2, &data, &device(), options(1, 8, gt)).unwrap();
+        for (input, (samples, _)) in inputs.iter().zip(&together).take(3) {
+            let (one, _) = single.sample(input).unwrap();
+            assert!(bits(&one[0]) == bits(&samples[1]), "{}: drawn alone", input.id);
+        }
+    }
+    // generate: batch 1 and batch 32 write the same shards
+    let dir = std::env::temp_dir().join(format!("manidext-batch-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut hashes = Vec::new();
+    for batch in [1, 32] {
+        let sampler = Sampler::open(r1, r2, &data, &device(), SampleOptions { batch, ..options(2, 7, false) }).unwrap();
+        let m = train::sample::generate(&sampler, &data, &inputs, &dir.join(batch.to_string()), &mut |_| {}).unwrap();
+        hashes.push(m.sequences.iter().map(|s| s.sha256.clone()).collect::<Vec<_>>());
+    }
+    assert_eq!(hashes[0], hashes[1]);
     let _ = std::fs::remove_dir_all(&dir);
 }

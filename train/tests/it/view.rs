@@ -352,6 +352,7 @@ fn grab_sampler(
         overlap: None,
         gt_contact: false,
         update: Default::default(),
+        batch: 1,
     };
     let sampler = train::sample::Sampler::open(r1, r2, data, &device, options).unwrap();
     let index = data.sequences.iter().position(|s| s.id == id).unwrap();
