@@ -74,6 +74,9 @@ enum Command {
     /// One sequence (and a generated sample of it) as an MCAP file for Foxglove and Rerun,
     /// or one frame of it as a PNG.
     View(commands::view::ViewArgs),
+    /// A generated folder's hands for other tools: MANO parameters for smplx (npz), one mesh
+    /// a frame (ply) or one animated glTF binary (gltf), in the trajectory's world frame.
+    Export(commands::export::ExportArgs),
     /// Print the structure of an .npy, .npz, pickle, torch or mesh file; nothing is executed.
     Inspect(commands::inspect::InspectArgs),
     /// A prep output against its raw files: the stored hands posed from the output beside
@@ -102,6 +105,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Sample(args) => commands::sample::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::View(args) => commands::view::run(args),
+        Command::Export(args) => commands::export::run(args),
         Command::Verify(args) => commands::verify::run(args),
     }
 }

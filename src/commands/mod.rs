@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 pub(crate) mod embed;
 pub(crate) mod eval;
+pub(crate) mod export;
 pub(crate) mod inspect;
 pub(crate) mod merge;
 pub(crate) mod prep;

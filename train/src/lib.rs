@@ -11,14 +11,17 @@
 //! sample/   inference: both stages from an object trajectory, trajectory files, the generated folder
 //! eval/     the paper's metrics: Pen on solids, V-Contact, V-MPVPE, AUC, CAMS' physical scores
 //! view/     looking at it: a sequence as MCAP for Foxglove, one frame as a PNG
+//! export    the generated hands for other tools: MANO parameters (npz), meshes (ply, glb)
 //! ```
 //!
 //! [`eval`] uses [`sample`], [`run`], [`learn`] and [`data`]; [`view`] uses [`sample`],
 //! [`run`] and [`data`]; [`sample`] uses [`run`] (to open a trained run), [`learn`] and
-//! [`data`]; nothing imports upwards.
+//! [`data`]; [`export`] uses [`view`], [`sample`], [`run`] and [`data`]; nothing imports
+//! upwards.
 
 pub mod data;
 pub mod eval;
+pub mod export;
 pub mod learn;
 pub mod run;
 pub mod sample;

@@ -167,7 +167,7 @@ pub fn evaluate(
                     sampled.push(contact);
                 }
             }
-            if options.physics_datasets.contains(&sequence.dataset) {
+            if options.physics_datasets.contains(&sequence.dataset) && object.solid {
                 add_physics(&mut score, object, columns, &generated, options.seeds);
             }
             rows.push(SequenceScore {

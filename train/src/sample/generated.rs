@@ -402,9 +402,32 @@ pub fn read_shard(path: &Path, frames: usize) -> Result<ReadShard> {
             }
         }
     }
+    // every column its table width, every sample its frames: readers index by them
+    let widths = [
+        (frames::HAND, 2 * HAND),
+        (frames::BETAS, 2 * schemas::HAND_BETAS),
+        (frames::HAND_PRESENT, 2),
+        (frames::OBJECT_ROTATION, 9),
+        (frames::OBJECT_TRANSLATION, 3),
+        (frames::ARTICULATION, 1),
+        (frames::CONTACT, 2 * schemas::BPS_POINTS),
+        (frames::CORRESPONDENCE_WEIGHT, 2 * schemas::HAND_VERTICES),
+    ];
     for (s, _, columns) in &samples {
         if columns.get(frames::HAND).is_none_or(|(w, v)| v.len() != w * frames) {
             return Err(bad(format!("sample {s} does not have {frames} frames")));
+        }
+        for (name, width) in widths {
+            match columns.get(name) {
+                Some((w, v)) if *w == width && v.len() == width * frames => {}
+                Some((w, v)) => {
+                    return Err(bad(format!(
+                        "sample {s}: {name} has {} values of width {w}, expected {frames} frames of {width}",
+                        v.len()
+                    )));
+                }
+                None => return Err(bad(format!("sample {s}: no column {name}"))),
+            }
         }
     }
     Ok(ReadShard { frames, samples })

@@ -28,7 +28,8 @@ pub const MAX_EXTENT: f64 = 2.0;
 pub const MAX_VERTICES: usize = u16::MAX as usize;
 
 /// What an open or non-manifold surface costs.
-pub const SKIPPED: &str = "Pen and the penetration rate are skipped for it (they need a closed surface)";
+pub const SKIPPED: &str = "Pen, the penetration rate and CAMS' physical scores are skipped for it, and V-Contact \
+     counts only hand vertices near its surface, not inside it (inside and outside need a closed surface)";
 
 /// The hinge of a two-part mesh, in the base part's frame.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -190,7 +191,15 @@ pub fn load(name: &str, own: &OwnMesh) -> Result<(Object, Vec<String>), DataErro
             }
             Articulation::Revolute { axis: h.axis.map(|a| a / norm), pivot: h.pivot }
         }
-        _ => unreachable!("trajectory files give a hinge exactly with a second part"),
+        (hinge, files) => {
+            return Err(bad(
+                own.files.first().map_or(Path::new("mesh"), |f| f.as_path()),
+                format!(
+                    "{files} mesh file(s) with {} hinge: one file alone, or two with a hinge",
+                    if hinge.is_some() { "a" } else { "no" }
+                ),
+            ));
+        }
     };
     let (axis, pivot) = match articulation {
         Articulation::Revolute { axis, pivot } => (Some(axis), Some(pivot)),
@@ -245,6 +254,19 @@ pub fn object_of(
     objects: &std::collections::BTreeMap<(String, String), Object>,
     data_dir: &Path,
 ) -> Result<Object, DataError> {
+    if let Some(r) = &sequence.mesh
+        && (r.files.is_empty() || r.files.len() > 2 || r.files.len() != r.sha256.len())
+    {
+        return Err(bad(
+            &generated_dir.join(crate::sample::generated::MANIFEST),
+            format!(
+                "{}: its mesh record names {} file(s) and {} sha256(s)",
+                sequence.id,
+                r.files.len(),
+                r.sha256.len()
+            ),
+        ));
+    }
     let Some(record) = &sequence.mesh else {
         return objects.get(&(sequence.dataset.clone(), sequence.object.clone())).cloned().ok_or_else(|| {
             bad(

@@ -75,6 +75,9 @@ pub struct SampleOptions {
 /// [`SampleOptions::batch`]'s default.
 pub const BATCH: usize = 32;
 
+/// The most frames (× samples) [`generate`] samples in one group.
+pub const GROUP_FRAMES: usize = 8192;
+
 /// The columns an input sequence carries (every frame): stage 2's, and the object's pose.
 pub fn input_columns() -> Vec<&'static str> {
     let mut columns = stage2::COLUMNS.to_vec();
@@ -362,14 +365,22 @@ pub fn generate(
     let kept: Vec<bool> =
         paths.iter().zip(&keys).map(|(p, k)| g::shard_key(p).as_deref() == Some(k.as_str())).collect();
     // the sequences still to sample, in groups of consecutive ones that run together: at
-    // most `batch` windows a denoiser call (each sequence gives `samples` a round)
+    // most `batch` windows a denoiser call (each sequence gives `samples` a round), and at
+    // most GROUP_FRAMES frames × samples held at once (stage 1's maps of a frame are
+    // 1024 (1 + d) floats; a group's shards are written when it is done)
     let per_call = (options.batch / options.samples.max(1)).max(1);
     let mut index = 0;
     while index < inputs.len() {
         let mut group = Vec::new();
+        let mut held = 0usize;
         let mut next = index;
         while next < inputs.len() && (kept[next] || group.len() < per_call) {
             if !kept[next] {
+                let frames = inputs[next].frames * options.samples;
+                if !group.is_empty() && held + frames > GROUP_FRAMES {
+                    break;
+                }
+                held += frames;
                 group.push(next);
             }
             next += 1;

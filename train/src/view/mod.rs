@@ -243,7 +243,7 @@ fn pose_side(
 }
 
 /// Both sides' MANO models with the sequence's templates.
-fn side_models(models: &HandModels, data: &PrepData, templates: &[Option<String>; 2]) -> Result<[ManoModel; 2]> {
+pub fn side_models(models: &HandModels, data: &PrepData, templates: &[Option<String>; 2]) -> Result<[ManoModel; 2]> {
     let mut out = [models.left.clone(), models.right.clone()];
     for (s, model) in out.iter_mut().enumerate() {
         if let Some(id) = &templates[s] {

@@ -10,6 +10,7 @@ mod correspondence;
 mod data;
 mod diffusion;
 mod eval;
+mod export;
 mod frame;
 mod mano;
 mod normalise;
