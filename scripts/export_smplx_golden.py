@@ -14,7 +14,6 @@ chumpy-free npz smplx also reads (nothing of the pickle is executed: stand-in cl
 """
 
 import os
-import pickle
 import sys
 import tempfile
 
@@ -27,25 +26,9 @@ MODEL = os.path.join(HERE, "..", "data", "hand_model")
 OUT = os.path.join(HERE, "..", "train", "tests", "fixtures", "export_smplx")
 
 
-class _Stub:
-    def __setstate__(self, state):
-        self.__dict__.update(state if isinstance(state, dict) else state[1] if isinstance(state, tuple) else {})
-
-
-class _Unpickler(pickle.Unpickler):
-    def find_class(self, module, name):
-        if module.startswith("chumpy") or module.startswith("scipy"):
-            return _Stub
-        if module in ("numpy.core.multiarray", "numpy._core.multiarray") and name == "_reconstruct":
-            return np._core.multiarray._reconstruct
-        if module == "numpy" and name in ("ndarray", "dtype"):
-            return getattr(np, name)
-        if module in ("copy_reg", "copyreg") and name == "_reconstructor":
-            import copyreg
-            return copyreg._reconstructor
-        if module in ("__builtin__", "builtins") and name in ("object", "set"):
-            return {"object": object, "set": set}[name]
-        raise pickle.UnpicklingError(f"{module}.{name} is not allowed")
+# the allow-list unpickler of the stand-in's chumpy-classed py2 pickles (nothing executed)
+sys.path.insert(0, os.path.join(HERE, "..", "data"))
+from make_correspondence_reference import _Stub, _Unpickler  # noqa: E402
 
 
 def plain(value):

@@ -29,8 +29,7 @@ use crate::data::{PrepData, Values};
 use crate::run::RunError;
 use crate::sample::generated::{self, GeneratedManifest, GeneratedSequence};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
-use pipeline::geometry::rotation;
-use pipeline::hand::{ForwardOptions, ManoModel};
+use pipeline::hand::{ForwardOptions, ManoModel, Orient, Pose};
 use pipeline::stages::canon::Frame;
 use schemas::tables::frames;
 use schemas::{HAND_BETAS, HAND_VECTOR};
@@ -109,13 +108,11 @@ pub fn axis_angle(r: &Matrix3<f64>) -> [f64; 3] {
 /// The sample tracks of `sequence` in `generated_dir` (all samples, or `sample`).
 pub fn tracks(
     generated_dir: &Path,
-    manifest: &GeneratedManifest,
     sequence: &GeneratedSequence,
     data: &PrepData,
     models: &pipeline::hand::HandModels,
     objects: &std::collections::BTreeMap<(String, String), Object>,
 ) -> Result<Vec<Track>> {
-    let _ = manifest;
     let path = generated_dir.join(&sequence.shard);
     let shard = generated::read_shard(&path, sequence.frames)?;
     let object = crate::sample::mesh::object_of(generated_dir, sequence, objects, &data.dir)?;
@@ -156,11 +153,13 @@ pub fn tracks(
                 }
                 let at = (2 * f + s) * HAND_VECTOR;
                 let b = (2 * f + s) * HAND_BETAS;
-                let v = &hand[at..at + HAND_VECTOR];
-                let six = |k: usize| -> [f64; 6] { std::array::from_fn(|i| f64::from(v[k + i])) };
-                let root = rotation::decode(&six(3));
-                let local = Vector3::from_fn(|i, _| f64::from(v[i]));
-                let beta: [f64; HAND_BETAS] = std::array::from_fn(|k| f64::from(betas[b + k]));
+                // the 99-vector as view poses it: root and joints as matrices
+                let mut params = crate::view::hand_params(&hand[at..at + HAND_VECTOR], &betas[b..b + HAND_BETAS]);
+                let (Orient::Matrix(root), Pose::Matrices(joints)) = (&params.global_orient, &params.hand_pose) else {
+                    unreachable!("hand_params gives matrices")
+                };
+                let (root, local) = (*root, Vector3::from(params.transl));
+                let beta: [f64; HAND_BETAS] = std::array::from_fn(|k| params.betas[k]);
                 // the root rotates about the rest root joint J0: in the world (R, D the
                 // object's pose) R_w = R R_root and t_w = R (J0 + t) + D − J0
                 let (root_w, transl_w) = match data.identity.frame {
@@ -174,20 +173,13 @@ pub fn tracks(
                     }
                 };
                 track.global_orient[f] = axis_angle(&root_w);
-                for j in 0..15 {
-                    let aa = axis_angle(&rotation::decode(&six(9 + 6 * j)));
-                    track.hand_pose[f][3 * j..3 * j + 3].copy_from_slice(&aa);
+                for (j, r) in joints.iter().enumerate() {
+                    track.hand_pose[f][3 * j..3 * j + 3].copy_from_slice(&axis_angle(r));
                 }
                 track.betas[f] = beta;
                 track.transl[f] = transl_w.into();
-                let params = pipeline::hand::HandParams {
-                    betas: beta.to_vec(),
-                    global_orient: pipeline::hand::Orient::Matrix(root_w),
-                    hand_pose: pipeline::hand::Pose::Matrices(
-                        (0..15).map(|j| rotation::decode(&six(9 + 6 * j))).collect(),
-                    ),
-                    transl: transl_w.into(),
-                };
+                params.global_orient = Orient::Matrix(root_w);
+                params.transl = transl_w.into();
                 track.vertices[f] = model.forward(&params, &options).ok().map(|o| o.vertices);
             }
             Ok(track)
@@ -668,7 +660,7 @@ pub fn export(
                 ),
             ));
         }
-        for track in tracks(generated_dir, &manifest, sequence, data, &models, &objects)? {
+        for track in tracks(generated_dir, sequence, data, &models, &objects)? {
             let stem = track.stem();
             let mut files: Vec<(PathBuf, Vec<u8>)> = Vec::new();
             match format {

@@ -226,6 +226,22 @@ impl SequenceInput {
         }
     }
 
+    /// What a generated shard's rows carry of this input (keys, object pose, shapes).
+    pub fn frame_keys(&self) -> generated::FrameKeys<'_> {
+        generated::FrameKeys {
+            id: &self.id,
+            dataset: &self.dataset,
+            split: &self.split,
+            object: &self.object,
+            frames: self.frames,
+            articulation: self.floats(frames::ARTICULATION),
+            rotation: self.floats(frames::OBJECT_ROTATION),
+            translation: self.floats(frames::OBJECT_TRANSLATION),
+            betas: self.floats(frames::BETAS),
+            present: self.present(),
+        }
+    }
+
     pub fn present(&self) -> &[bool] {
         match &self.columns[frames::HAND_PRESENT].1 {
             Values::Bool(v) => v,
@@ -397,20 +413,7 @@ pub fn generate(
                 speed.stage1_seconds += s[0];
                 speed.maps_seconds += s[1];
                 speed.stage2_seconds += s[2];
-                let Values::Bool(present) = &input.columns[frames::HAND_PRESENT].1 else { panic!("bool") };
-                let frame_keys = g::FrameKeys {
-                    id: &input.id,
-                    dataset: &input.dataset,
-                    split: &input.split,
-                    object: &input.object,
-                    frames: input.frames,
-                    articulation: input.floats(frames::ARTICULATION),
-                    rotation: input.floats(frames::OBJECT_ROTATION),
-                    translation: input.floats(frames::OBJECT_TRANSLATION),
-                    betas: input.floats(frames::BETAS),
-                    present,
-                };
-                let bytes = g::shard_bytes(&frame_keys, &samples, &keys[i])?;
+                let bytes = g::shard_bytes(&input.frame_keys(), &samples, &keys[i])?;
                 pipeline::store::write_atomic(&paths[i], &bytes)
                     .map_err(|e| RunError::Bad { path: paths[i].clone(), message: e.to_string() })?;
                 drawn.insert(i, s);

@@ -247,7 +247,7 @@ fn v_contact_and_v_mpvpe_on_constructed_hands() {
 fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen() {
     let _device = common::device_lock();
     use train::sample::SequenceInput;
-    use train::sample::generated::{self, FrameKeys, GeneratedManifest, Sample};
+    use train::sample::generated::{self, GeneratedManifest};
     let data = train::data::PrepData::open(&common::prepared()).unwrap();
     let dir = std::env::temp_dir().join(format!("manidext-eval-gt-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -268,77 +268,9 @@ fn the_ground_truth_evaluated_against_itself_has_no_vertex_error_and_its_own_pen
         [whole, clip, tail]
     });
     for input in inputs {
-        let u16s = |name: &str| match &input.columns[name].1 {
-            train::data::Values::U16(v) => v.clone(),
-            _ => unreachable!(),
-        };
-        let sample = Sample {
-            sample: 0,
-            seed: 0,
-            hand: input.floats(schemas::tables::frames::HAND).to_vec(),
-            contact: input.floats(schemas::tables::frames::CONTACT).to_vec(),
-            nearest_vertex: u16s(schemas::tables::frames::NEAREST_VERTEX),
-            correspondence: u16s(schemas::tables::frames::CORRESPONDENCE),
-            correspondence_weight: input.floats(schemas::tables::frames::CORRESPONDENCE_WEIGHT).to_vec(),
-        };
-        let keys = FrameKeys {
-            id: &input.id,
-            dataset: &input.dataset,
-            split: &input.split,
-            object: &input.object,
-            frames: input.frames,
-            articulation: input.floats(schemas::tables::frames::ARTICULATION),
-            rotation: input.floats(schemas::tables::frames::OBJECT_ROTATION),
-            translation: input.floats(schemas::tables::frames::OBJECT_TRANSLATION),
-            betas: input.floats(schemas::tables::frames::BETAS),
-            present: input.present(),
-        };
-        let name = generated::shard_name(&input.id);
-        std::fs::write(dir.join(generated::SHARDS).join(&name), generated::shard_bytes(&keys, &[sample], "k").unwrap())
-            .unwrap();
-        sequences.push(generated::GeneratedSequence {
-            id: input.id.clone(),
-            dataset: input.dataset.clone(),
-            split: input.split.clone(),
-            object: input.object.clone(),
-            frames: input.frames,
-            fps: input.fps,
-            source: "data".into(),
-            hand_template: input.hand_template.clone(),
-            clip: input.clip.clone(),
-            mesh: None,
-            shard: format!("{}/{name}", generated::SHARDS),
-            sha256: String::new(),
-            samples: 1,
-        });
+        sequences.push(common::truth_shard(&input, &dir));
     }
-    let run = |stage: &str| generated::RunRef {
-        dir: PathBuf::new(),
-        stage: stage.into(),
-        config_hash: String::new(),
-        checkpoint_step: 0,
-        model_sha256: String::new(),
-        steps: 0,
-        window: 0,
-        overlap: 0,
-    };
-    let manifest = GeneratedManifest {
-        kind: "generated".into(),
-        schema_version: schemas::SCHEMA_VERSION.into(),
-        data: generated::DataRef {
-            dir: data.dir.clone(),
-            manifest_sha256: data.identity.manifest_sha256.clone(),
-            embedding_hash: data.identity.embedding_hash.clone(),
-        },
-        stage1: run("stage1"),
-        stage2: run("stage2"),
-        samples: 1,
-        seed: 0,
-        gt_contact: true,
-        update: Default::default(),
-        sequences: Vec::new(),
-        speed: Default::default(),
-    };
+    let manifest = common::generated_manifest(&data, Vec::new(), true);
     // first the whole sequences alone (the clips come after the checks of the whole ones)
     let (clips, wholes): (Vec<_>, Vec<_>) = sequences.into_iter().partition(|s| s.clip.is_some());
     let manifest = GeneratedManifest { sequences: wholes, ..manifest };

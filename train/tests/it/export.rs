@@ -7,9 +7,9 @@ use crate::common;
 use nalgebra::Vector3;
 use schemas::tables::frames;
 use std::path::{Path, PathBuf};
-use train::data::{PrepData, Values};
+use train::data::PrepData;
 use train::sample::SequenceInput;
-use train::sample::generated::{self, FrameKeys, GeneratedManifest, GeneratedSequence, Sample};
+use train::sample::generated::{self, GeneratedManifest};
 
 /// The clips the exports are made of: frames of an ARCTIC box sequence (hinged, moving; the
 /// data in the object frame) and of a GRAB sequence (a personalised hand template).
@@ -24,80 +24,8 @@ fn clips(data: &PrepData) -> Vec<SequenceInput> {
 /// A generated folder whose one sample is the data's own hands of `inputs`.
 fn truth_folder(data: &PrepData, inputs: &[SequenceInput], dir: &Path) -> GeneratedManifest {
     let _ = std::fs::remove_dir_all(dir);
-    std::fs::create_dir_all(dir.join(generated::SHARDS)).unwrap();
-    let mut sequences = Vec::new();
-    for input in inputs {
-        let u16s = |name: &str| match &input.columns[name].1 {
-            Values::U16(v) => v.clone(),
-            _ => unreachable!(),
-        };
-        let sample = Sample {
-            sample: 0,
-            seed: 0,
-            hand: input.floats(frames::HAND).to_vec(),
-            contact: input.floats(frames::CONTACT).to_vec(),
-            nearest_vertex: u16s(frames::NEAREST_VERTEX),
-            correspondence: u16s(frames::CORRESPONDENCE),
-            correspondence_weight: input.floats(frames::CORRESPONDENCE_WEIGHT).to_vec(),
-        };
-        let keys = FrameKeys {
-            id: &input.id,
-            dataset: &input.dataset,
-            split: &input.split,
-            object: &input.object,
-            frames: input.frames,
-            articulation: input.floats(frames::ARTICULATION),
-            rotation: input.floats(frames::OBJECT_ROTATION),
-            translation: input.floats(frames::OBJECT_TRANSLATION),
-            betas: input.floats(frames::BETAS),
-            present: input.present(),
-        };
-        let name = generated::shard_name(&input.id);
-        std::fs::write(dir.join(generated::SHARDS).join(&name), generated::shard_bytes(&keys, &[sample], "k").unwrap())
-            .unwrap();
-        sequences.push(GeneratedSequence {
-            id: input.id.clone(),
-            dataset: input.dataset.clone(),
-            split: input.split.clone(),
-            object: input.object.clone(),
-            frames: input.frames,
-            fps: input.fps,
-            source: "data".into(),
-            hand_template: input.hand_template.clone(),
-            clip: input.clip.clone(),
-            mesh: None,
-            shard: format!("{}/{name}", generated::SHARDS),
-            sha256: String::new(),
-            samples: 1,
-        });
-    }
-    let run = |stage: &str| generated::RunRef {
-        dir: PathBuf::new(),
-        stage: stage.into(),
-        config_hash: String::new(),
-        checkpoint_step: 0,
-        model_sha256: String::new(),
-        steps: 0,
-        window: 0,
-        overlap: 0,
-    };
-    let manifest = GeneratedManifest {
-        kind: "generated".into(),
-        schema_version: schemas::SCHEMA_VERSION.into(),
-        data: generated::DataRef {
-            dir: data.dir.clone(),
-            manifest_sha256: data.identity.manifest_sha256.clone(),
-            embedding_hash: data.identity.embedding_hash.clone(),
-        },
-        stage1: run("stage1"),
-        stage2: run("stage2"),
-        samples: 1,
-        seed: 0,
-        gt_contact: false,
-        update: Default::default(),
-        sequences,
-        speed: Default::default(),
-    };
+    let sequences = inputs.iter().map(|input| common::truth_shard(input, dir)).collect();
+    let manifest = common::generated_manifest(data, sequences, false);
     std::fs::write(dir.join(generated::MANIFEST), serde_json::to_vec(&manifest).unwrap()).unwrap();
     manifest
 }
@@ -132,7 +60,7 @@ fn exported_hands_are_the_datas_hands_moved_by_the_object_pose() {
     let objects = train::data::objects::read_objects(&data.dir).unwrap();
     let mut turned = false;
     for (input, sequence) in inputs.iter().zip(&manifest.sequences) {
-        let tracks = train::export::tracks(&dir, &manifest, sequence, &data, &models, &objects).unwrap();
+        let tracks = train::export::tracks(&dir, sequence, &data, &models, &objects).unwrap();
         let track = &tracks[0];
         let side = train::view::side_models(&models, &data, &input.hand_template).unwrap();
         let (hand, betas, present) = (input.floats(frames::HAND), input.floats(frames::BETAS), input.present());
@@ -200,7 +128,7 @@ fn the_npz_poses_into_our_vertices_through_smplx() {
         }
         assert_eq!(entries.iter().any(|(k, _)| k == "right_v_template"), sequence.hand_template[1].is_some());
         assert_eq!(array(&entries, "object_rotation").0, vec![n, 3, 3]);
-        let track = &train::export::tracks(&dir, &manifest, sequence, &data, &models, &objects).unwrap()[0];
+        let track = &train::export::tracks(&dir, sequence, &data, &models, &objects).unwrap()[0];
         let name = file.file_name().unwrap().to_string_lossy().into_owned();
         let golden = pipeline::formats::npz::read(
             &std::fs::read(golden_dir.join(&name))
@@ -278,7 +206,7 @@ fn the_glb_and_ply_files_read_back_as_the_tracks() {
         train::export::export(&dir, &data, &options(train::export::Format::Ply, &[]), &out, &mut |_| {}).unwrap();
     assert_eq!(plys.len(), manifest.sequences.iter().map(|s| s.frames).sum::<usize>());
     for (sequence, file) in manifest.sequences.iter().zip(&glbs) {
-        let track = &train::export::tracks(&dir, &manifest, sequence, &data, &models, &objects).unwrap()[0];
+        let track = &train::export::tracks(&dir, sequence, &data, &models, &objects).unwrap()[0];
         let n = sequence.frames;
         let bytes = std::fs::read(file).unwrap();
         let gltf = gltf::Gltf::from_slice(&bytes).unwrap();

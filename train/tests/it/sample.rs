@@ -361,6 +361,21 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// ψ of a trajectory file's input against the data's own (`what` names it in failures):
+/// the motion and the BPS, to what f32 storage of the poses and vertices leaves.
+fn assert_same_condition(read: &SequenceInput, input: &SequenceInput, what: &str) {
+    for (name, tolerance) in [
+        (frames::ANGULAR_VELOCITY, 1e-4),
+        (frames::LINEAR_VELOCITY, 1e-5),
+        (frames::ARTICULATION_VELOCITY, 1e-5),
+        (frames::BPS_CENTER, 1e-5),
+        (frames::BPS, 1e-4),
+    ] {
+        let d = max_difference(read.floats(name), input.floats(name));
+        assert!(d < tolerance, "{what} {name}: {d}");
+    }
+}
+
 #[test]
 fn a_trajectory_file_gives_the_condition_prep_gives_the_same_motion() {
     let _device = common::device_lock();
@@ -377,16 +392,7 @@ fn a_trajectory_file_gives_the_condition_prep_gives_the_same_motion() {
             (input.frames, input.dataset.as_str(), input.object.as_str())
         );
         assert_eq!(read.id, "trajectory/motion");
-        for (name, tolerance) in [
-            (frames::ANGULAR_VELOCITY, 1e-4),
-            (frames::LINEAR_VELOCITY, 1e-5),
-            (frames::ARTICULATION_VELOCITY, 1e-5),
-            (frames::BPS_CENTER, 1e-5),
-            (frames::BPS, 1e-4),
-        ] {
-            let d = max_difference(read.floats(name), input.floats(name));
-            assert!(d < tolerance, "{prefix} {name}: {d}");
-        }
+        assert_same_condition(&read, &input, prefix);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
@@ -520,16 +526,7 @@ fn an_own_mesh_gives_the_condition_prep_gives_its_object() {
             let a = read.floats(frames::ARTICULATION);
             assert!(a.iter().any(|x| x.abs() > 0.05), "the box opens in this sequence: the lid's hinge is exercised");
         }
-        for (name, tolerance) in [
-            (frames::ANGULAR_VELOCITY, 1e-4),
-            (frames::LINEAR_VELOCITY, 1e-5),
-            (frames::ARTICULATION_VELOCITY, 1e-5),
-            (frames::BPS_CENTER, 1e-5),
-            (frames::BPS, 1e-4),
-        ] {
-            let d = max_difference(read.floats(name), input.floats(name));
-            assert!(d < tolerance, "{dataset} {name}: {d}");
-        }
+        assert_same_condition(&read, &input, dataset);
         let _ = std::fs::remove_dir_all(&dir);
     }
     // sampled, the folder holds the mesh's copies, and eval scores the hands against them

@@ -169,3 +169,84 @@ pub fn trajectory_of(input: &train::sample::SequenceInput) -> String {
     }
     text
 }
+
+/// Writes into `dir`'s shard folder a generated shard whose one sample is the data's own
+/// hands (and maps) of `input`; returns its manifest entry.
+pub fn truth_shard(
+    input: &train::sample::SequenceInput,
+    dir: &std::path::Path,
+) -> train::sample::generated::GeneratedSequence {
+    use schemas::tables::frames;
+    use train::sample::generated::{self, GeneratedSequence, Sample};
+    let u16s = |name: &str| match &input.columns[name].1 {
+        train::data::Values::U16(v) => v.clone(),
+        _ => unreachable!("{name} is u16"),
+    };
+    let sample = Sample {
+        sample: 0,
+        seed: 0,
+        hand: input.floats(frames::HAND).to_vec(),
+        contact: input.floats(frames::CONTACT).to_vec(),
+        nearest_vertex: u16s(frames::NEAREST_VERTEX),
+        correspondence: u16s(frames::CORRESPONDENCE),
+        correspondence_weight: input.floats(frames::CORRESPONDENCE_WEIGHT).to_vec(),
+    };
+    let name = generated::shard_name(&input.id);
+    std::fs::create_dir_all(dir.join(generated::SHARDS)).unwrap();
+    std::fs::write(
+        dir.join(generated::SHARDS).join(&name),
+        generated::shard_bytes(&input.frame_keys(), &[sample], "k").unwrap(),
+    )
+    .unwrap();
+    GeneratedSequence {
+        id: input.id.clone(),
+        dataset: input.dataset.clone(),
+        split: input.split.clone(),
+        object: input.object.clone(),
+        frames: input.frames,
+        fps: input.fps,
+        source: "data".into(),
+        hand_template: input.hand_template.clone(),
+        clip: input.clip.clone(),
+        mesh: None,
+        shard: format!("{}/{name}", generated::SHARDS),
+        sha256: String::new(),
+        samples: 1,
+    }
+}
+
+/// A generated folder's manifest over `sequences` of `data`, its runs left blank.
+pub fn generated_manifest(
+    data: &train::data::PrepData,
+    sequences: Vec<train::sample::generated::GeneratedSequence>,
+    gt_contact: bool,
+) -> train::sample::generated::GeneratedManifest {
+    use train::sample::generated::{self, GeneratedManifest};
+    let run = |stage: &str| generated::RunRef {
+        dir: PathBuf::new(),
+        stage: stage.into(),
+        config_hash: String::new(),
+        checkpoint_step: 0,
+        model_sha256: String::new(),
+        steps: 0,
+        window: 0,
+        overlap: 0,
+    };
+    GeneratedManifest {
+        kind: "generated".into(),
+        schema_version: schemas::SCHEMA_VERSION.into(),
+        data: generated::DataRef {
+            dir: data.dir.clone(),
+            manifest_sha256: data.identity.manifest_sha256.clone(),
+            embedding_hash: data.identity.embedding_hash.clone(),
+        },
+        stage1: run("stage1"),
+        stage2: run("stage2"),
+        samples: 1,
+        seed: 0,
+        gt_contact,
+        update: Default::default(),
+        sequences,
+        speed: Default::default(),
+    }
+}
