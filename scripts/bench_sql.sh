@@ -3,13 +3,17 @@
 # sequences symlinked under new names, HOI4D once), then run the `manidext stats` queries
 # with DataFusion and DuckDB on the same files (scripts/bench_sql.py).
 # Usage: scripts/bench_sql.sh [ARCTIC_COPIES] [GRAB_COPIES]   (defaults 400, 450: about 103,000 frames)
-# Needs: pip install duckdb
+# Needs: pip install duckdb (PYTHON: the interpreter that has it; default python3). BIN: another
+# manidext binary (default: cargo build --release), to compare two builds on the same files.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 arctic_copies="${1:-400}"
 grab_copies="${2:-450}"
-cargo build --release --quiet
-bin=target/release/manidext
+if [ -z "${BIN:-}" ]; then
+  cargo build --release --quiet
+  BIN=target/release/manidext
+fi
+bin=$BIN
 work="${BENCH_DIR:-$(mktemp -d)}"
 sample="$PWD/data/sample"
 # ARCTIC: every sequence under new numbers
@@ -53,5 +57,5 @@ if [ ! -f "$work/out/manifest.json" ]; then
   end=$(date +%s.%N)
   echo "prep: $(python3 -c "print(round($end-$start,1))") s"
 fi
-python3 scripts/bench_sql.py "$work/out" --bin "$bin"
+"${PYTHON:-python3}" scripts/bench_sql.py "$work/out" --bin "$bin"
 echo "(output kept in $work; BENCH_DIR=$work reuses it)"

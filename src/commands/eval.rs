@@ -27,7 +27,7 @@ pub(crate) enum EvalFormat {
 }
 
 pub(crate) fn run(args: EvalArgs) -> Result<ExitCode> {
-    use train::eval::maps::{mode_summary, stage1_summary, stage1_table};
+    use train::eval::summary::{mode_summary, stage1_summary, stage1_table};
     use train::eval::{
         EvalOptions, category_table, contact_prior, evaluate, summarise, summarise_categories, table, write_scores,
     };

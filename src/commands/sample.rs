@@ -143,7 +143,7 @@ pub(crate) fn run(args: SampleArgs) -> Result<ExitCode> {
         for file in &args.trajectory {
             let input = train::sample::trajectory::read(file, &data)?;
             for problem in input.mesh.iter().flat_map(|m| &m.1) {
-                eprintln!("sample: warning: {problem}: {}", train::sample::mesh::SKIPPED);
+                eprintln!("sample: warning: {problem}: {}", train::sample::mesh::OPEN);
             }
             if let Some(other) = inputs.iter().position(|i: &SequenceInput| i.id == input.id) {
                 anyhow::bail!(

@@ -410,3 +410,43 @@ fn a_server_that_is_not_running_gives_one_clear_error_line() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// An `https://` endpoint goes through rustls (on ring, the process's provider): a server
+/// that answers plain HTTP fails the TLS handshake, as one error line naming the endpoint,
+/// not a panic for want of a crypto provider.
+#[test]
+fn an_https_endpoint_speaks_tls_and_a_plain_server_is_one_clear_error() {
+    use std::io::{Read, Write};
+    let dir = temp("https");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    // what the server was sent first: a TLS ClientHello starts with the handshake record
+    // type 0x16 and version 3.x
+    let (sent, got) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for stream in listener.incoming().take(16) {
+            let Ok(mut s) = stream else { continue };
+            let mut first = [0u8; 2];
+            if s.read_exact(&mut first).is_ok() {
+                let _ = sent.send(first);
+            }
+            let _ = s.write_all(b"HTTP/1.1 400 Bad Request\r\ncontent-length: 0\r\n\r\n");
+        }
+    });
+    let url = format!("s3://{BUCKET}/tls");
+    let out = manidext(addr)
+        .env("AWS_ENDPOINT_URL", format!("https://{addr}"))
+        .args(["stats", "--data", &url])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    eprintln!("{stderr}");
+    assert!(!out.status.success());
+    let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
+    assert_eq!(errors.len(), 1, "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(errors[0].contains(&format!("https://{addr}")), "names the endpoint: {}", errors[0]);
+    let first = got.recv_timeout(std::time::Duration::from_secs(30)).expect("the client connected");
+    assert_eq!(first, [0x16, 0x03], "a TLS handshake record, not plain HTTP");
+    let _ = std::fs::remove_dir_all(&dir);
+}

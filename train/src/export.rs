@@ -115,7 +115,7 @@ pub fn tracks(
 ) -> Result<Vec<Track>> {
     let path = generated_dir.join(&sequence.shard);
     let shard = generated::read_shard(&path, sequence.frames)?;
-    let object = crate::sample::mesh::object_of(generated_dir, sequence, objects, &data.dir)?;
+    let object = crate::sample::generated::object_of(generated_dir, sequence, objects, &data.dir)?;
     let side_models = crate::view::side_models(models, data, &sequence.hand_template)?;
     let n = sequence.frames;
     let mut out = Vec::new();

@@ -1,6 +1,6 @@
 //! Geometry on meshes and point sets: exact surface geodesics ([`geodesic`]), the 6D
 //! rotation representation ([`rotation`]), the exact minimum enclosing sphere
-//! ([`sphere`]), and closed meshes as solids ([`solid`]: ray-parity inside tests, voxels,
+//! ([`sphere`]), and meshes as solids ([`solid`]: winding-number inside tests, voxels,
 //! MANO's wrist closed; Pen's and the penetration loss's notion of inside).
 
 pub mod geodesic;

@@ -72,6 +72,7 @@ pub fn bucket_store(bucket: &str) -> Result<Arc<AmazonS3>> {
 /// A store of one bucket, from the environment, not shared (for a caller that runs its
 /// own Tokio runtime, such as DataFusion).
 pub fn new_bucket_store(bucket: &str) -> Result<Arc<AmazonS3>> {
+    install_tls_provider();
     let mut builder = AmazonS3Builder::from_env().with_bucket_name(bucket).with_retry(retry_config());
     if let Some(e) = endpoint() {
         // an endpoint named explicitly may be plain http (a server on the local network)
@@ -81,6 +82,21 @@ pub fn new_bucket_store(bucket: &str) -> Result<Arc<AmazonS3>> {
         builder = builder.with_region("us-east-1");
     }
     Ok(Arc::new(builder.build().map_err(|e| remote_error(&format!("{S3}{bucket}"), &e))?))
+}
+
+/// Makes ring the process's TLS provider, once, before a client is built: reqwest is built
+/// with `rustls-no-provider` (no aws-lc in the build) and would refuse https otherwise. A
+/// provider installed earlier by the embedding program is kept.
+fn install_tls_provider() {
+    static ONCE: OnceLock<()> = OnceLock::new();
+    ONCE.get_or_init(|| {
+        // Err only when a provider is already installed: that one stays. rustls marks ring's
+        // provider deprecated because ring has no post-quantum key exchange; aws-lc has, and
+        // costs a C library in every build. S3 endpoints negotiate X25519 or P-256 with it.
+        #[allow(deprecated)]
+        let provider = rustls::crypto::ring::default_provider();
+        let _ = provider.install_default();
+    });
 }
 
 /// An object-store error as an I/O error on the URL, with its whole chain of causes on one

@@ -17,10 +17,6 @@ use std::path::Path;
 pub struct Object {
     pub model: ObjectModel,
     pub articulation: Articulation,
-    /// Whether eval measures Pen and the penetration rate against it (inside needs a
-    /// closed surface): prep's objects always (the paper's protocol, whatever their seams),
-    /// an own mesh only when closed ([`crate::sample::mesh`]).
-    pub solid: bool,
 }
 
 impl Object {
@@ -151,7 +147,7 @@ pub fn read_objects(dir: &Path) -> Result<BTreeMap<(String, String), Object>> {
                 (Some(axis), Some(pivot)) if model.parts.len() > 1 => Articulation::Revolute { axis, pivot },
                 _ => Articulation::Rigid,
             };
-            out.insert((datasets.value(r).to_owned(), name.to_owned()), Object { model, articulation, solid: true });
+            out.insert((datasets.value(r).to_owned(), name.to_owned()), Object { model, articulation });
         }
     }
     Ok(out)

@@ -11,9 +11,12 @@
 //! Per frame, in the object frame (articulation applied), for each present hand posed by
 //! MANO (its shard's betas and template):
 //! - **Pen** (cm³): the volume the hand shares with the object, both voxelised at 5 mm on
-//!   one grid (voxel centres inside both solids; [`solid`]); MANO's open wrist is
-//!   closed first by a fan around each boundary loop's centroid. An object of two parts is
-//!   the union of its parts' solids. Summed over the hands, averaged over frames.
+//!   one grid (voxel centres inside both solids, inside meaning a generalised winding
+//!   number of at least ½ in magnitude, defined on open and self-intersecting meshes too;
+//!   [`solid`]); MANO's open wrist is closed first by a fan around each boundary loop's
+//!   centroid. An object of two parts is the union of its parts' solids, each face in the
+//!   part of its first vertex (ARCTIC's parts are open at their seam). Summed over the hands,
+//!   averaged over frames.
 //! - **V-Contact**: among the (frame, hand) pairs whose stage-1 max contact probability
 //!   exceeds 0.8, the share in contact: a hand vertex within 5 mm of the object's surface
 //!   (the exact point–triangle distance, as GraspTTA and ContactGen measure; to the nearest
@@ -34,9 +37,11 @@
 //! Totals are pooled over frames (Pen, penetration rate), pairs (V-Contact) and vertices
 //! (V-MPVPE) of every sequence and sample of a dataset.
 
+pub mod histogram;
 pub mod maps;
 pub mod physics;
 pub mod score;
+pub mod summary;
 pub use pipeline::geometry::solid;
 
 use score::add_physics;
@@ -119,7 +124,7 @@ pub fn evaluate(
     let mut rows = Vec::new();
     for (k, sequence) in manifest.sequences.iter().enumerate() {
         progress(k, manifest.sequences.len(), &sequence.id);
-        let object = &crate::sample::mesh::object_of(generated_dir, sequence, &objects, &data.dir)?;
+        let object = &crate::sample::generated::object_of(generated_dir, sequence, &objects, &data.dir)?;
         let templates: [Option<&[f32]>; 2] =
             [0, 1].map(|h| sequence.hand_template[h].as_ref().and_then(|id| data.templates.get(id)).map(Vec::as_slice));
         // the ground truth, when the sequence is the data's
@@ -167,7 +172,7 @@ pub fn evaluate(
                     sampled.push(contact);
                 }
             }
-            if options.physics_datasets.contains(&sequence.dataset) && object.solid {
+            if options.physics_datasets.contains(&sequence.dataset) {
                 add_physics(&mut score, object, columns, &generated, options.seeds);
             }
             rows.push(SequenceScore {

@@ -12,64 +12,12 @@ use pipeline::geometry::solid::{Closure, Solid, shared_voxels};
 use schemas::tables::frames;
 use schemas::{BPS_POINTS, HAND_BETAS};
 
-/// Counts of contact scores in [0, 1] by bin (1000 bins) for labelled positives and
-/// negatives: the ROC AUC, pooled over any number of sequences by adding the counts.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Histogram {
-    pub positive: Vec<u64>,
-    pub negative: Vec<u64>,
-}
-
-impl Default for Histogram {
-    fn default() -> Self {
-        Histogram { positive: vec![0; Self::BINS], negative: vec![0; Self::BINS] }
-    }
-}
-
-impl Histogram {
-    pub const BINS: usize = 1000;
-
-    pub fn push(&mut self, score: f32, label: bool) {
-        let bin = ((f64::from(score).clamp(0.0, 1.0) * Self::BINS as f64) as usize).min(Self::BINS - 1);
-        if label {
-            self.positive[bin] += 1;
-        } else {
-            self.negative[bin] += 1;
-        }
-    }
-
-    pub fn add(&mut self, o: &Histogram) {
-        for (a, b) in self.positive.iter_mut().zip(&o.positive) {
-            *a += b;
-        }
-        for (a, b) in self.negative.iter_mut().zip(&o.negative) {
-            *a += b;
-        }
-    }
-
-    /// P(a positive scores above a negative) + ½ P(the same bin); None without both kinds.
-    pub fn auc(&self) -> Option<f64> {
-        let (p, n): (u64, u64) = (self.positive.iter().sum(), self.negative.iter().sum());
-        if p == 0 || n == 0 {
-            return None;
-        }
-        let mut above = 0u64; // positives in higher bins
-        let mut sum = 0.0f64;
-        for b in (0..Self::BINS).rev() {
-            sum += self.negative[b] as f64 * (above as f64 + 0.5 * self.positive[b] as f64);
-            above += self.positive[b];
-        }
-        Some(sum / (p as f64 * n as f64))
-    }
-}
+pub use super::histogram::Histogram;
 
 /// Sums of one sequence's frames (one sample, or the ground truth).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Score {
     pub frames: u64,
-    /// Frames whose object has no closed surface ([`Object::solid`]): no Pen, no deep
-    /// vertices measured.
-    pub unmeasured_frames: u64,
     /// Σ over frames of the shared volume of every present hand with the object (cm³).
     pub pen_cm3: f64,
     /// (frame, hand) pairs with max C > 0.8, and those of them in contact.
@@ -99,7 +47,6 @@ pub struct Score {
 impl Score {
     pub fn add(&mut self, o: &Score) {
         self.frames += o.frames;
-        self.unmeasured_frames += o.unmeasured_frames;
         self.pen_cm3 += o.pen_cm3;
         self.contact_pairs += o.contact_pairs;
         self.contact_hits += o.contact_hits;
@@ -143,10 +90,10 @@ impl Score {
         Self::over_seeds(&self.articulation, self.articulation_sequences)
     }
 
-    /// Pen (cm³, mean per measured frame); None when no frame's object is solid.
+    /// Pen (cm³, mean per frame; every object is measured, open ones by their winding
+    /// number: [`pipeline::geometry::solid`]).
     pub fn pen(&self) -> Option<f64> {
-        let measured = self.frames - self.unmeasured_frames.min(self.frames);
-        (measured > 0 || self.frames == 0).then(|| self.pen_cm3 / measured.max(1) as f64)
+        Some(self.pen_cm3 / self.frames.max(1) as f64)
     }
 
     pub fn v_contact(&self) -> Option<f64> {
@@ -237,26 +184,22 @@ pub fn frame_score(
     sigma: f64,
     options: &EvalOptions,
 ) -> Score {
-    let solid = object.object.solid;
-    let mut score = Score { frames: 1, unmeasured_frames: u64::from(!solid), ..Default::default() };
+    let mut score = Score { frames: 1, ..Default::default() };
     for (h, closure) in closures.iter().enumerate() {
         let Some(vertices) = hands.hands[h] else { continue };
-        // inside vertices (only a closed surface has an inside)
-        let inside: Vec<bool> =
-            if solid { vertices.iter().map(|v| object.inside(v)).collect() } else { vec![false; vertices.len()] };
-        if solid {
-            score.hand_vertices += vertices.len() as u64;
-            // Pen: the closed hand against the object's parts
-            let closed = Solid::new(closure.close(vertices), closure.faces.clone(), 0.005);
-            let any: Vec<&Solid> = object.solids.iter().collect();
-            let voxels = shared_voxels(&[&closed], &any, options.voxel);
-            score.pen_cm3 += voxels as f64 * (options.voxel * 100.0).powi(3);
-            // per part (as CAMS counts), the inside vertices deeper than `depth` in it
-            for (v, _) in vertices.iter().zip(&inside).filter(|(_, i)| **i) {
-                for part in &object.solids {
-                    if part.contains(v) && !part.within(v, options.depth) {
-                        score.deep_vertices += 1;
-                    }
+        // inside vertices: |w| ≥ ½ in some part (open parts included)
+        let inside: Vec<bool> = vertices.iter().map(|v| object.inside(v)).collect();
+        score.hand_vertices += vertices.len() as u64;
+        // Pen: the closed hand against the object's parts
+        let closed = Solid::new(closure.close(vertices), closure.faces.clone(), 0.005);
+        let any: Vec<&Solid> = object.solids.iter().collect();
+        let voxels = shared_voxels(&[&closed], &any, options.voxel);
+        score.pen_cm3 += voxels as f64 * (options.voxel * 100.0).powi(3);
+        // per part (as CAMS counts), the inside vertices deeper than `depth` in it
+        for (v, _) in vertices.iter().zip(&inside).filter(|(_, i)| **i) {
+            for part in &object.solids {
+                if part.contains(v) && !part.within(v, options.depth) {
+                    score.deep_vertices += 1;
                 }
             }
         }

@@ -9,7 +9,9 @@
 //! vertex whose embedding is nearest the sampled E_map_j), and the correspondences j*(i)
 //! with their weights as METHOD.md §4 derives them from those maps.
 
+use crate::data::objects::Object;
 use crate::data::{Columns, DataError, Result, Values};
+use crate::sample::mesh;
 use arrow_array::builder::{BooleanBuilder, FixedSizeListBuilder, PrimitiveBuilder};
 use arrow_array::types::{ArrowPrimitiveType, Float32Type, UInt16Type};
 use arrow_array::{
@@ -82,7 +84,7 @@ pub struct GeneratedSequence {
     pub clip: Option<crate::sample::Clip>,
     /// A trajectory file's own mesh (`mesh = PATH`): its copies in this folder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mesh: Option<crate::sample::mesh::MeshRecord>,
+    pub mesh: Option<mesh::MeshRecord>,
     pub shard: String,
     pub sha256: String,
     pub samples: usize,
@@ -446,4 +448,48 @@ pub fn shard_name(id: &str) -> String {
 /// FNV-1a, 64 bits.
 pub fn fnv(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
+}
+
+/// The object of a generated sequence: its own mesh from the generated folder's copies
+/// (each checked against its recorded sha256), else the data's object (dataset, object).
+pub fn object_of(
+    generated_dir: &Path,
+    sequence: &GeneratedSequence,
+    objects: &BTreeMap<(String, String), Object>,
+    data_dir: &Path,
+) -> Result<Object> {
+    if let Some(r) = &sequence.mesh
+        && (r.files.is_empty() || r.files.len() > 2 || r.files.len() != r.sha256.len())
+    {
+        return Err(mesh::bad(
+            &generated_dir.join(MANIFEST),
+            format!(
+                "{}: its mesh record names {} file(s) and {} sha256(s)",
+                sequence.id,
+                r.files.len(),
+                r.sha256.len()
+            ),
+        ));
+    }
+    let Some(record) = &sequence.mesh else {
+        return objects.get(&(sequence.dataset.clone(), sequence.object.clone())).cloned().ok_or_else(|| {
+            mesh::bad(
+                &data_dir.join("objects.parquet"),
+                format!("no object {}/{} (of {})", sequence.dataset, sequence.object, sequence.id),
+            )
+        });
+    };
+    let mut files = Vec::new();
+    for (file, want) in record.files.iter().zip(&record.sha256) {
+        let path = generated_dir.join(file);
+        let bytes = std::fs::read(&path).map_err(|source| DataError::Io { path: path.clone(), source })?;
+        if &mesh::sha256_hex(&bytes) != want {
+            return Err(mesh::bad(
+                &path,
+                format!("{}'s mesh copy changed since it was sampled (sha256 {want} recorded)", sequence.id),
+            ));
+        }
+        files.push(path);
+    }
+    Ok(mesh::load(&sequence.object, &mesh::OwnMesh { files, hinge: record.hinge.clone() })?.0)
 }

@@ -8,8 +8,8 @@
 //! likely), more vertices than the u16 vertex ids of the tables hold, a hinge axis that is
 //! not a direction. A surface that is open or not manifold is not refused: it is named
 //! (how many edges are open or shared by more than two faces, or turn one way twice) with
-//! what it costs, since Pen and the penetration rate need a closed surface to tell inside
-//! from outside ([`SKIPPED`]); ψ, V-Contact and view do not.
+//! what it means ([`OPEN`]): eval tells inside from outside by the generalised winding
+//! number, defined on any surface (`pipeline::geometry::solid`).
 
 use crate::data::DataError;
 use crate::data::objects::Object;
@@ -27,9 +27,11 @@ pub const MAX_EXTENT: f64 = 2.0;
 /// meaning none.
 pub const MAX_VERTICES: usize = u16::MAX as usize;
 
-/// What an open or non-manifold surface costs.
-pub const SKIPPED: &str = "Pen, the penetration rate and CAMS' physical scores are skipped for it, and V-Contact \
-     counts only hand vertices near its surface, not inside it (inside and outside need a closed surface)";
+/// What an open or non-manifold surface means for the metrics.
+pub const OPEN: &str = "Pen, the penetration rate, V-Contact's inside test and CAMS' physical scores use its \
+     generalised winding number (inside where |w| >= 1/2), which closes a hole as its flat cap would; several \
+     openings, a rim far from flat or faces turned against the rest make the inside smaller than a closed, \
+     consistently oriented surface would give";
 
 /// The hinge of a two-part mesh, in the base part's frame.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -62,7 +64,7 @@ pub struct MeshRecord {
     pub problems: Vec<String>,
 }
 
-fn bad(path: &Path, message: impl Into<String>) -> DataError {
+pub(crate) fn bad(path: &Path, message: impl Into<String>) -> DataError {
     DataError::Bad { path: path.to_owned(), message: message.into() }
 }
 
@@ -207,13 +209,13 @@ pub fn load(name: &str, own: &OwnMesh) -> Result<(Object, Vec<String>), DataErro
     };
     let mut model = ObjectModel::new(name, vertices, faces, labels, axis);
     model.pivot = pivot;
-    Ok((Object { model, articulation, solid: problems.is_empty() }, problems))
+    Ok((Object { model, articulation }, problems))
 }
 
 /// The folder of a generated folder that holds the own meshes' copies.
 pub const MESHES: &str = "meshes";
 
-fn sha256_hex(bytes: &[u8]) -> String {
+pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::{Digest, Sha256};
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -244,48 +246,4 @@ pub fn record(out: &Path, own: &OwnMesh, problems: &[String]) -> Result<MeshReco
         closed: problems.is_empty(),
         problems: problems.to_vec(),
     })
-}
-
-/// The object of a generated sequence: its own mesh from the generated folder's copies
-/// (each checked against its recorded sha256), else the data's object (dataset, object).
-pub fn object_of(
-    generated_dir: &Path,
-    sequence: &crate::sample::generated::GeneratedSequence,
-    objects: &std::collections::BTreeMap<(String, String), Object>,
-    data_dir: &Path,
-) -> Result<Object, DataError> {
-    if let Some(r) = &sequence.mesh
-        && (r.files.is_empty() || r.files.len() > 2 || r.files.len() != r.sha256.len())
-    {
-        return Err(bad(
-            &generated_dir.join(crate::sample::generated::MANIFEST),
-            format!(
-                "{}: its mesh record names {} file(s) and {} sha256(s)",
-                sequence.id,
-                r.files.len(),
-                r.sha256.len()
-            ),
-        ));
-    }
-    let Some(record) = &sequence.mesh else {
-        return objects.get(&(sequence.dataset.clone(), sequence.object.clone())).cloned().ok_or_else(|| {
-            bad(
-                &data_dir.join("objects.parquet"),
-                format!("no object {}/{} (of {})", sequence.dataset, sequence.object, sequence.id),
-            )
-        });
-    };
-    let mut files = Vec::new();
-    for (file, want) in record.files.iter().zip(&record.sha256) {
-        let path = generated_dir.join(file);
-        let bytes = std::fs::read(&path).map_err(|source| DataError::Io { path: path.clone(), source })?;
-        if &sha256_hex(&bytes) != want {
-            return Err(bad(
-                &path,
-                format!("{}'s mesh copy changed since it was sampled (sha256 {want} recorded)", sequence.id),
-            ));
-        }
-        files.push(path);
-    }
-    Ok(load(&sequence.object, &OwnMesh { files, hinge: record.hinge.clone() })?.0)
 }

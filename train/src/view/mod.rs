@@ -410,7 +410,7 @@ pub fn load_scene(data: &PrepData, options: &ViewOptions) -> Result<Scene> {
     }
     let object = match &generated {
         // a trajectory file's own mesh, from the generated folder's copy
-        Some((dir, _, g)) if g.mesh.is_some() => crate::sample::mesh::object_of(dir, g, &objects, &data.dir)?,
+        Some((dir, _, g)) if g.mesh.is_some() => crate::sample::generated::object_of(dir, g, &objects, &data.dir)?,
         _ => objects
             .get(&(dataset.clone(), object_id.clone()))
             .ok_or_else(|| {

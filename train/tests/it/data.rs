@@ -209,8 +209,7 @@ fn surface_points_are_area_weighted_and_follow_the_parts_as_they_move() {
     ];
     let faces = vec![[0, 1, 2], [3, 5, 4], [6, 7, 8]];
     let model = ObjectModel::new("hinged", v, faces, vec![0, 0, 0, 0, 0, 0, 1, 1, 1], Some([1.0, 0.0, 0.0]));
-    let object =
-        Object { model, articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0; 3] }, solid: true };
+    let object = Object { model, articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0; 3] } };
     let sample = object.surface_sample(20_000, 7);
     assert_eq!(object.surface_sample(20_000, 7), sample, "seeded");
     // areas 0.005, 0.045 and 0.005: shares 1/11, 9/11, 1/11

@@ -178,7 +178,7 @@ fn box_object() -> Object {
         }
     }
     let labels = vec![0u8; v.len()];
-    Object { model: ObjectModel::new("cube", v, f, labels, None), articulation: Articulation::Rigid, solid: true }
+    Object { model: ObjectModel::new("cube", v, f, labels, None), articulation: Articulation::Rigid }
 }
 
 #[test]
@@ -223,7 +223,6 @@ fn v_contact_and_v_mpvpe_on_constructed_hands() {
             None,
         ),
         articulation: Articulation::Rigid,
-        solid: true,
     };
     let plate_frame = ObjectFrame::new(&plate, 0.0);
     for (height, counts) in [(0.003, true), (0.008, false)] {
@@ -569,7 +568,8 @@ fn hoi4d_pools_per_category_into_a_tab4_shaped_table() {
 /// whose values are derived by hand: grasp B on the right hand's points 0..10, grasp A on
 /// 10..20 (the truth), the left hand absent; the train split saw one sequence of each.
 mod generative_maps {
-    use train::eval::maps::{MapScore, PriorBuilder, SLOTS, Truth, mode_summary, stage1_summary};
+    use train::eval::maps::{MapScore, PriorBuilder, SLOTS, Truth};
+    use train::eval::summary::{mode_summary, stage1_summary};
     use train::eval::{Score, SequenceScore};
 
     const B: std::ops::Range<usize> = 0..10;
@@ -709,5 +709,284 @@ mod generative_maps {
         assert_eq!(modes[0].sampled, vec![4, 0, 0]);
         // Σ min(test share, sampled share) = min(½, 1) + min(½, 0)
         assert!(close(modes[0].coverage, 0.5));
+    }
+}
+
+/// The inside test is the generalised winding number (issue 47): equal to libigl's exact
+/// `winding_number` (scripts/winding_golden.sh) on the sample's meshes and on real ARCTIC's
+/// templates, ray parity's on closed meshes, and right where parity is not defined.
+mod winding {
+    use super::{cuboid, solid};
+    use pipeline::datasets::arctic::{ARTICULATION, Arctic};
+    use std::path::{Path, PathBuf};
+    use train::data::objects::Object;
+    use train::eval::ObjectFrame;
+    use train::eval::solid::{Closure, Solid, shared_voxels};
+
+    fn repo() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    }
+
+    fn golden(name: &str) -> serde_json::Value {
+        let path = repo().join("train/tests/fixtures/winding").join(name);
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap()
+    }
+
+    /// The object of an ARCTIC root, one solid per part at `angle` (as eval builds them).
+    fn arctic_solids(root: &Path, name: &str, angle: f64) -> (Vec<Solid>, Vec<[f64; 3]>) {
+        let model = Arctic::new(root, &[]).unwrap().object(name).unwrap();
+        let object = Object { model: (*model).clone(), articulation: ARTICULATION };
+        let frame = ObjectFrame::new(&object, angle);
+        (frame.solids, object.posed(angle))
+    }
+
+    fn hand() -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
+        let dir = repo().join("data/hand_model");
+        let models = pipeline::hand::HandModels::load_dir(&dir, &pipeline::hand::LoadOptions::default()).unwrap();
+        (models.right.v_template.clone(), models.right.faces.clone())
+    }
+
+    /// The golden files' lattice (`lattice` in scripts/winding_golden.py, the same arithmetic).
+    fn lattice(lower: [f64; 3], upper: [f64; 3], n: usize) -> Vec<[f64; 3]> {
+        const GROW: f64 = 0.2;
+        const OFFSET: f64 = 0.3819660112501051;
+        let size: [f64; 3] = std::array::from_fn(|a| upper[a] - lower[a]);
+        let lo: [f64; 3] = std::array::from_fn(|a| lower[a] - GROW * size[a]);
+        let span: [f64; 3] = std::array::from_fn(|a| size[a] + 2.0 * GROW * size[a]);
+        let t: Vec<f64> = (0..n).map(|i| (i as f64 + OFFSET) / n as f64).collect();
+        let mut out = Vec::with_capacity(n * n * n);
+        for i in 0..n {
+            for j in 0..n {
+                for k in 0..n {
+                    out.push([lo[0] + span[0] * t[i], lo[1] + span[1] * t[j], lo[2] + span[2] * t[k]]);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_winding_number_is_libigls_on_the_sample_meshes() {
+        let cases = golden("sample.json");
+        let root = repo().join("data/sample/arctic_data/data");
+        let mut checked = (0, 0, 0);
+        for case in cases["cases"].as_array().unwrap() {
+            let name = case["name"].as_str().unwrap();
+            let solid = if let Some(object) = case["arctic"].as_str() {
+                let (solids, _) = arctic_solids(&root, object, case["angle"].as_f64().unwrap());
+                solids[case["part"].as_u64().unwrap() as usize].clone()
+            } else if let Some(ply) = case["ply"].as_str() {
+                let mesh = pipeline::formats::mesh::load(&repo().join(ply)).unwrap();
+                Solid::new(mesh.vertices, mesh.faces, 0.005)
+            } else {
+                let (v, f) = hand();
+                if case["hand"] == "open" {
+                    Solid::new(v, f, 0.005)
+                } else {
+                    let closure = Closure::new(v.len(), &f).unwrap();
+                    Solid::new(closure.close(&v), closure.faces, 0.005)
+                }
+            };
+            let points = case["points"].as_array().unwrap();
+            let winding = case["winding"].as_array().unwrap();
+            assert_eq!(points.len(), winding.len());
+            let mut largest = 0.0f64;
+            for (p, w) in points.iter().zip(winding) {
+                let p: [f64; 3] = std::array::from_fn(|a| p[a].as_f64().unwrap());
+                let want = w.as_f64().unwrap();
+                let got = solid.winding_number(&p);
+                largest = largest.max((got - want).abs());
+                assert!((got - want).abs() < 1e-9, "{name} at {p:?}: {got} against libigl's {want}");
+                if (want.abs() - 0.5).abs() > 1e-6 {
+                    assert_eq!(solid.contains(&p), want.abs() >= 0.5, "{name} at {p:?}: w = {want}");
+                    checked.0 += usize::from(want.abs() >= 0.5);
+                    checked.1 += 1;
+                }
+            }
+            checked.2 += usize::from(!solid.is_closed());
+            eprintln!("{name}: {} points, largest difference from libigl {largest:.1e}", points.len());
+        }
+        // both outcomes, and an open mesh among the cases (the hand's wrist; the sample's
+        // parts are closed, real ARCTIC's are not: the next test)
+        assert!(checked.0 > 1000 && checked.1 - checked.0 > 1000 && checked.2 >= 1, "{checked:?}");
+    }
+
+    #[test]
+    fn the_winding_number_is_libigls_on_the_real_arctic_templates() {
+        let Some(arctic) = crate::common::real_data("arctic") else { return };
+        let golden = golden("real.json");
+        let n = golden["n"].as_u64().unwrap() as usize;
+        let templates = golden["templates"].as_array().unwrap();
+        assert_eq!(templates.len(), 44, "11 templates, 2 angles, 2 parts");
+        let mut open = 0;
+        for t in templates {
+            let (object, angle, part) =
+                (t["object"].as_str().unwrap(), t["angle"].as_f64().unwrap(), t["part"].as_u64().unwrap() as usize);
+            let (solids, posed) = arctic_solids(&arctic, object, angle);
+            let (lower, upper) = posed.iter().fold(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]), |(lo, hi), p| {
+                (std::array::from_fn(|k| lo[k].min(p[k])), std::array::from_fn(|k| hi[k].max(p[k])))
+            });
+            let solid = &solids[part];
+            open += usize::from(!solid.is_closed());
+            let (mut sum, mut inside, mut bits) = (0.0, 0u64, String::new());
+            for p in lattice(lower, upper, n) {
+                let w = solid.winding_number(&p);
+                sum += w;
+                inside += u64::from(w.abs() >= 0.5);
+                if (w.abs() - 0.5).abs() > 1e-6 {
+                    let contains = solid.contains(&p);
+                    assert_eq!(contains, w.abs() >= 0.5, "{object}@{angle} part {part} at {p:?}: w = {w}");
+                    bits.push(if contains { '1' } else { '0' });
+                }
+            }
+            let what = format!("{object}@{angle} part {part}");
+            // (points within 1e-6 of ½ counted by either side could differ: none in practice)
+            assert!(inside.abs_diff(t["inside"].as_u64().unwrap()) <= 1, "{what}: {inside} points inside");
+            assert_eq!(bits.len() as u64, t["decided"].as_u64().unwrap(), "{what}: points decided");
+            assert!((sum - t["winding_sum"].as_f64().unwrap()).abs() < 1e-5, "{what}: Σw {sum}");
+            let digest: String = {
+                use sha2::{Digest, Sha256};
+                Sha256::digest(bits.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+            };
+            assert_eq!(digest, t["inside_sha256"].as_str().unwrap(), "{what}: the inside points are libigl's");
+        }
+        assert!(open >= 22, "the parts are open at their seam: {open} of 44 open");
+    }
+
+    /// Ray parity by brute force over every triangle (the inside test eval used before).
+    fn parity(v: &[[f64; 3]], f: &[[u32; 3]], p: &[f64; 3]) -> bool {
+        let (x, y) = (p[0] + 1.234_567e-9, p[1] + 2.718_281e-9);
+        let mut crossings = 0;
+        for t in f {
+            let [a, b, c] = t.map(|i| v[i as usize]);
+            let det = (b[1] - c[1]) * (a[0] - c[0]) + (c[0] - b[0]) * (a[1] - c[1]);
+            if det == 0.0 {
+                continue;
+            }
+            let l0 = ((b[1] - c[1]) * (x - c[0]) + (c[0] - b[0]) * (y - c[1])) / det;
+            let l1 = ((c[1] - a[1]) * (x - c[0]) + (a[0] - c[0]) * (y - c[1])) / det;
+            let l2 = 1.0 - l0 - l1;
+            if l0 >= 0.0 && l1 >= 0.0 && l2 >= 0.0 && l0 * a[2] + l1 * b[2] + l2 * c[2] > p[2] {
+                crossings += 1;
+            }
+        }
+        crossings % 2 == 1
+    }
+
+    /// On closed meshes Pen's voxels are ray parity's wherever the surface does not fold onto
+    /// itself: every voxel centre of the 5 mm and 2 mm grids over and around the mesh decides the same
+    /// where the winding number is 0 or 1, and the count is the same. The stand-in hand's
+    /// template does fold (two fingers overlap: w = 2 at 10 centres of the 2 mm grid, by
+    /// libigl too); there the centres are inside, where parity says outside.
+    #[test]
+    fn on_closed_meshes_the_voxels_are_ray_paritys() {
+        let (hv, hf) = hand();
+        let closure = Closure::new(hv.len(), &hf).unwrap();
+        let mut meshes = vec![("closed stand-in hand", closure.close(&hv), closure.faces.clone())];
+        for obj in ["cubesmall", "cylindermedium"] {
+            let path = repo().join(format!("data/sample/grab/tools/object_meshes/contact_meshes/{obj}.ply"));
+            let mesh = pipeline::formats::mesh::load(&path).unwrap();
+            meshes.push((obj, mesh.vertices, mesh.faces));
+        }
+        let (bv, bf) = cuboid([0.0013, 0.0021, 0.0007], [0.0413, 0.0421, 0.0407]);
+        meshes.push(("box", bv, bf));
+        let everything = solid([-1.0; 3], [1.0; 3]);
+        for (name, v, f) in meshes {
+            let s = Solid::new(v.clone(), f.clone(), 0.005);
+            assert!(s.is_closed(), "{name} is closed");
+            for h in [0.005, 0.002] {
+                let (mut inside, mut count, mut folded) = (0u64, 0, 0);
+                // the mesh's box and two voxels around it
+                let range =
+                    |a: usize| ((s.lower[a] / h - 0.5).ceil() as i64 - 2)..=((s.upper[a] / h - 0.5).floor() as i64 + 2);
+                for i in range(0) {
+                    for j in range(1) {
+                        for k in range(2) {
+                            let p = [(i as f64 + 0.5) * h, (j as f64 + 0.5) * h, (k as f64 + 0.5) * h];
+                            let (odd, w) = (parity(&v, &f, &p), s.winding_number(&p));
+                            if (w - 2.0).abs() < 1e-6 {
+                                assert!(s.contains(&p) && !odd, "{name}, h {h}, at {p:?}: two layers");
+                                folded += 1;
+                            } else {
+                                assert_eq!(s.contains(&p), odd, "{name}, h {h}, at {p:?}: w {w}");
+                            }
+                            inside += u64::from(s.contains(&p));
+                            count += 1;
+                        }
+                    }
+                }
+                assert!(inside > 0 && inside < count, "{name}: both outcomes");
+                assert_eq!(shared_voxels(&[&s], &[&everything], h), inside, "{name}, h {h}");
+                if name == "closed stand-in hand" && h == 0.002 {
+                    assert_eq!(folded, 10, "the hand's two overlapping fingers");
+                } else if name != "closed stand-in hand" {
+                    assert_eq!(folded, 0, "{name} does not fold");
+                }
+            }
+        }
+    }
+
+    /// Where parity is wrong: two boxes in one mesh that overlap (w = 2 in the overlap: inside,
+    /// where parity counts two crossings and says outside), and a box without its top face
+    /// (w = 5/6 at its centre, the missing face being a sixth of the view; a point above the
+    /// opening is outside), with Pen counting the overlap, and the open box's voxels those of
+    /// the direct solid-angle sum over its faces.
+    #[test]
+    fn overlapping_folds_and_an_open_box_are_inside_by_their_winding_numbers() {
+        let (mut v, mut f) = cuboid([0.0; 3], [0.02; 3]);
+        let (v2, f2) = cuboid([0.01; 3], [0.03; 3]);
+        f.extend(f2.iter().map(|t| t.map(|i| i + 8)));
+        v.extend(v2);
+        let folds = Solid::new(v.clone(), f.clone(), 0.005);
+        let middle = [0.0151, 0.0152, 0.0153];
+        assert!((folds.winding_number(&middle) - 2.0).abs() < 1e-9);
+        assert!(folds.contains(&middle) && !parity(&v, &f, &middle));
+        assert!(folds.contains(&[0.005, 0.005, 0.005]) && !folds.contains(&[0.025, 0.005, 0.005]));
+        // the union: 2 cm cubes sharing a 1 cm cube, 15 cm³, on the 5 mm grid exactly
+        let everything = solid([-1.0; 3], [1.0; 3]);
+        assert_eq!(shared_voxels(&[&folds], &[&everything], 0.005), 2 * 64 - 8);
+        let (v, mut f) = cuboid([0.0; 3], [0.04; 3]);
+        f.retain(|t| !t.iter().all(|&i| i & 4 != 0)); // no z = hi face
+        let open = Solid::new(v.clone(), f.clone(), 0.005);
+        assert!(!open.is_closed());
+        assert!((open.winding_number(&[0.02, 0.02, 0.02]) - 5.0 / 6.0).abs() < 1e-9);
+        assert!(open.contains(&[0.02, 0.02, 0.02]) && open.contains(&[0.0201, 0.0199, 0.035]));
+        // outside: beside it, and 5 mm above the opening (the 4 cm square seen as 4 asin(a²/(a² + d²))
+        // = 4.904 sr, a = 2 cm, d = 5 mm: |w| = 0.3903)
+        assert!(open.winding_number(&[0.05, 0.02, 0.02]).abs() < 0.1);
+        let above = open.winding_number(&[0.02, 0.02, 0.045]);
+        assert!((above.abs() - 0.3903).abs() < 1e-4 && !open.contains(&[0.02, 0.02, 0.045]), "{above}");
+        // Pen's voxels of the open box are those where the direct sum over its faces is ≥ ½
+        let direct = |p: &[f64; 3]| -> f64 {
+            f.iter()
+                .map(|t| {
+                    let [a, b, c] = t.map(|i| [0, 1, 2].map(|k| v[i as usize][k] - p[k]));
+                    let n = |u: [f64; 3]| (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+                    let d = |u: [f64; 3], w: [f64; 3]| u[0] * w[0] + u[1] * w[1] + u[2] * w[2];
+                    let triple = a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                        + a[2] * (b[0] * c[1] - b[1] * c[0]);
+                    2.0 * triple.atan2(n(a) * n(b) * n(c) + d(a, b) * n(c) + d(b, c) * n(a) + d(c, a) * n(b))
+                })
+                .sum::<f64>()
+                / (4.0 * std::f64::consts::PI)
+        };
+        let mut want = 0;
+        for i in 0..8 {
+            for j in 0..8 {
+                for k in 0..8 {
+                    let p = [(i as f64 + 0.5) * 0.005, (j as f64 + 0.5) * 0.005, (k as f64 + 0.5) * 0.005];
+                    let w = direct(&p);
+                    assert!((open.winding_number(&p) - w).abs() < 1e-9, "{p:?}");
+                    want += u64::from(w.abs() >= 0.5);
+                }
+            }
+        }
+        let voxels = shared_voxels(&[&open], &[&everything], 0.005);
+        assert_eq!(voxels, want);
+        // the top layer's voxel centre nearest the middle, (17.5, 17.5, 37.5) mm, sees the
+        // missing square as Σ atan(ab/(d√(a² + b² + d²))) over its four corner rectangles
+        // (a, b ∈ {17.5, 22.5} mm, d = 2.5 mm) = 5.567 sr: w = 1 − 0.443 = 0.557 ≥ ½, and the
+        // others see less of it: every voxel is in
+        assert_eq!(want, 512, "the ½ level set closes the opening at its rim");
     }
 }

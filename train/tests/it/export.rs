@@ -90,6 +90,7 @@ fn exported_hands_are_the_datas_hands_moved_by_the_object_pose() {
         assert!(checked > 0, "{}: hands present", input.id);
         turned |= track.rotation.iter().any(|r| (r - nalgebra::Matrix3::identity()).norm() > 0.1);
     }
+    assert!(turned, "an object that turns is required: with the identity pose the test checks no rotation");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

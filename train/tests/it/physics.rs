@@ -81,7 +81,7 @@ fn cube() -> Object {
     }
     let faces: Vec<[u32; 3]> = f.into_iter().skip(2).chain(bottom_faces).collect();
     let labels = vec![0u8; v.len()];
-    Object { model: ObjectModel::new("cube", v, faces, labels, None), articulation: Articulation::Rigid, solid: true }
+    Object { model: ObjectModel::new("cube", v, faces, labels, None), articulation: Articulation::Rigid }
 }
 
 fn at(z: f64) -> Rigid {
@@ -130,11 +130,8 @@ fn articulation_consistency_is_one_for_a_rigid_object_and_undefined_without_rela
     let mut model = cube().model;
     let labels: Vec<u8> = model.vertices.iter().map(|v| u8::from(v[2] > 0.02)).collect();
     model = ObjectModel::new("hinged", model.vertices.clone(), model.faces.clone(), labels, Some([1.0, 0.0, 0.0]));
-    let hinged = Object {
-        model,
-        articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0, 0.0, 0.02] },
-        solid: true,
-    };
+    let hinged =
+        Object { model, articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0, 0.0, 0.02] } };
     assert_eq!(articulation(&hinged, &world, &vec![0.3; t], &vec![Vec::new(); t], 0), None);
     // when it moves, the score is a share of the moving frames
     let opening: Vec<f64> = (0..t).map(|k| 0.1 * k as f64).collect();
@@ -163,8 +160,7 @@ fn articulation_consistency_of_two_flaps_on_a_hinge_is_the_share_of_frames_whose
     push_box(&mut v, &mut f, [0.0, 0.02, 0.0], [0.04; 3]);
     let labels: Vec<u8> = (0..16).map(|i| u8::from(i >= 8)).collect();
     let model = ObjectModel::new("flaps", v.clone(), f, labels, Some([1.0, 0.0, 0.0]));
-    let flaps =
-        Object { model, articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0; 3] }, solid: true };
+    let flaps = Object { model, articulation: Articulation::Revolute { axis: [1.0, 0.0, 0.0], pivot: [0.0; 3] } };
     let t = 6;
     let world: Vec<Rigid> = (0..t).map(|k| at(if k == 0 { 0.0 } else { 0.1 })).collect();
     // frame 0 → 1 does not move the hinge: frames 1, 2, 3 and 4 are the moving ones

@@ -555,7 +555,7 @@ fn an_own_mesh_gives_the_condition_prep_gives_its_object() {
     std::fs::write(out.join("generated.json"), serde_json::to_vec(&without).unwrap()).unwrap();
     let (_, theirs) = evaluate().unwrap();
     let (a, b) = (&mine[0].score, &theirs[0].score);
-    assert_eq!((a.frames, a.unmeasured_frames), (input.frames as u64, 0));
+    assert_eq!(a.frames, input.frames as u64);
     assert!(a.contact_pairs > 0, "stage 1 asks for contact in some frames");
     assert_eq!((a.v_contact(), a.contact_pairs), (b.v_contact(), b.contact_pairs));
     let (pa, pb) = (a.pen().unwrap(), b.pen().unwrap());
@@ -570,9 +570,10 @@ fn an_own_mesh_gives_the_condition_prep_gives_its_object() {
 }
 
 /// Issue 39: every bad mesh is refused with its file and what is wrong; an open or
-/// non-manifold surface is named with the metrics it costs, and eval skips them.
+/// non-manifold surface is named, and (issue 47) eval scores it all the same: Pen and the
+/// penetration rate by its winding number.
 #[test]
-fn bad_own_meshes_are_refused_by_file_and_open_ones_skip_pen() {
+fn bad_own_meshes_are_refused_by_file_and_open_ones_are_scored_by_their_winding_number() {
     use train::sample::mesh::{OwnMesh, load, surface_problems};
     let dir = own_mesh_dir("bad");
     let base = std::fs::read_to_string(dir.join("box_base.obj")).unwrap();
@@ -617,7 +618,7 @@ fn bad_own_meshes_are_refused_by_file_and_open_ones_skip_pen() {
     };
     let open = write("open.obj", &without(faces[0]));
     let (object, problems) = load("open", &OwnMesh { files: vec![open.clone()], hinge: None }).unwrap();
-    assert!(!object.solid && problems.len() == 1, "{problems:?}");
+    assert!(problems.len() == 1 && object.model.faces.len() == faces.len() - 1, "{problems:?}");
     assert!(problems[0].contains("open.obj") && problems[0].contains("3 edge(s) open"), "{problems:?}");
     assert_eq!(
         surface_problems(&[[0, 1, 2], [0, 2, 1], [0, 1, 3]]).unwrap(),
@@ -628,7 +629,7 @@ fn bad_own_meshes_are_refused_by_file_and_open_ones_skip_pen() {
         surface_problems(&[[0, 1, 2], [0, 1, 2]]).unwrap(),
         "3 edge(s) in two faces that turn the same way (inconsistent orientation)"
     );
-    // a trajectory naming an open part: sampling goes on, eval has no Pen for it
+    // a trajectory naming an open part: sampling goes on, eval scores Pen for it
     let data = data();
     let index = data.sequences.iter().position(|s| s.dataset == "arctic" && s.object == "box").unwrap();
     let input = SequenceInput::from_data(&data, index).unwrap();
@@ -655,7 +656,7 @@ fn bad_own_meshes_are_refused_by_file_and_open_ones_skip_pen() {
     assert!(!manifest.sequences[0].mesh.as_ref().unwrap().closed);
     let cpu = train::learn::device::open("flex").unwrap();
     let (_, rows) = train::eval::evaluate(&out, &data, &cpu, &Default::default(), &mut |_, _, _| {}).unwrap();
-    assert!(rows.iter().all(|r| r.score.pen().is_none() && r.score.penetration_rate().is_none()), "Pen skipped");
+    assert!(rows.iter().all(|r| r.score.pen().is_some() && r.score.penetration_rate().is_some()), "Pen scored");
     assert!(rows.iter().all(|r| r.score.frames == input.frames as u64));
     // trajectory settings that do not fit together
     let objects = vec![("arctic".to_owned(), "box".to_owned())];

@@ -28,7 +28,7 @@
 //!   `parts` table's tied rows: [`distinct_rows`]);
 //! - penetration (from `pen_start`): points of a dense sample of the object's surface
 //!   (`surface_points`, 2 048, area-weighted, seeded by the object's id, parts posed per
-//!   frame; [`Stage2::with_objects`]) inside the hand, by ray parity on the hand closed at
+//!   frame; [`Stage2::with_objects`]) inside the hand, by its winding number on the hand closed at
 //!   the wrist (the solid Pen voxelises, [`inside_points`]; found without gradient on the
 //!   CPU), contribute `‖o_j − h_nn‖` for their nearest hand vertex h_nn (an exact kd-tree
 //!   search; gathered again with gradient): the mean over a hand's inside points, then over

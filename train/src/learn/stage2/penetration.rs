@@ -43,7 +43,7 @@ pub fn vertex_normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Vec<[f64; 3]
 /// The penetration loss's inside test of one hand (vertices `hand` of the mesh that
 /// `closure` closes at the wrist): per point, the nearest hand vertex h_nn (an exact
 /// kd-tree search, ties to the lower vertex id) when the point is inside the closed hand by
-/// ray parity, the solid Pen voxelises ([`Solid::contains`]); else None.
+/// its winding number, the solid Pen voxelises ([`Solid::contains`]); else None.
 /// Points outside the hand's bounding box are outside without building the solid.
 pub fn inside_points(hand: &[[f64; 3]], closure: &Closure, points: &[[f64; 3]]) -> Vec<Option<usize>> {
     let (lower, upper) = hand.iter().fold(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]), |(lo, hi), p| {

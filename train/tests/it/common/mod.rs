@@ -250,3 +250,18 @@ pub fn generated_manifest(
         speed: Default::default(),
     }
 }
+
+/// `../shared/data/<name>` (or `$MANIDEXT_REAL_DATA/<name>`) when present: real ARCTIC and MANO,
+/// research-licensed, used where they are; None with a line saying the test is skipped.
+pub fn real_data(name: &str) -> Option<std::path::PathBuf> {
+    let base = std::env::var_os("MANIDEXT_REAL_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
+    let dir = base.join(name);
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("skipped: no real data at {} (set MANIDEXT_REAL_DATA)", dir.display());
+        None
+    }
+}
