@@ -230,11 +230,11 @@ fn the_glb_and_ply_files_read_back_as_the_tracks() {
             let targets: Vec<Vec<[f32; 3]>> =
                 reader.read_morph_targets().map(|(p, _, _)| p.unwrap().collect()).collect();
             assert_eq!((base.len(), targets.len()), (778, n), "{name}: 778 vertices, a target a frame");
-            for f in 0..n {
+            for (f, target) in targets.iter().enumerate() {
                 let Some(v) = &track.hands[s].vertices[f] else { continue };
                 for (k, p) in v.iter().enumerate() {
                     for a in 0..3 {
-                        let got = f64::from(base[k][a] + targets[f][k][a]);
+                        let got = f64::from(base[k][a] + target[k][a]);
                         assert!((got - p[a]).abs() < 1e-5, "{name} frame {f} vertex {k}: {got} vs {}", p[a]);
                     }
                 }
@@ -275,8 +275,8 @@ fn the_glb_and_ply_files_read_back_as_the_tracks() {
             panic!()
         };
         for (f, t) in t.enumerate() {
-            for a in 0..3 {
-                assert!((f64::from(t[a]) - track.translation[f][a]).abs() < 1e-6);
+            for (a, x) in t.iter().enumerate() {
+                assert!((f64::from(*x) - track.translation[f][a]).abs() < 1e-6);
             }
         }
         let hinged = matches!(track.object.articulation, pipeline::datasets::Articulation::Revolute { .. });
