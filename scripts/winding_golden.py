@@ -37,6 +37,7 @@ REPO = os.path.join(HERE, "..")
 OUT = os.path.join(REPO, "train", "tests", "fixtures", "winding")
 sys.path.insert(0, os.path.join(REPO, "data"))
 from make_correspondence_reference import _Stub, _Unpickler  # noqa: E402
+from numpy_mano import rodrigues  # noqa: E402
 
 # the lattice rule, shared with train/tests/it/eval.rs (`lattice`)
 GROW = 0.2
@@ -56,16 +57,6 @@ def lattice(lower, upper, n):
             for k in range(n):
                 out.append([lo[0] + span[0] * t[i], lo[1] + span[1] * t[j], lo[2] + span[2] * t[k]])
     return np.array(out, dtype=np.float64)
-
-
-def rodrigues(r):
-    r = np.asarray(r, dtype=np.float64)
-    angle = np.linalg.norm(r)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = r / angle
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
 def read_obj(path):
